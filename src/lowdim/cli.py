@@ -1,0 +1,19 @@
+"""The ``lowdim`` console script (Typer + Rich).
+
+Each area of the tool registers its commands on the shared app in its own module under
+:mod:`lowdim.commands`; this module only gathers them. Run ``lowdim --help`` for the list.
+"""
+
+from __future__ import annotations
+
+from lowdim.commands import demo as _demo  # noqa: F401  (registers commands)
+from lowdim.commands._common import app
+
+
+def main() -> None:
+    """Entry point of the ``lowdim`` console script."""
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,80 @@
+"""What every sub-command shares: the Typer apps, error exits and human/JSON output.
+
+Conventions (DESIGN.md "Command line"):
+- bad input prints one line ``lowdim: error: ...`` to stderr and exits with status 2;
+- every command prints a human table by default, and ``--json`` prints exactly one JSON object
+  on stdout (progress bars and notes go to stderr so scripts can parse stdout).
+Heavy imports (mujoco, matplotlib) happen inside the commands, so ``lowdim --help`` is quick.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from typing import Any, NoReturn
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+app = typer.Typer(
+    name="lowdim",
+    help=(
+        "Train reinforcement-learning policies whose trajectories have a low fractional "
+        "dimension, measure that dimension, and show what it buys (Gillen & Byl, CoRL 2020)."
+    ),
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+bench_app = typer.Typer(
+    help="Benchmarks: each times the project's code against a baseline in the same process.",
+    no_args_is_help=True,
+)
+app.add_typer(bench_app, name="bench")
+
+stdout = Console()
+stderr = Console(stderr=True)
+
+
+class UsageError(Exception):
+    """Bad input from the user: reported in one line, exit status 2."""
+
+
+def fail(message: str) -> NoReturn:
+    """Print ``lowdim: error: message`` on one line to stderr and exit with status 2."""
+    one_line = " ".join(str(message).split())
+    typer.echo(f"lowdim: error: {one_line}", err=True)
+    raise typer.Exit(code=2)
+
+
+def _jsonable(value: Any) -> Any:
+    if hasattr(value, "tolist"):
+        value = value.tolist()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None if math.isnan(value) else (1e308 if value > 0 else -1e308)
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    return value
+
+
+def emit(result: Mapping[str, Any], as_json: bool, title: str | None = None) -> None:
+    """Print ``result`` as one JSON object (``as_json``) or as a two-column Rich table."""
+    if as_json:
+        typer.echo(json.dumps(_jsonable(dict(result))))
+        return
+    table = Table(title=title, show_header=True, header_style="bold")
+    table.add_column("quantity")
+    table.add_column("value", justify="right")
+    for key, value in result.items():
+        if isinstance(value, float):
+            text = f"{value:.4g}"
+        elif isinstance(value, list | tuple) and len(value) > 8:
+            text = f"[{len(value)} values]"
+        else:
+            text = str(value)
+        table.add_row(str(key), text)
+    stdout.print(table)
