@@ -1,0 +1,27 @@
+"""Fractional dimensions of trajectories: box meshes, mesh dimensions, variation estimators.
+
+Pure NumPy/SciPy; nothing else from :mod:`lowdim` is imported here.
+
+- :class:`BoxMesh`, :func:`mesh_sizes` — Algorithm 1 (paper Section 2.1).
+- :func:`mesh_dimension` -> :class:`MeshDimension` — Algorithm 2, lower and upper mesh
+  dimensions (Section 2.2).
+- :func:`variation_dimension`, :func:`madogram`, :func:`variogram` — the variation estimators
+  of the Appendix.
+- :func:`as_trajectory` — the input check all of them share (same ``ValueError`` messages).
+"""
+
+from lowdim.dims.boxmesh import BoxMesh, as_trajectory, mesh_sizes
+from lowdim.dims.meshdim import MeshDimension, mesh_dimension
+from lowdim.dims.variation import madogram, power_variation, variation_dimension, variogram
+
+__all__ = [
+    "BoxMesh",
+    "MeshDimension",
+    "as_trajectory",
+    "madogram",
+    "mesh_dimension",
+    "mesh_sizes",
+    "power_variation",
+    "variation_dimension",
+    "variogram",
+]

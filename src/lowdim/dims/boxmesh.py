@@ -1,0 +1,280 @@
+"""Box meshes (paper Section 2.1, Algorithm 1) and fast exact mesh sizes.
+
+A *box mesh* of box size ``d`` covers a set of states with the axis-aligned boxes of an
+infinite grid anchored at the origin: a state ``s`` belongs to the box whose integer key is
+``round(s / d)`` (element-wise). Only the boxes that some state falls into are kept, with a
+count per box, so a mesh is a hash table ``key -> count`` and building it is O(n). The *mesh
+size* is the number of distinct keys; how it grows as ``d`` shrinks is what the mesh dimension
+(:mod:`lowdim.dims.meshdim`) measures.
+
+Rounding is NumPy's ``rint``: round half to even, exactly like Python's built-in ``round``, so
+keys agree with a plain ``{tuple(round(v / d) for v in s)}`` per-point reference bit for bit.
+
+Counting distinct keys fast, without a Python loop over states (:func:`mesh_sizes`):
+
+1. The keys ``k = rint(x / d)`` are integers stored in float64. The range of column ``j`` is
+   known without scanning the keys: rounding is monotone, so ``min_j k = rint(min_j x / d)``.
+2. Shift each column to start at 0 and pack columns *mixed-radix* into codes: column ``j`` gets
+   the stride ``prod(span of the columns before it in its chunk)``. A chunk holds columns until
+   the product of their spans would pass 2**53, so every code is an integer below 2**53 and the
+   packing (one small matrix product) is exact in float64 and collision-free by construction.
+3. One chunk: the codes are the keys; sort and count. Several chunks: combine the chunk codes
+   with a multiplicative hash into one uint64 per state, sort and count. Distinct hashes imply
+   distinct keys, so when every hash differs the count is exact. When some hashes repeat, the
+   repeated pairs are checked code by code; a genuine collision (never seen in practice) falls
+   back to ``np.unique(..., axis=0)`` on the codes. The count is therefore always exact.
+
+Extra memory is a few arrays of the data's size, whatever the box size.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from typing import Any
+
+import numpy as np
+
+__all__ = ["BoxMesh", "as_trajectory", "mesh_sizes"]
+
+# Mixed-radix codes stay below this bound so float64 represents them (and all partial sums of
+# the packing product) exactly.
+_EXACT_FLOAT_INT = 2**53
+
+# Odd 64-bit multipliers for combining chunk codes (fixed: results never depend on a seed).
+_HASH_MULTIPLIERS = np.array(
+    [
+        0x9E3779B97F4A7C15,
+        0xC2B2AE3D27D4EB4F,
+        0x165667B19E3779F9,
+        0xD6E8FEB86659FD93,
+        0xFF51AFD7ED558CCD,
+        0xC4CEB9FE1A85EC53,
+        0x94D049BB133111EB,
+        0xBF58476D1CE4E5B9,
+    ],
+    dtype=np.uint64,
+)
+
+
+def as_trajectory(x: Any, min_states: int = 2, *, name: str = "x") -> np.ndarray:
+    """Check a trajectory and return it as a float64 array of shape ``(n_states, n_dims)``.
+
+    A 1-D array is one dimension (a column). Raises ``ValueError`` naming the problem for
+    non-numeric data (strings, objects, complex numbers), arrays that are not 1-D or 2-D,
+    arrays with no state or no dimension, fewer than ``min_states`` states, and NaN or inf.
+    Every estimator in :mod:`lowdim.dims` validates through here, so other modules can call it
+    to raise the same errors.
+    """
+    try:
+        arr = np.asarray(x)
+    except (ValueError, TypeError) as err:  # ragged nested lists, for instance
+        raise ValueError(
+            f"{name} must be an array of shape (n_states, n_dims); could not convert it: {err}"
+        ) from None
+    if arr.dtype.kind not in "biuf":
+        raise ValueError(
+            f"{name} must hold real numbers, got dtype {arr.dtype} "
+            f"(convert strings or objects to floats first)"
+        )
+    if arr.ndim == 0:
+        raise ValueError(f"{name} must be 1-D or 2-D (n_states, n_dims), got a scalar")
+    if arr.ndim > 2:
+        raise ValueError(
+            f"{name} must be 1-D or 2-D (n_states, n_dims), got a {arr.ndim}-D array of "
+            f"shape {arr.shape}; reshape it to (n_states, n_dims)"
+        )
+    if arr.ndim == 1:
+        arr = arr.reshape(-1, 1)
+    n_states, n_dims = arr.shape
+    if n_states == 0:
+        raise ValueError(f"{name} is empty (no states); need at least {min_states} states")
+    if n_dims == 0:
+        raise ValueError(f"{name} has {n_states} states but no dimensions (shape {arr.shape})")
+    if n_states < min_states:
+        raise ValueError(
+            f"{name} has {n_states} state{'s' if n_states != 1 else ''}; "
+            f"need at least {min_states} states"
+        )
+    arr = np.ascontiguousarray(arr, dtype=np.float64)
+    if not np.isfinite(arr).all():
+        n_nan = int(np.isnan(arr).sum())
+        n_inf = int(np.isinf(arr).sum())
+        what = " and ".join(
+            part
+            for part, count in (("NaN", n_nan), ("inf", n_inf))
+            if count  # name only what is there
+        )
+        first_row = int(np.flatnonzero(~np.isfinite(arr).all(axis=1))[0])
+        raise ValueError(
+            f"{name} contains {what} ({n_nan + n_inf} non-finite values, first in state "
+            f"{first_row}); drop or fill those states first"
+        )
+    return arr
+
+
+def _check_box_size(d: Any) -> float:
+    d = float(d)
+    if not (np.isfinite(d) and d > 0):
+        raise ValueError(f"box size must be a positive finite number, got {d!r}")
+    return d
+
+
+def _overflow_error(d: float, x_abs_max: float) -> ValueError:
+    return ValueError(
+        f"box size {d:g} is too small for states of magnitude {x_abs_max:g}: x / d overflows "
+        f"float64; rescale the states or use a larger box size"
+    )
+
+
+class _MeshSizeCounter:
+    """Counts the boxes of one trajectory for box size after box size.
+
+    Holds what every box size reuses: the states transposed (so column operations run over
+    contiguous memory), each column's min and max, and a scratch buffer for the keys.
+    """
+
+    def __init__(self, x: np.ndarray):
+        self.states = x
+        self.columns = np.ascontiguousarray(x.T)
+        self.col_min = self.columns.min(axis=1)
+        self.col_max = self.columns.max(axis=1)
+        self.n_states = x.shape[0]
+        self._keys = np.empty_like(self.columns)
+
+    def count(self, d: float) -> int:
+        n_states = self.n_states
+        with np.errstate(over="ignore"):
+            lo = np.rint(self.col_min / d)
+            hi = np.rint(self.col_max / d)
+        if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+            raise _overflow_error(d, float(np.abs(self.states).max()))
+        span = hi - lo + 1.0
+        varying = np.flatnonzero(span > 1.0)
+        if varying.size == 0:
+            return 1  # every state in one box
+        if max(np.abs(lo).max(), np.abs(hi).max(), span.max()) >= _EXACT_FLOAT_INT:
+            return self._count_huge_keys(d)
+
+        keys = self._keys
+        np.divide(self.columns, d, out=keys)
+        np.rint(keys, out=keys)
+        np.subtract(keys, lo[:, None], out=keys)  # each column now runs over 0 .. span - 1
+
+        strides = self._chunk_strides(span, varying)
+        codes = strides @ keys  # (n_chunks, n_states), exact integers below 2**53
+        int_codes = codes.astype(np.int64)
+        if int_codes.shape[0] == 1:
+            return _count_distinct(int_codes[0])
+
+        hashes = _combine(int_codes)
+        n_distinct = _count_distinct(hashes)
+        if n_distinct == n_states:
+            return n_distinct  # distinct hashes imply distinct keys
+        order = np.argsort(hashes)
+        sorted_hashes = hashes[order]
+        same = np.flatnonzero(sorted_hashes[1:] == sorted_hashes[:-1])
+        first, second = int_codes[:, order[same]], int_codes[:, order[same + 1]]
+        if np.array_equal(first, second):
+            return n_distinct
+        # A genuine 64-bit collision: count the exact codes instead.
+        return int(np.unique(int_codes.T, axis=0).shape[0])
+
+    @staticmethod
+    def _chunk_strides(span: np.ndarray, varying: np.ndarray) -> np.ndarray:
+        """Mixed-radix strides, one row per chunk; constant columns get stride 0."""
+        rows: list[np.ndarray] = []
+        row = np.zeros(span.shape[0])
+        stride = 1
+        for j in varying:
+            width = int(span[j])
+            if stride * width > _EXACT_FLOAT_INT:
+                rows.append(row)
+                row = np.zeros(span.shape[0])
+                stride = 1
+            row[j] = stride
+            stride *= width
+        rows.append(row)
+        return np.array(rows)
+
+    def _count_huge_keys(self, d: float) -> int:
+        # Keys beyond 2**53 cannot be packed exactly; compare the float keys row by row.
+        # Adding 0.0 turns -0.0 into 0.0 so both spellings of zero are one key.
+        keys = np.rint(self.states / d) + 0.0
+        return int(np.unique(keys, axis=0).shape[0])
+
+
+def _combine(int_codes: np.ndarray) -> np.ndarray:
+    """One uint64 hash per state from several chunk codes (wrapping multiply-add)."""
+    codes = int_codes.view(np.uint64)
+    n_chunks = codes.shape[0]
+    multipliers = np.resize(_HASH_MULTIPLIERS, n_chunks)
+    hashes = codes[0] * multipliers[0]
+    for i in range(1, n_chunks):
+        hashes += codes[i] * multipliers[i]
+        hashes ^= hashes >> np.uint64(29)  # mix high bits down so chunks do not cancel
+    return hashes
+
+
+def _count_distinct(values: np.ndarray) -> int:
+    ordered = np.sort(values)
+    return int(1 + np.count_nonzero(ordered[1:] != ordered[:-1]))
+
+
+def mesh_sizes(x: Any, box_sizes: Any) -> np.ndarray:
+    """Mesh size (number of occupied boxes) of trajectory ``x`` for each box size.
+
+    Algorithm 1 of the paper, counted without building the hash table: see the module
+    docstring. Exact: the result equals ``len({tuple(np.rint(s / d)) for s in x})`` for every
+    ``d``. ``x`` is ``(n_states, n_dims)`` (1-D: one dimension); ``box_sizes`` is a positive
+    number or array of them. Returns int64 counts shaped like ``box_sizes``.
+    """
+    states = as_trajectory(x)
+    sizes = np.asarray(box_sizes, dtype=np.float64)
+    counter = _MeshSizeCounter(states)
+    counts = [counter.count(_check_box_size(d)) for d in sizes.ravel()]
+    return np.array(counts, dtype=np.int64).reshape(sizes.shape)
+
+
+class BoxMesh(Mapping):
+    """Algorithm 1: the box mesh of trajectory ``x`` with box size ``d``, as ``key -> count``.
+
+    Keys are tuples of Python ints, ``round(s / d)`` element-wise (a box's centre is
+    ``key * d``); values are how many states fell in that box; ``len(mesh)`` is the mesh size.
+    Iteration runs over keys in lexicographic order. The arrays behind the mapping are
+    ``box_keys`` (n_boxes, n_dims) and ``box_counts`` (n_boxes,).
+    """
+
+    def __init__(self, x: Any, d: float):
+        states = as_trajectory(x)
+        self.box_size = _check_box_size(d)
+        with np.errstate(over="ignore"):
+            keys = np.rint(states / self.box_size) + 0.0  # + 0.0: -0.0 and 0.0 are one key
+        if not np.isfinite(keys).all():
+            raise _overflow_error(self.box_size, float(np.abs(states).max()))
+        if np.abs(keys).max() < 2**62:
+            keys = keys.astype(np.int64)
+        self.box_keys, self.box_counts = np.unique(keys, axis=0, return_counts=True)
+        self._table: dict[tuple[int, ...], int] | None = None
+
+    @property
+    def _lookup(self) -> dict[tuple[int, ...], int]:
+        if self._table is None:  # built on first lookup: len() and the arrays need no dict
+            keys = [tuple(int(v) for v in row) for row in self.box_keys.tolist()]
+            self._table = dict(zip(keys, self.box_counts.tolist(), strict=True))
+        return self._table
+
+    def __getitem__(self, key: tuple[int, ...]) -> int:
+        return self._lookup[tuple(key)]
+
+    def __iter__(self) -> Iterator[tuple[int, ...]]:
+        return iter(self._lookup)
+
+    def __len__(self) -> int:
+        return int(self.box_counts.shape[0])
+
+    def centers(self) -> np.ndarray:
+        """Box centres, ``key * d``, one row per box (the paper's form of the key)."""
+        return self.box_keys * self.box_size
+
+    def __repr__(self) -> str:
+        return f"BoxMesh(d={self.box_size:g}, boxes={len(self)}, states={self.box_counts.sum()})"

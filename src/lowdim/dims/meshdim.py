@@ -1,0 +1,153 @@
+"""The lower and upper box-mesh dimensions (paper Section 2.2, Algorithm 2).
+
+The box-counting dimension of a set is the rate at which the number of boxes ``m`` needed to
+cover it grows as the box size ``d`` shrinks: ``m ~ d**(-D)``, so ``D`` is minus the slope of
+``log m`` over ``log d``. A finite trajectory only follows that law over a window of box
+sizes: with tiny boxes every state has its own box (``m = n``, flat), with huge ones a single
+box holds everything (``m = 1``, flat). Algorithm 2 walks the box size over that window:
+
+1. Start at ``d0``; divide ``d`` by ``scale`` until the mesh size reaches ``upper_ratio * n``
+   (4/5 of the data: the long flat tail near ``m = n`` says nothing) or ``d`` drops below
+   ``d_min``; then multiply ``d`` by ``scale`` from ``d0`` until the mesh is one box.
+2. The fit region is every point whose mesh size is below ``upper_ratio * n``.
+3. **Lower** mesh dimension: minus the least-squares slope of ``log m`` over ``log d`` in the
+   fit region. The region keeps the flattening ends, so this errs low.
+4. **Upper** mesh dimension: the steepest slope between consecutive points of the fit region,
+   which errs high. The authors' code leaves out the last segment (the step into the one-box
+   mesh) and never reports a negative slope; that is the default here because it reproduces
+   their Table 2 (``exclude_last_segment=False`` gives the plain greatest slope).
+
+Neither is "the" dimension; together they bracket it. The threshold ``upper_ratio * n`` is
+rounded to an integer as the authors' code does (``round(0.8 * n)``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from lowdim.dims.boxmesh import _check_box_size, _MeshSizeCounter, as_trajectory
+
+__all__ = ["MeshDimension", "mesh_dimension"]
+
+
+@dataclass(frozen=True)
+class MeshDimension:
+    """Result of :func:`mesh_dimension` (Algorithm 2).
+
+    ``box_sizes`` and ``mesh_sizes`` are every mesh the search built, box size ascending.
+    The fit region is ``box_sizes[fit_start:]``; the lower fit line is
+    ``log m = -lower * log d + lower_intercept``; the upper dimension is the slope of the
+    segment from point ``upper_segment`` to ``upper_segment + 1`` (``None`` when no segment
+    was steeper than flat, so ``upper`` is 0).
+    """
+
+    lower: float
+    upper: float
+    box_sizes: np.ndarray
+    mesh_sizes: np.ndarray
+    fit_start: int
+    lower_intercept: float
+    upper_segment: int | None
+    n_states: int
+
+
+def _box_size_search(
+    counter: _MeshSizeCounter, scale: float, d0: float, mesh_size_upper: int, d_min: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Step 1 of Algorithm 2: box sizes and mesh sizes, box size ascending."""
+    d = d0
+    smaller_d, smaller_m = [d], [counter.count(d)]
+    while smaller_m[-1] < mesh_size_upper and d > d_min:
+        d /= scale  # repeated division, as the authors' code does
+        smaller_d.append(d)
+        smaller_m.append(counter.count(d))
+    d = d0
+    larger_d, larger_m = [], []
+    last_m = smaller_m[0]
+    while last_m > 1:
+        d *= scale
+        last_m = counter.count(d)
+        larger_d.append(d)
+        larger_m.append(last_m)
+    box_sizes = np.array(smaller_d[::-1] + larger_d)
+    sizes = np.array(smaller_m[::-1] + larger_m, dtype=np.int64)
+    return box_sizes, sizes
+
+
+def mesh_dimension(
+    x: Any,
+    *,
+    scale: float = 1.5,
+    d0: float = 1e-2,
+    upper_ratio: float = 0.8,
+    d_min: float = 1e-9,
+    exclude_last_segment: bool = True,
+) -> MeshDimension:
+    """Lower and upper box-mesh dimensions of trajectory ``x`` (Algorithm 2).
+
+    Parameters (the paper's defaults, Appendix "Hyper Parameters" and "Implementation
+    Details"): ``scale`` is the factor between successive box sizes (f), ``d0`` the initial
+    box size, ``upper_ratio`` the fraction of the data size at which shrinking stops, and
+    ``d_min`` the smallest box size tried. ``exclude_last_segment`` (default True, as the
+    authors' code) leaves the final segment, the one into the one-box mesh, out of the upper
+    dimension; False takes the plain greatest slope of the fit region.
+
+    ``x`` is ``(n_states, n_dims)`` (1-D: one dimension), at least 2 finite states. States are
+    used as given: normalise them first (the paper uses the policy's running mean and std).
+    A trajectory that stands still has a one-box mesh at every size and dimensions 0.
+    When fewer than two points lie below ``upper_ratio * n`` (very short data), the fit uses
+    the last two points.
+    """
+    states = as_trajectory(x)
+    scale = float(scale)
+    if not (np.isfinite(scale) and scale > 1):
+        raise ValueError(f"scale must be a finite number > 1, got {scale!r}")
+    d0 = _check_box_size(d0)
+    d_min = _check_box_size(d_min)
+    upper_ratio = float(upper_ratio)
+    if not 0 < upper_ratio <= 1:
+        raise ValueError(f"upper_ratio must lie in (0, 1], got {upper_ratio!r}")
+
+    n_states = states.shape[0]
+    mesh_size_upper = max(2, round(upper_ratio * n_states))
+    counter = _MeshSizeCounter(states)
+    box_sizes, sizes = _box_size_search(counter, scale, d0, mesh_size_upper, d_min)
+
+    # The last point is the one-box mesh (1 < mesh_size_upper), so the region is never empty.
+    fit_start = int(np.flatnonzero(sizes < mesh_size_upper)[0])
+    fit_start = min(fit_start, len(sizes) - 2)
+    log_d = np.log(box_sizes[fit_start:])
+    log_m = np.log(sizes[fit_start:].astype(np.float64))
+
+    slope, intercept = _least_squares_line(log_d, log_m)
+    lower = -slope + 0.0  # + 0.0: report 0.0, not -0.0, for a flat curve
+
+    segment_slopes = -np.diff(log_m) / np.diff(log_d)
+    if exclude_last_segment:
+        segment_slopes = segment_slopes[:-1]
+    upper, upper_segment = 0.0, None  # flat or falling curves give 0, as the authors' code
+    if segment_slopes.size and segment_slopes.max() > 0:
+        best = int(np.argmax(segment_slopes))
+        upper, upper_segment = float(segment_slopes[best]), fit_start + best
+
+    return MeshDimension(
+        lower=float(lower),
+        upper=upper,
+        box_sizes=box_sizes,
+        mesh_sizes=sizes,
+        fit_start=fit_start,
+        lower_intercept=float(intercept),
+        upper_segment=upper_segment,
+        n_states=n_states,
+    )
+
+
+def _least_squares_line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """Slope and intercept of the least-squares line through (x, y); needs 2+ distinct x."""
+    x_mean, y_mean = x.mean(), y.mean()
+    dx = x - x_mean
+    slope = float(dx @ (y - y_mean) / (dx @ dx))
+    return slope, float(y_mean - slope * x_mean)
