@@ -7,6 +7,8 @@ Each area of the tool registers its commands on the shared app in its own module
 from __future__ import annotations
 
 from lowdim.commands import demo as _demo  # noqa: F401  (registers commands)
+from lowdim.commands import dims as _dims  # noqa: F401  (registers commands)
+from lowdim.commands import learn as _learn  # noqa: F401  (train, evaluate, bench learn)
 from lowdim.commands._common import app
 
 

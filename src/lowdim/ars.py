@@ -1,0 +1,170 @@
+"""Augmented Random Search, version V2-t (Mania et al. 2018; paper Section 3.3).
+
+One epoch, in one screen (:func:`ars_epoch`)::
+
+    deltas ~ N(0, 1)^(N x n_act x (n_obs + 1))          # N random directions in (W | b)
+    run 2N rollouts in ONE batch: theta + sigma*delta_k, theta - sigma*delta_k
+    R+_k, R-_k = post-processed returns (lowdim.postprocess)
+    keep the top b directions by max(R+_k, R-_k)
+    sigma_R = std of the 2b kept returns
+    theta <- theta + alpha / (b * sigma_R) * sum_kept (R+_k - R-_k) delta_k
+    merge every state of the 2N rollouts into the running mean/std
+
+"V2" is the state normalisation: all 2N rollouts act with the statistics from *before* the
+epoch, and the states they visit update the statistics afterwards (the reference implementation
+lets each worker drift within an epoch; a fixed snapshot is what makes a batched epoch exactly
+reproducible). "-t" is the top-b selection. The post-processor sees the states normalised with the
+same snapshot, so the dimension is measured in the coordinates the policy acts in.
+
+Randomness: an epoch draws everything (directions, then reset noise) from the one
+``numpy.random.Generator`` it is given; :func:`epoch_rng` derives it from ``(seed, epoch)``, so
+any epoch can be recomputed from a checkpoint without saving generator state.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from lowdim.policy import LinearPolicy
+from lowdim.postprocess import TRANSIENT_STEPS, MeshDimension, PostProcessor
+
+
+@dataclass(frozen=True)
+class ARSConfig:
+    """Hyper-parameters of ARS V2-t; the defaults are the paper's (Appendix)."""
+
+    step_size: float = 0.02  # alpha
+    noise: float = 0.025  # sigma: std of the exploration noise on the weights
+    directions: int = 50  # N: directions per epoch (2N rollouts)
+    top: int = 20  # b: directions that update the weights
+    rollout_steps: int = 1000  # episode length used for training
+    bias: bool = True  # the paper's policies have a bias term
+    transient: int = TRANSIENT_STEPS  # Tr for the mesh post-processors
+
+    def validate(self) -> ARSConfig:
+        """Raise ``ValueError`` naming the first hyper-parameter that cannot work."""
+        if not (math.isfinite(self.step_size) and self.step_size > 0):
+            raise ValueError(f"step size must be a positive number, got {self.step_size}")
+        if not (math.isfinite(self.noise) and self.noise > 0):
+            raise ValueError(f"exploration noise must be a positive number, got {self.noise}")
+        if self.directions < 1:
+            raise ValueError(f"the number of directions must be >= 1, got {self.directions}")
+        if not 1 <= self.top <= self.directions:
+            raise ValueError(
+                f"top directions b={self.top} must be between 1 and the number of directions "
+                f"N={self.directions}"
+            )
+        if self.rollout_steps < 1:
+            raise ValueError(f"rollout steps must be >= 1, got {self.rollout_steps}")
+        if self.transient < 0:
+            raise ValueError(f"transient must be >= 0 steps, got {self.transient}")
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class TrainingDiverged(RuntimeError):
+    """An epoch produced NaN or infinite returns or weights."""
+
+
+def epoch_rng(seed: int, epoch: int) -> np.random.Generator:
+    """The generator of epoch ``epoch`` (0-based) of a run with ``seed``: child ``epoch`` of
+    ``SeedSequence(seed)``, independent of every other epoch and of how the run was split."""
+    return np.random.default_rng(np.random.SeedSequence(entropy=int(seed), spawn_key=(epoch,)))
+
+
+RolloutFn = Callable[..., Any]
+
+
+def _default_rollout(env: Any, W: np.ndarray, b: np.ndarray, mean, std, **kw: Any) -> Any:
+    from lowdim.envs import rollout
+
+    return rollout(env, W, b, mean, std, **kw)
+
+
+def prepare_postprocessor(post: PostProcessor, config: ARSConfig) -> PostProcessor:
+    """Give a mesh post-processor the configured transient and check rollouts are long enough."""
+    if isinstance(post, MeshDimension):
+        post.transient = config.transient
+        if config.rollout_steps < config.transient + 2:
+            raise ValueError(
+                f"the {post.name} post-processor leaves out the first {config.transient} states; "
+                f"rollouts of {config.rollout_steps} steps leave fewer than 2 to measure "
+                f"(use more rollout steps or a smaller transient)"
+            )
+    return post
+
+
+def ars_epoch(
+    policy: LinearPolicy,
+    env: Any,
+    post: PostProcessor,
+    config: ARSConfig,
+    rng: np.random.Generator,
+    *,
+    rollout_fn: RolloutFn = _default_rollout,
+    threads: int = 1,
+) -> tuple[LinearPolicy, dict[str, float]]:
+    """One ARS V2-t epoch; returns the updated policy (a new object) and the epoch's metrics.
+
+    ``env`` must simulate ``2 * config.directions`` rollouts at once (a ``lowdim.envs.BatchEnv``);
+    sims ``0..N-1`` run ``theta + sigma*delta``, sims ``N..2N-1`` run ``theta - sigma*delta``.
+    """
+    n_dirs, n_top = config.directions, config.top
+    n_act, n_obs = policy.W.shape
+    theta = np.concatenate([policy.W, policy.b[:, None]], axis=1) if config.bias else policy.W
+    deltas = rng.standard_normal((n_dirs, *theta.shape))
+    perturbed = np.concatenate([theta + config.noise * deltas, theta - config.noise * deltas])
+    weights = perturbed[:, :, :n_obs]
+    biases = perturbed[:, :, n_obs] if config.bias else np.zeros((2 * n_dirs, n_act))
+    mean, std = policy.mean.copy(), policy.std.copy()  # the snapshot every rollout acts with
+
+    result = rollout_fn(
+        env, weights, biases, mean, std, steps=config.rollout_steps, rng=rng, record_states=True
+    )
+    returns = np.asarray(result.returns, dtype=np.float64)
+    if not np.all(np.isfinite(returns)):
+        bad = int(np.sum(~np.isfinite(returns)))
+        raise TrainingDiverged(f"{bad} of {len(returns)} rollouts returned NaN or infinity")
+    states = np.asarray(result.states, dtype=np.float64)
+    normalized = (states - mean) / std if post.needs_states else None
+    processed = post(returns, normalized, result.lengths, result.terminated, threads=threads)
+    if not np.all(np.isfinite(processed.returns)):
+        raise TrainingDiverged(f"the {post.name} post-processor gave NaN or infinite returns")
+
+    r_plus, r_minus = processed.returns[:n_dirs], processed.returns[n_dirs:]
+    kept = np.argsort(-np.maximum(r_plus, r_minus), kind="stable")[:n_top]
+    sigma_r = float(np.concatenate([r_plus[kept], r_minus[kept]]).std())
+    direction = np.tensordot(r_plus[kept] - r_minus[kept], deltas[kept], axes=1)
+    # Equal kept returns carry no signal (sigma_R = 0): skip the step rather than divide by 0.
+    step = config.step_size / (n_top * sigma_r) * direction if sigma_r > 0 else 0 * direction
+    new_theta = theta + step
+    if not np.all(np.isfinite(new_theta)):
+        raise TrainingDiverged("the weight update is NaN or infinite")
+
+    stats = policy.stats.copy()
+    stats.update(states)
+    new_policy = LinearPolicy(
+        new_theta[:, :n_obs].copy(),
+        new_theta[:, n_obs].copy() if config.bias else policy.b.copy(),
+        stats,
+        policy.env,
+    )
+    metrics = {
+        "timesteps": int(result.steps_taken),
+        "return_mean": float(returns.mean()),
+        "return_max": float(returns.max()),
+        "return_std": float(returns.std()),
+        "post_return_mean": float(processed.returns.mean()),
+        "dim_mean": float(processed.dims.mean()),
+        "terminated_frac": float(np.mean(result.terminated)),
+        "sigma_r": sigma_r,
+        "step_norm": float(np.linalg.norm(step)),
+    }
+    return new_policy, metrics

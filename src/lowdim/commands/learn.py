@@ -1,0 +1,347 @@
+"""``lowdim train``, ``lowdim evaluate`` and ``lowdim bench learn``.
+
+``train`` runs ARS V2-t with a post-processor into a run folder (lowdim.run) with a Rich progress
+bar on stderr; ``evaluate`` measures a policy (lowdim.evaluate); ``bench learn`` checks learning
+quality (paper hyper-parameters, final returns) and what the mesh post-processor costs per epoch.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from lowdim.commands._common import app, bench_app, emit, fail, stderr
+
+
+def _env_name(env: str) -> str:
+    from lowdim.envs import canonical_env_name
+
+    try:
+        return canonical_env_name(env)
+    except ValueError as exc:
+        fail(str(exc))
+
+
+def _check_post(post: str) -> str:
+    from lowdim.postprocess import make_postprocessor
+
+    try:
+        return make_postprocessor(post).name
+    except ValueError as exc:
+        fail(str(exc))
+
+
+def _error_exit(message: str, code: int) -> None:
+    typer.echo("lowdim: error: " + " ".join(message.split()), err=True)
+    raise typer.Exit(code=code)
+
+
+class _EpochProgress:
+    """Rich progress bar on stderr: epoch, return, post-processed return, dimension, steps/s."""
+
+    def __init__(self, total: int, done: int, enabled: bool) -> None:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+        self.progress = Progress(
+            TextColumn("epoch"),
+            MofNCompleteColumn(),
+            BarColumn(),
+            TextColumn("return {task.fields[ret]}"),
+            TextColumn("post {task.fields[post]}"),
+            TextColumn("dim {task.fields[dim]}"),
+            TextColumn("{task.fields[sps]} steps/s"),
+            console=stderr,
+            disable=not enabled,
+        )
+        self.task = self.progress.add_task(
+            "train", total=total, completed=done, ret="-", post="-", dim="-", sps="-"
+        )
+
+    def __enter__(self) -> _EpochProgress:
+        self.progress.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.progress.stop()
+
+    def __call__(self, state: Any, row: dict[str, Any]) -> None:
+        self.progress.update(
+            self.task,
+            completed=state.epoch,
+            ret=f"{row['return_mean']:.1f}",
+            post=f"{row['post_return_mean']:.1f}",
+            dim=f"{row['dim_mean']:.2f}",
+            sps=f"{row['steps_per_s']:.0f}",
+        )
+
+
+@app.command()
+def train(
+    env: str | None = typer.Option(None, help="HalfCheetah, Hopper or Walker2d (-v5 accepted)."),
+    post: str | None = typer.Option(
+        None, help="identity, madogram, variogram, lower-mesh or upper-mesh [identity]."
+    ),
+    epochs: int | None = typer.Option(None, help="Epochs to train in total [100]."),
+    seed: int | None = typer.Option(None, help="Random seed [0]."),
+    out: Path = typer.Option(..., help="Run folder (config.json, metrics.csv, policy.npz)."),
+    init: str | None = typer.Option(
+        None, help="Start from a run folder or policy .npz (e.g. the seed's identity run)."
+    ),
+    resume: bool = typer.Option(False, help="Continue the interrupted run in --out exactly."),
+    threads: int | None = typer.Option(None, help="Simulation threads [all cores]."),
+    step_size: float | None = typer.Option(None, help="ARS step size alpha [0.02]."),
+    noise: float | None = typer.Option(None, help="ARS exploration noise sigma [0.025]."),
+    directions: int | None = typer.Option(None, help="ARS directions N [50]."),
+    top: int | None = typer.Option(None, help="ARS top directions b [20]."),
+    rollout_steps: int | None = typer.Option(None, help="Steps per training rollout [1000]."),
+    bias: bool | None = typer.Option(None, "--bias/--no-bias", help="Policy bias term [on]."),
+    transient: int | None = typer.Option(None, help="Tr: states left out by mesh posts [200]."),
+    checkpoint_every: int | None = typer.Option(None, help="Checkpoint every K epochs [10]."),
+    progress: bool = typer.Option(True, help="Show the progress bar on stderr."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+) -> None:
+    """Train a linear policy with ARS V2-t and a dimension post-processor (paper Section 3)."""
+    from dataclasses import replace
+
+    from lowdim.ars import ARSConfig, TrainingDiverged
+    from lowdim.run import RunFolder, TrainConfig, TrainingInterrupted
+    from lowdim.run import train as run_training
+
+    folder = RunFolder(out)
+    ars_given = {
+        "step_size": step_size,
+        "noise": noise,
+        "directions": directions,
+        "top": top,
+        "rollout_steps": rollout_steps,
+        "bias": bias,
+        "transient": transient,
+    }
+    ars_given = {k: v for k, v in ars_given.items() if v is not None}
+    if resume:
+        if not folder.exists():
+            fail(
+                f"--resume: {str(out)!r} holds no run (no config.json); start one without --resume"
+            )
+        config = folder.read_config()
+        given = {"env": env and _env_name(env), "post": post and _check_post(post), "seed": seed}
+        given.update({f"ars.{k}": v for k, v in ars_given.items()})
+        for key, value in given.items():
+            saved = getattr(config.ars, key[4:]) if key.startswith("ars.") else getattr(config, key)
+            if value is not None and value != saved:
+                fail(f"--resume: the run in {str(out)!r} has {key}={saved!r}, not {value!r}")
+        if epochs is not None:
+            config = replace(config, epochs=epochs)
+    else:
+        if env is None:
+            fail("--env is required (HalfCheetah, Hopper or Walker2d)")
+        if folder.exists():
+            fail(
+                f"{str(out)!r} already holds a run; pass --resume to continue it "
+                "or pick a new --out"
+            )
+        try:
+            ars = ARSConfig(**ars_given).validate()
+        except ValueError as exc:
+            fail(str(exc))
+        config = TrainConfig(
+            env=_env_name(env),
+            post=_check_post(post or "identity"),
+            epochs=100 if epochs is None else epochs,
+            seed=0 if seed is None else seed,
+            init=init,
+            ars=ars,
+        )
+        if checkpoint_every is not None:
+            config = replace(config, checkpoint_every=checkpoint_every)
+    if config.epochs < 0:
+        fail(f"--epochs must be >= 0, got {config.epochs}")
+    if config.checkpoint_every < 1:
+        fail(f"--checkpoint-every must be >= 1, got {config.checkpoint_every}")
+    if threads is not None and threads < 1:
+        fail(f"--threads must be >= 1, got {threads}")
+    done = folder.load_checkpoint().epoch if resume and folder.checkpoint_path.is_file() else 0
+    try:
+        with _EpochProgress(config.epochs, done, progress) as bar:
+            state = run_training(config, out, resume=resume, threads=threads, on_epoch=bar)
+    except ValueError as exc:  # bad --init file, short rollouts for a mesh post, ...
+        fail(str(exc))
+    except TrainingDiverged as exc:
+        _error_exit(str(exc), 1)
+    except TrainingInterrupted as exc:
+        typer.echo(f"lowdim: {exc}", err=True)
+        raise typer.Exit(code=128 + exc.signum) from None
+    last = state.metrics[-1] if state.metrics else {}
+    emit(
+        {
+            "out": str(out),
+            "env": config.env,
+            "post": config.post,
+            "epochs": state.epoch,
+            "timesteps": state.timesteps,
+            "wall_s": state.wall_s,
+            "return_mean": last.get("return_mean", math.nan),
+            "post_return_mean": last.get("post_return_mean", math.nan),
+            "dim_mean": last.get("dim_mean", math.nan),
+        },
+        as_json,
+        title="lowdim train",
+    )
+
+
+def _load_for_eval(policy_path: Path, env: str | None):
+    from lowdim.policy import load_policy
+    from lowdim.run import resolve_policy_path
+
+    try:
+        path = resolve_policy_path(policy_path)
+        if env is None:
+            policy = load_policy(path)
+            if not policy.env:
+                fail(f"{str(path)!r} does not say which environment it is for; pass --env")
+            env = policy.env
+        name = _env_name(env)
+        return load_policy(path, env=name), name
+    except ValueError as exc:
+        fail(str(exc))
+
+
+@app.command()
+def evaluate(
+    policy: Path = typer.Argument(..., help="Policy .npz, lin_policy_plus.npz or run folder."),
+    env: str | None = typer.Option(None, help="Environment [the one saved with the policy]."),
+    episodes: int = typer.Option(5, help="Episodes, simulated as one batch."),
+    steps: int = typer.Option(10_000, help="Steps per episode (dimensions use all of them)."),
+    return_steps: int = typer.Option(1000, help="Returns sum rewards over the first K steps."),
+    action_std: float = typer.Option(0.0, help="Std of Gaussian noise added to actions."),
+    obs_std: float = typer.Option(0.0, help="Std of Gaussian noise added to observations."),
+    push_magnitude: float | None = typer.Option(None, help="Push force on the torso (N)."),
+    push_rate: float | None = typer.Option(None, help="Probability of a push at each step."),
+    seed: int = typer.Option(0, help="Seed of initial states and disturbances."),
+    keep_stepping: bool = typer.Option(
+        True, help="Keep stepping after termination, as the authors' long rollouts did."
+    ),
+    authors_variation: bool = typer.Option(
+        False, help="Madogram/variogram as in the authors' code (reproduces their tables)."
+    ),
+    threads: int | None = typer.Option(None, help="Simulation threads [all cores]."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+) -> None:
+    """Returns, mesh and variation dimensions, and failures of a policy (paper Section 3.4)."""
+    from lowdim.evaluate import evaluate_policy
+
+    loaded, name = _load_for_eval(policy, env)
+    if episodes < 1:
+        fail(f"--episodes must be >= 1, got {episodes}")
+    if steps < 1 or return_steps < 1:
+        fail(f"--steps and --return-steps must be >= 1, got {steps} and {return_steps}")
+    if action_std < 0 or obs_std < 0:
+        fail(f"noise std must be >= 0, got --action-std {action_std} --obs-std {obs_std}")
+    push = None
+    if (push_magnitude is None) != (push_rate is None):
+        fail("--push-magnitude and --push-rate go together; give both or neither")
+    if push_magnitude is not None and push_rate is not None:
+        if push_magnitude < 0 or not 0 <= push_rate <= 1:
+            fail(
+                f"need --push-magnitude >= 0 and 0 <= --push-rate <= 1, got {push_magnitude}, "
+                f"{push_rate}"
+            )
+        from lowdim.envs import Push
+
+        push = Push(magnitude=push_magnitude, rate=push_rate)
+    try:
+        result = evaluate_policy(
+            loaded,
+            name,
+            episodes=episodes,
+            steps=steps,
+            return_steps=return_steps,
+            seed=seed,
+            action_std=action_std,
+            obs_std=obs_std,
+            push=push,
+            continue_after_termination=keep_stepping,
+            authors_variation=authors_variation,
+            threads=threads,
+        )
+    except ValueError as exc:
+        fail(str(exc))
+    emit(result.summary(), as_json, title=f"lowdim evaluate {policy}")
+
+
+@bench_app.command("learn")
+def bench_learn(
+    env: str = typer.Option("HalfCheetah", help="Environment."),
+    epochs: int = typer.Option(100, help="Training epochs per seed."),
+    seeds: int = typer.Option(3, help="Seeds 0..K-1."),
+    directions: int = typer.Option(50, help="ARS directions N (paper: 50)."),
+    top: int = typer.Option(20, help="ARS top directions b (paper: 20)."),
+    rollout_steps: int = typer.Option(1000, help="Steps per rollout (paper: 1000)."),
+    timing_epochs: int = typer.Option(3, help="Epochs timed per post-processor."),
+    threads: int | None = typer.Option(None, help="Simulation threads [all cores]."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+) -> None:
+    """Learning quality (final returns, paper hyper-parameters) and lower-mesh epoch cost."""
+    from lowdim.ars import ARSConfig, ars_epoch, epoch_rng, prepare_postprocessor
+    from lowdim.envs import BatchEnv
+    from lowdim.evaluate import mean_return
+    from lowdim.postprocess import make_postprocessor
+    from lowdim.run import TrainConfig, _cpu_count
+    from lowdim.run import train as run_training
+
+    name = _env_name(env)
+    try:
+        ars = ARSConfig(directions=directions, top=top, rollout_steps=rollout_steps).validate()
+    except ValueError as exc:
+        fail(str(exc))
+    if epochs < 1 or seeds < 1 or timing_epochs < 1:
+        fail("--epochs, --seeds and --timing-epochs must be >= 1")
+    batch = BatchEnv(name, 2 * directions, nthread=threads)
+    started = time.perf_counter()
+    finals, policies = [], []
+    for seed in range(seeds):
+        config = TrainConfig(env=name, post="identity", epochs=epochs, seed=seed, ars=ars)
+        state = run_training(config, None, env=batch, threads=threads)
+        ret = mean_return(state.policy, name, episodes=5, steps=1000, seed=10_000 + seed)
+        finals.append(ret)
+        policies.append(state.policy)
+        last = state.metrics[-1]["return_mean"]
+        stderr.print(
+            f"seed {seed}: final return {ret:.1f} (last epoch's mean {last:.1f}, "
+            f"{state.wall_s:.0f} s)"
+        )
+    train_s = time.perf_counter() - started
+    # Epoch cost: same policy, same epoch rng, so both post-processors run identical rollouts.
+    posts = {
+        p: prepare_postprocessor(make_postprocessor(p), ars) for p in ("identity", "lower-mesh")
+    }
+    times: dict[str, list[float]] = {p: [] for p in posts}
+    post_threads = threads or _cpu_count()
+    for k in range(timing_epochs):
+        for p, post in posts.items():
+            t0 = time.perf_counter()
+            ars_epoch(policies[0], batch, post, ars, epoch_rng(0, k), threads=post_threads)
+            times[p].append(time.perf_counter() - t0)
+    identity_s = statistics.median(times["identity"])
+    mesh_s = statistics.median(times["lower-mesh"])
+    emit(
+        {
+            "env": name,
+            "epochs": epochs,
+            "seeds": seeds,
+            "final_returns": finals,
+            "return_mean": statistics.fmean(finals),
+            "return_min": min(finals),
+            "train_wall_s": train_s,
+            "epoch_s_identity": identity_s,
+            "epoch_s_lower_mesh": mesh_s,
+            "epoch_time_ratio": mesh_s / identity_s,
+        },
+        as_json,
+        title="lowdim bench learn",
+    )

@@ -1,0 +1,226 @@
+"""Evaluate a policy: returns, long-rollout dimensions, and robustness to noise and pushes.
+
+The paper's protocol (Section 3.4, DESIGN.md): every episode of an evaluation runs in one batch.
+
+- The *return* is Gymnasium's episode return over the first ``return_steps = 1000`` steps:
+  rewards summed until termination or step 1000, whichever comes first.
+- The *dimensions* (lower and upper mesh dimension, madogram, variogram) are measured over the
+  whole long rollout (``steps = 10,000``) after its first ``transient = 200`` states, on the
+  states normalised with the policy's own running mean/std.
+- The authors' long rollouts kept stepping after a termination; so do we by default
+  (``continue_after_termination``), and ``failure_rate`` is the share of episodes that
+  terminated early (the paper's failure).
+- Under a disturbance (action noise, observation noise or pushes) the authors' code counted an
+  episode as failed when its final x position fell below 85% of the undisturbed episodes' mean
+  final x; that criterion (``failure_rate_authors``) also works for HalfCheetah, which never
+  terminates. The undisturbed reference runs from the same seed, hence the same initial states.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from lowdim.policy import LinearPolicy
+from lowdim.postprocess import TRANSIENT_STEPS, _variant
+
+AUTHORS_FAILURE_FRACTION = 0.85
+"""An episode fails (authors' criterion) when final x < 0.85 * mean undisturbed final x."""
+
+
+@dataclass
+class Evaluation:
+    """Per-episode results of :func:`evaluate_policy` (arrays of length ``episodes``)."""
+
+    env: str
+    steps: int
+    returns: np.ndarray
+    lengths: np.ndarray
+    terminated: np.ndarray
+    final_x: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    madogram: np.ndarray
+    variogram: np.ndarray
+    disturbed: bool
+    failed_authors: np.ndarray | None = None
+    reference_final_x: float | None = None
+    states: np.ndarray | None = None
+
+    @property
+    def episodes(self) -> int:
+        return len(self.returns)
+
+    @property
+    def failure_rate(self) -> float:
+        return float(np.mean(self.terminated))
+
+    def summary(self) -> dict[str, Any]:
+        """The ``lowdim evaluate --json`` object (DESIGN.md keys first)."""
+        out: dict[str, Any] = {
+            "return_mean": float(np.mean(self.returns)),
+            "return_std": float(np.std(self.returns)),
+            "lower_mean": _nanmean(self.lower),
+            "upper_mean": _nanmean(self.upper),
+            "madogram_mean": _nanmean(self.madogram),
+            "variogram_mean": _nanmean(self.variogram),
+            "failure_rate": self.failure_rate,
+            "episodes": self.episodes,
+            "env": self.env,
+            "steps": self.steps,
+            "terminated": int(np.sum(self.terminated)),
+            "failure_rate_authors": (
+                float(np.mean(self.failed_authors)) if self.failed_authors is not None else None
+            ),
+            "final_x_mean": float(np.mean(self.final_x)),
+            "reference_final_x_mean": self.reference_final_x,
+            "returns": [float(r) for r in self.returns],
+        }
+        return out
+
+
+def _nanmean(values: np.ndarray) -> float:
+    finite = values[np.isfinite(values)]
+    return float(finite.mean()) if finite.size else float("nan")
+
+
+def trajectory_dimensions(
+    states: np.ndarray, *, authors_variation: bool = False
+) -> tuple[float, float, float, float]:
+    """(lower, upper, madogram, variogram) of one normalised trajectory; NaN if too short."""
+    from lowdim.dims import madogram, mesh_dimension, variogram
+
+    if len(states) < 3 or not np.all(np.isfinite(states)):
+        return (float("nan"),) * 4
+    mesh = mesh_dimension(states)
+    variant = _variant(authors_variation)
+    return (
+        float(mesh.lower),
+        float(mesh.upper),
+        float(madogram(states, **variant)),
+        float(variogram(states, **variant)),
+    )
+
+
+def evaluate_policy(
+    policy: LinearPolicy,
+    env: str,
+    *,
+    episodes: int = 5,
+    steps: int = 10_000,
+    return_steps: int = 1000,
+    seed: int = 0,
+    action_std: float = 0.0,
+    obs_std: float = 0.0,
+    push: Any = None,
+    continue_after_termination: bool = True,
+    transient: int = TRANSIENT_STEPS,
+    authors_variation: bool = False,
+    threads: int | None = None,
+    init_qpos: np.ndarray | None = None,
+    init_qvel: np.ndarray | None = None,
+    keep_states: bool = False,
+) -> Evaluation:
+    """Run ``episodes`` rollouts of ``steps`` steps in one batch and measure them (see module)."""
+    from lowdim.envs import BatchEnv, canonical_env_name, rollout
+
+    name = canonical_env_name(env)
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if steps < 1 or return_steps < 1:
+        raise ValueError(f"steps and return steps must be >= 1, got {steps} and {return_steps}")
+    if action_std < 0 or obs_std < 0:
+        raise ValueError(f"noise std must be >= 0, got action {action_std}, obs {obs_std}")
+    batch = BatchEnv(name, episodes, nthread=threads)
+    if (batch.act_dim, batch.obs_dim) != policy.W.shape:
+        raise ValueError(
+            f"the policy's W has shape {policy.W.shape} but {name} needs "
+            f"({batch.act_dim}, {batch.obs_dim}) (n_act, n_obs)"
+        )
+    common = dict(
+        steps=steps,
+        continue_after_termination=continue_after_termination,
+        return_steps=min(return_steps, steps),
+        init_qpos=init_qpos,
+        init_qvel=init_qvel,
+    )
+    args = (policy.W, policy.b, policy.mean, policy.std)
+    result = rollout(
+        batch,
+        *args,
+        rng=np.random.default_rng(seed),
+        record_states=True,
+        action_std=action_std,
+        obs_std=obs_std,
+        push=push,
+        **common,
+    )
+    normalized = policy.normalize(result.states)
+    trajectories = [normalized[i, transient : int(_valid(result, i))] for i in range(episodes)]
+    workers = max(1, min(episodes, threads or _default_threads()))
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        dims = np.array(
+            list(
+                pool.map(
+                    lambda s: trajectory_dimensions(s, authors_variation=authors_variation),
+                    trajectories,
+                )
+            )
+        )
+    disturbed = action_std > 0 or obs_std > 0 or push is not None
+    failed_authors = reference_x = None
+    if disturbed:
+        reference = rollout(batch, *args, rng=np.random.default_rng(seed), **common)
+        reference_x = float(np.mean(reference.final_x))
+        failed_authors = np.asarray(result.final_x) < AUTHORS_FAILURE_FRACTION * reference_x
+    return Evaluation(
+        env=name,
+        steps=steps,
+        returns=np.asarray(result.returns, dtype=np.float64),
+        lengths=np.asarray(result.lengths),
+        terminated=np.asarray(result.terminated, dtype=bool),
+        final_x=np.asarray(result.final_x, dtype=np.float64),
+        lower=dims[:, 0],
+        upper=dims[:, 1],
+        madogram=dims[:, 2],
+        variogram=dims[:, 3],
+        disturbed=disturbed,
+        failed_authors=failed_authors,
+        reference_final_x=reference_x,
+        states=np.asarray(result.states) if keep_states else None,
+    )
+
+
+def _valid(result: Any, i: int) -> int:
+    """Rows of episode ``i`` that hold states (all of them when it kept stepping)."""
+    states = result.states[i]
+    finite = np.isfinite(states).all(axis=1)
+    return len(states) if finite.all() else int(np.argmin(finite))
+
+
+def _default_threads() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def mean_return(
+    policy: LinearPolicy, env: str, *, episodes: int = 5, steps: int = 1000, seed: int = 0
+) -> float:
+    """Mean Gymnasium return of ``episodes`` noiseless ``steps``-step rollouts (no dimensions)."""
+    from lowdim.envs import BatchEnv, rollout
+
+    batch = BatchEnv(env, episodes)
+    res = rollout(
+        batch,
+        policy.W,
+        policy.b,
+        policy.mean,
+        policy.std,
+        steps=steps,
+        rng=np.random.default_rng(seed),
+    )
+    return float(np.mean(res.returns))

@@ -1,0 +1,198 @@
+"""Reward post-processors: divide a rollout's return by a dimension of its trajectory.
+
+Paper Section 3.1, equation (post)::
+
+    R_*(s, a) = (1 / D_*(s)) * sum_t r(s_t, a_t, s_{t+1})
+
+The agent (ARS) sees ``R_*`` instead of the return, so among policies with similar returns it
+prefers the ones whose closed-loop trajectory has a lower fractional dimension. ``D_*`` is measured
+on the states the policy acted on, normalised with the policy's running mean/std (Appendix).
+
+- ``identity``: ``D = 1``; the return is unchanged (plain ARS).
+- ``lower-mesh`` / ``upper-mesh``: the clipped mesh dimension of Section 3.1,
+  ``D = clip(dim(states[Tr:]), 1, n_obs / 2)`` with ``Tr = 200`` steps of transient left out; a
+  rollout that terminated early gets the worst value ``n_obs / 2`` so that falling over is never a
+  way to a small dimension.
+- ``madogram`` / ``variogram``: the variation estimators of the Appendix (order 1 / 2) over the
+  whole rollout, inserted directly (no clipping, no transient, as in the paper). Decisions where
+  the paper is silent: a terminated rollout is measured over the states it has (termination
+  already costs it its remaining rewards); a rollout too short to measure (fewer than 3 states)
+  or whose estimate is not a finite positive number gets ``n_obs / 2`` like a failed mesh.
+
+A post-processor is a small object with a ``name``: subclass :class:`PostProcessor`, implement
+``dimension`` for one rollout, and :func:`register` it; :func:`make_postprocessor` builds one by
+name. A batch of rollouts is measured on a thread pool (NumPy releases the GIL while it sorts,
+which is most of a mesh's cost); the result does not depend on the number of threads.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+TRANSIENT_STEPS = 200
+"""Tr of Section 3.1: states before this step are left out of the mesh dimension."""
+
+
+@dataclass(frozen=True)
+class PostProcessed:
+    """Post-processed returns and the dimension ``D`` each return was divided by."""
+
+    returns: np.ndarray
+    dims: np.ndarray
+
+
+class PostProcessor:
+    """Divides each rollout's return by a dimension of its (normalised) states."""
+
+    name: ClassVar[str] = ""
+    needs_states: ClassVar[bool] = True
+
+    def dimension(self, states: np.ndarray, terminated: bool) -> float:
+        """``D`` for one rollout: ``states`` (length, n_obs), normalised, until termination."""
+        raise NotImplementedError
+
+    def __call__(
+        self,
+        returns: np.ndarray,
+        states: np.ndarray | None,
+        lengths: np.ndarray,
+        terminated: np.ndarray,
+        *,
+        threads: int = 1,
+    ) -> PostProcessed:
+        """Post-process a batch: ``returns`` (P,), ``states`` (P, T, n_obs) normalised with the
+        policy's statistics, ``lengths`` (P,) valid rows of each, ``terminated`` (P,) bool."""
+        returns = np.asarray(returns, dtype=np.float64)
+        if not self.needs_states:
+            dims = np.array([self.dimension(np.empty((0, 0)), bool(t)) for t in terminated])
+            return PostProcessed(returns / dims, dims)
+        if states is None:
+            raise ValueError(f"the {self.name} post-processor needs the rollouts' states")
+        jobs = [(states[i, : int(lengths[i])], bool(terminated[i])) for i in range(len(returns))]
+        if threads > 1 and len(jobs) > 1:
+            with ThreadPoolExecutor(max_workers=threads) as pool:
+                dims = list(pool.map(lambda job: self.dimension(*job), jobs))
+        else:
+            dims = [self.dimension(*job) for job in jobs]
+        dims = np.asarray(dims, dtype=np.float64)
+        return PostProcessed(returns / dims, dims)
+
+
+def _worst(states: np.ndarray) -> float:
+    """``n_obs / 2``: the paper's worst-case dimension of a system (Section 3.1)."""
+    return states.shape[1] / 2.0
+
+
+class Identity(PostProcessor):
+    """``D = 1``: the return is passed through unchanged (the identity post-processor)."""
+
+    name = "identity"
+    needs_states = False
+
+    def dimension(self, states: np.ndarray, terminated: bool) -> float:
+        return 1.0
+
+
+class MeshDimension(PostProcessor):
+    """Clipped mesh dimension (Section 3.1, Algorithm 2): ``clip(dim(s[Tr:]), 1, n_obs/2)``."""
+
+    bound: ClassVar[str] = "lower"
+
+    def __init__(self, transient: int = TRANSIENT_STEPS, **mesh_options: float) -> None:
+        if transient < 0:
+            raise ValueError(f"transient must be >= 0 steps, got {transient}")
+        self.transient = int(transient)
+        self.mesh_options = mesh_options
+
+    def dimension(self, states: np.ndarray, terminated: bool) -> float:
+        from lowdim.dims import mesh_dimension
+
+        worst = _worst(states)
+        tail = states[self.transient :]
+        if terminated or len(tail) < 2 or not np.all(np.isfinite(tail)):
+            return worst
+        value = float(getattr(mesh_dimension(tail, **self.mesh_options), self.bound))
+        return float(np.clip(value, 1.0, worst)) if np.isfinite(value) else worst
+
+
+class LowerMesh(MeshDimension):
+    name = "lower-mesh"
+    bound = "lower"
+
+
+class UpperMesh(MeshDimension):
+    name = "upper-mesh"
+    bound = "upper"
+
+
+class Variation(PostProcessor):
+    """Variation estimator of order ``p`` (Appendix, eq. var) over the whole rollout.
+
+    ``authors=True`` uses the authors' released variant (L1 norm, not raised to the power p),
+    which reproduces the paper's variogram columns; the default is the paper's equation.
+    """
+
+    order: ClassVar[float] = 1.0
+
+    def __init__(self, authors: bool = False) -> None:
+        self.authors = bool(authors)
+
+    def dimension(self, states: np.ndarray, terminated: bool) -> float:
+        from lowdim.dims import variation_dimension
+
+        worst = _worst(states)
+        if len(states) < 3 or not np.all(np.isfinite(states)):
+            return worst
+        value = float(variation_dimension(states, order=self.order, **_variant(self.authors)))
+        return value if np.isfinite(value) and value > 0 else worst
+
+
+class Madogram(Variation):
+    name = "madogram"
+    order = 1.0
+
+
+class Variogram(Variation):
+    name = "variogram"
+    order = 2.0
+
+
+def _variant(authors: bool) -> dict[str, object]:
+    """Keyword arguments selecting the authors' variation variant in :mod:`lowdim.dims`."""
+    return {"norm": "authors"} if authors else {}
+
+
+POSTPROCESSORS: dict[str, Callable[..., PostProcessor]] = {}
+"""Registry: post-processor name -> factory (a :class:`PostProcessor` subclass)."""
+
+
+def register(factory: Callable[..., PostProcessor], name: str | None = None) -> None:
+    """Make ``factory`` available to :func:`make_postprocessor` (and ``lowdim train --post``)."""
+    key = name or getattr(factory, "name", "")
+    if not key:
+        raise ValueError("a post-processor needs a non-empty name")
+    POSTPROCESSORS[key] = factory
+
+
+for _cls in (Identity, LowerMesh, UpperMesh, Madogram, Variogram):
+    register(_cls)
+
+
+def postprocessor_names() -> tuple[str, ...]:
+    return tuple(POSTPROCESSORS)
+
+
+def make_postprocessor(name: str | PostProcessor, **options: object) -> PostProcessor:
+    """The post-processor called ``name`` (a :class:`PostProcessor` is returned as is)."""
+    if isinstance(name, PostProcessor):
+        return name
+    key = str(name).strip().lower().replace("_", "-")
+    if key not in POSTPROCESSORS:
+        valid = ", ".join(POSTPROCESSORS)
+        raise ValueError(f"unknown post-processor {name!r}; choose one of: {valid}")
+    return POSTPROCESSORS[key](**options)
