@@ -1,0 +1,31 @@
+"""Batched MuJoCo locomotion with the exact semantics of Gymnasium v5 (HalfCheetah, Hopper,
+Walker2d), built on ``mujoco.batch``.
+
+- :mod:`~lowdim.envs.specs`: each task's constants, and its XML loaded from Gymnasium's package.
+- :class:`BatchEnv`: ``nsim`` simulations stepped together on a thread pool; terminated ones
+  stop stepping (``active``); results are independent of the thread count.
+- :func:`rollout`: closed-loop rollouts of ``nsim`` linear policies at once (returns, lengths,
+  optional recorded states), with optional action/observation noise and pushes (:class:`Push`).
+
+Typical use (ARS evaluates 2N perturbed policies per epoch)::
+
+    env = BatchEnv("Hopper", nsim=len(W), nthread=2)
+    res = rollout(env, W, b, mean, std, steps=1000, rng=np.random.default_rng(0))
+    res.returns, res.lengths, res.steps_taken
+"""
+
+from lowdim.envs.batch_env import BatchEnv
+from lowdim.envs.disturbances import Push
+from lowdim.envs.rollout import Rollout, rollout
+from lowdim.envs.specs import ENV_NAMES, EnvSpec, canonical_env_name, env_spec
+
+__all__ = [
+    "ENV_NAMES",
+    "BatchEnv",
+    "EnvSpec",
+    "Push",
+    "Rollout",
+    "canonical_env_name",
+    "env_spec",
+    "rollout",
+]

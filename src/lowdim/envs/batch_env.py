@@ -1,0 +1,280 @@
+"""Many copies of one Gymnasium v5 locomotion task, stepped together on ``mujoco.batch``.
+
+``mujoco.batch.Batch`` keeps every simulation's integration state as one row of an array
+(time, qpos, qvel, warm start, ctrl, applied forces, ...) and steps the rows on a thread pool
+with the GIL released, bit-identically at any thread count. :class:`BatchEnv` puts Gymnasium's
+task semantics around it, vectorised over the simulations:
+
+    env = BatchEnv("Hopper", nsim=64, nthread=2)
+    obs = env.reset(np.random.default_rng(0))          # (64, 11), Gymnasium's reset noise
+    obs, reward, terminated = env.step(actions)        # actions (64, 3)
+
+Everything a step needs is a state field (qpos, qvel): Gymnasium v5's observation, reward and
+health checks of these three tasks read nothing else, so no ``mj_forward`` is needed after the
+physics (derived fields such as ``xpos`` would be one substep behind, and are never read).
+Simulations that terminate stop stepping: they leave :attr:`BatchEnv.active`, are no longer
+passed to ``Batch.step`` (``ids``), cost nothing, and report reward 0 and ``terminated`` from
+then on, their state frozen. All buffers are allocated once, here; a step writes into them.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from lowdim.envs.specs import EnvSpec, env_spec, load_model
+
+
+class BatchEnv:
+    """``nsim`` simulations of one task (Gymnasium v5 semantics) on ``nthread`` threads.
+
+    ``nthread=None`` uses ``os.cpu_count()``; results do not depend on it. Arrays returned by
+    :meth:`reset`, :meth:`set_state` and :meth:`step` are fresh copies.
+    """
+
+    def __init__(self, name: str, nsim: int, nthread: int | None = None) -> None:
+        from mujoco.batch import Batch
+
+        spec = env_spec(name)
+        nsim = _positive_int(nsim, "nsim")
+        nthread = _positive_int(os.cpu_count() or 1 if nthread is None else nthread, "nthread")
+        model = load_model(spec)
+        self.spec: EnvSpec = spec
+        self.model = model
+        self.batch = Batch(model, nsim, nthread)
+        self.nsim, self.nthread = nsim, nthread
+        self.obs_dim, self.act_dim = spec.obs_dim, spec.act_dim
+        self._dt = spec.dt
+        self._init_qpos = model.qpos0.copy()  # Gymnasium's init_qpos: a fresh MjData's qpos
+        self._init_qvel = np.zeros(model.nv)
+        self.torso_id = model.body(spec.torso_body).id
+        # live views of the state rows, bound once
+        self._qpos = self.batch.bind("qpos")
+        self._qvel = self.batch.bind("qvel")
+        self._ctrl = self.batch.bind("ctrl")
+        self.xfrc_applied = self.batch.bind("xfrc_applied")  # (nsim, nbody, 6), world frame
+        # step buffers
+        self._obs = np.zeros((nsim, spec.obs_dim))
+        self._obs_qpos, self._obs_qvel = self._obs[:, : model.nq - 1], self._obs[:, model.nq - 1 :]
+        self._reward = np.zeros(nsim)
+        self._terminated = np.zeros(nsim, dtype=bool)
+        self._healthy = np.ones(nsim, dtype=bool)
+        self._x_before = np.zeros(nsim)
+        self._squares = np.zeros((nsim, spec.act_dim))
+        self._ctrl_cost = np.zeros(nsim)
+        self._flags = np.zeros(nsim, dtype=bool)
+        self._scratch = np.zeros(nsim)
+        # (values, above-lower flags, below-upper flags) for Hopper's state-range check
+        self._state_checks = [
+            (values, np.zeros(values.shape, bool), np.zeros(values.shape, bool))
+            for values in (self._qpos[:, 2:], self._qvel)
+        ]
+        self._active = np.ones(nsim, dtype=bool)
+        self._ids: np.ndarray | None = None  # Batch.step ids: None while all are active
+        self._n_active = nsim
+        self._observe()
+
+    # ----------------------------------------------------------------- state in and out
+    def reset(self, rng: np.random.Generator) -> np.ndarray:
+        """Gymnasium v5 reset of every simulation; returns the observations ``(nsim, obs_dim)``.
+
+        Simulation by simulation (in order), as ``reset_model`` draws them: ``qpos = init_qpos +
+        U(-s, s)``, then ``qvel = init_qvel + s * N(0, 1)`` (HalfCheetah) or ``+ U(-s, s)``
+        (Hopper, Walker2d), with ``s = reset_noise_scale``. ``nsim`` Gymnasium resets with the
+        same generator draw the same numbers.
+        """
+        rng = _generator(rng)
+        s, nq, nv = self.spec.reset_noise_scale, self.model.nq, self.model.nv
+        qpos = np.empty((self.nsim, nq))
+        qvel = np.empty((self.nsim, self.model.nv))
+        for i in range(self.nsim):
+            qpos[i] = self._init_qpos + rng.uniform(low=-s, high=s, size=nq)
+            if self.spec.qvel_noise == "normal":
+                qvel[i] = self._init_qvel + s * rng.standard_normal(nv)
+            else:
+                qvel[i] = self._init_qvel + rng.uniform(low=-s, high=s, size=nv)
+        return self._start(qpos, qvel)
+
+    def set_state(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
+        """Start every simulation from exactly ``qpos``/``qvel`` (``(nsim, n)`` or ``(n,)``).
+
+        Equal to Gymnasium's ``reset()`` followed by ``set_state(qpos, qvel)``: controls, applied
+        forces and the solver's warm start are zeroed too. Returns the observations.
+        """
+        qpos = _finite_state(qpos, (self.nsim, self.model.nq), "qpos")
+        qvel = _finite_state(qvel, (self.nsim, self.model.nv), "qvel")
+        return self._start(qpos, qvel)
+
+    def _start(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
+        from mujoco import mjtStage
+
+        self.batch.reset(stage=mjtStage.mjSTAGE_NONE)  # mj_resetData: zero ctrl, forces, warm start
+        self._qpos[...] = qpos
+        self._qvel[...] = qvel
+        self.set_active(np.ones(self.nsim, dtype=bool))
+        self._reward.fill(0.0)
+        self._observe()
+        self._update_health()
+        return self._obs.copy()
+
+    @property
+    def obs(self) -> np.ndarray:
+        """Current observations, ``(nsim, obs_dim)`` (a copy)."""
+        return self._obs.copy()
+
+    @property
+    def qpos(self) -> np.ndarray:
+        """Current joint positions, ``(nsim, nq)`` (a copy; x position in column 0)."""
+        return self._qpos.copy()
+
+    @property
+    def qvel(self) -> np.ndarray:
+        """Current joint velocities, ``(nsim, nv)`` (a copy, not clipped)."""
+        return self._qvel.copy()
+
+    @property
+    def x_position(self) -> np.ndarray:
+        """Torso x position of every simulation, ``(nsim,)`` (a copy)."""
+        return self._qpos[:, 0].copy()
+
+    @property
+    def active(self) -> np.ndarray:
+        """``(nsim,)`` bool, read-only: the simulations that :meth:`step` advances."""
+        view = self._active.view()
+        view.flags.writeable = False
+        return view
+
+    def set_active(self, mask: np.ndarray) -> None:
+        """Choose which simulations :meth:`step` advances (``(nsim,)`` bool)."""
+        mask = np.asarray(mask)
+        if mask.shape != (self.nsim,) or mask.dtype != bool:
+            raise ValueError(
+                f"active mask must be a bool array of shape ({self.nsim},), "
+                f"got {mask.dtype} {mask.shape}"
+            )
+        self._active[...] = mask
+        self._refresh_ids()
+
+    def _refresh_ids(self) -> None:
+        self._n_active = int(self._active.sum())
+        all_active = self._n_active == self.nsim
+        self._ids = None if all_active else np.flatnonzero(self._active).astype(np.int32)
+
+    # ----------------------------------------------------------------------------- step
+    def step(
+        self, actions: np.ndarray, *, stop_terminated: bool = True
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Advance the active simulations one control step (``frame_skip`` MuJoCo steps).
+
+        ``actions`` is ``(nsim, act_dim)``, finite; values outside ``[-1, 1]`` are clamped by
+        MuJoCo's control range but charged by the control cost, as in Gymnasium. Returns
+        ``(obs, reward, terminated)``, each with one row per simulation; simulations that were
+        not active get reward 0. With ``stop_terminated`` (default), simulations that terminate
+        leave :attr:`active`; without, they keep stepping (Gymnasium's unwrapped env allows it).
+        """
+        self._advance(self._check_actions(actions), stop_terminated)
+        return self._obs.copy(), self._reward.copy(), self._terminated.copy()
+
+    def _check_actions(self, actions: np.ndarray) -> np.ndarray:
+        shape = (self.nsim, self.act_dim)
+        try:
+            array = np.asarray(actions, dtype=np.float64)
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"actions must be numeric, shape {shape}: {error}") from None
+        if array.shape != shape:
+            raise ValueError(
+                f"actions must have shape (nsim, act_dim) = {shape} for {self.spec.name}, "
+                f"got {array.shape}"
+            )
+        bad = ~np.isfinite(array).all(axis=1)
+        if bad.any():
+            sims = np.flatnonzero(bad)
+            raise ValueError(
+                f"actions contain NaN or inf (simulations {sims[:5].tolist()}"
+                f"{', ...' if len(sims) > 5 else ''}); actions must be finite"
+            )
+        return array
+
+    def _advance(self, actions: np.ndarray, stop_terminated: bool = True) -> None:
+        """One control step into the env's buffers: float64 ``(nsim, act_dim)`` actions, trusted."""
+        self._ctrl[...] = actions
+        np.copyto(self._x_before, self._qpos[:, 0])
+        if self._n_active:
+            self.batch.step(self._ids, nstep=self.spec.frame_skip)
+        self._observe()
+        reward, spec = self._reward, self.spec
+        # Gymnasium: forward_weight * ((x_after - x_before) / dt) + healthy - ctrl_weight * sum(a^2)
+        np.subtract(self._qpos[:, 0], self._x_before, out=reward)
+        reward /= self._dt
+        reward *= spec.forward_reward_weight
+        if spec.terminates:
+            self._update_health()
+            np.multiply(self._healthy, spec.healthy_reward, out=self._scratch)
+            reward += self._scratch
+            np.logical_not(self._healthy, out=self._terminated)
+        np.square(actions, out=self._squares)
+        np.sum(self._squares, axis=1, out=self._ctrl_cost)
+        self._ctrl_cost *= spec.ctrl_cost_weight
+        reward -= self._ctrl_cost
+        if self._n_active < self.nsim:
+            reward *= self._active  # not stepped: no reward
+        if stop_terminated and spec.terminates:
+            np.logical_and(self._terminated, self._active, out=self._flags)
+            if self._flags.any():
+                self._active &= self._healthy
+                self._refresh_ids()
+
+    def _observe(self) -> None:
+        """Observation = qpos[1:] then qvel (clipped for Hopper/Walker2d), into ``_obs``."""
+        np.copyto(self._obs_qpos, self._qpos[:, 1:])
+        clip = self.spec.obs_qvel_clip
+        if clip is None:
+            np.copyto(self._obs_qvel, self._qvel)
+        else:
+            np.clip(self._qvel, -clip, clip, out=self._obs_qvel)
+
+    def _update_health(self) -> None:
+        """Gymnasium's ``is_healthy`` for every simulation, into ``_healthy`` (strict bounds)."""
+        spec, healthy, flags = self.spec, self._healthy, self._flags
+        if not spec.terminates:
+            return
+        z, angle = self._qpos[:, 1], self._qpos[:, 2]
+        (z_lo, z_hi), (a_lo, a_hi) = spec.healthy_z_range, spec.healthy_angle_range
+        np.greater(z, z_lo, out=healthy)
+        healthy &= np.less(z, z_hi, out=flags)
+        healthy &= np.greater(angle, a_lo, out=flags)
+        healthy &= np.less(angle, a_hi, out=flags)
+        if spec.healthy_state_range is not None:  # on state_vector()[2:] = qpos[2:], qvel
+            lo, hi = spec.healthy_state_range
+            for values, above, below in self._state_checks:
+                np.greater(values, lo, out=above)
+                above &= np.less(values, hi, out=below)
+                healthy &= np.all(above, axis=1, out=flags)
+
+
+def _positive_int(value: object, what: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+        raise ValueError(f"{what} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def _generator(rng: object) -> np.random.Generator:
+    if not isinstance(rng, np.random.Generator):
+        raise TypeError(
+            f"rng must be a numpy.random.Generator (np.random.default_rng(seed)), got {type(rng)}"
+        )
+    return rng
+
+
+def _finite_state(values: np.ndarray, shape: tuple[int, int], what: str) -> np.ndarray:
+    array = np.asarray(values, dtype=np.float64)
+    try:
+        array = np.broadcast_to(array, shape)
+    except ValueError:
+        raise ValueError(
+            f"{what} must have shape {shape} or ({shape[1]},), got {array.shape}"
+        ) from None
+    if not np.isfinite(array).all():
+        raise ValueError(f"{what} contains NaN or inf; initial states must be finite")
+    return array

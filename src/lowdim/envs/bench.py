@@ -1,0 +1,146 @@
+"""How fast are batched rollouts? Three closed loops on one scenario, timed in one process.
+
+Scenario: ``policies`` linear policies with ``W`` entries drawn from N(0, 0.1^2) (seed 0),
+``b = 0``, ``mean = 0``, ``std = 1``, ``steps`` control steps from Gymnasium's reset noise (seed
+1); terminated simulations stop. The loops:
+
+(a) ``rollout``: the project's closed loop with all its bookkeeping (observations, rewards,
+    health, termination, returns, lengths);
+(b) raw: ``mujoco.batch`` stepping plus one numpy expression for the actions, reading the
+    observation straight from the state rows, on the same simulations and threads, stepping at
+    each control step exactly the simulations that (a) stepped: the physics bound of the API;
+(c) Gymnasium: ``gym.make("<Env>-v5")`` and a plain ``step`` loop with the same policies
+    (the first ``gym_policies`` of them), one episode each.
+
+Rates are env-steps (control steps of one simulation) per second of wall time.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import warnings
+from typing import Any
+
+import numpy as np
+
+from lowdim.envs.batch_env import BatchEnv
+from lowdim.envs.rollout import rollout
+from lowdim.envs.specs import EnvSpec, env_spec, known_mujoco_warnings_dropped
+
+
+def benchmark_policies(spec: EnvSpec, n: int, seed: int = 0) -> tuple[np.ndarray, ...]:
+    """The benchmark's policies: ``W ~ N(0, 0.1^2)`` by ``seed``, ``b = 0``, ``mean = 0``,
+    ``std = 1``; shapes ``(n, act, obs)``, ``(n, act)``, ``(n, obs)``, ``(n, obs)``."""
+    W = 0.1 * np.random.default_rng(seed).standard_normal((n, spec.act_dim, spec.obs_dim))
+    return W, np.zeros((n, spec.act_dim)), np.zeros((n, spec.obs_dim)), np.ones((n, spec.obs_dim))
+
+
+def time_rollout(env: BatchEnv, policy: tuple[np.ndarray, ...], steps: int) -> tuple[float, Any]:
+    """(a): seconds of one :func:`rollout` call, and its result."""
+    start = time.perf_counter()
+    result = rollout(env, *policy, steps=steps, rng=np.random.default_rng(1))
+    return time.perf_counter() - start, result
+
+
+def time_raw(env: BatchEnv, W: np.ndarray, lengths: np.ndarray) -> float:
+    """(b): seconds of the minimal loop, stepping sim ``p`` for its first ``lengths[p]`` steps."""
+    schedule = _active_schedule(lengths)
+    env.reset(np.random.default_rng(1))  # the same initial states as (a)
+    batch, nstep = env.batch, env.spec.frame_skip
+    obs = raw_observation(env)
+    ctrl, actions = batch.bind("ctrl"), np.zeros((env.nsim, env.act_dim))
+    start = time.perf_counter()
+    for ids in schedule:
+        np.clip(np.einsum("pao,po->pa", W, obs, out=actions), -1.0, 1.0, out=ctrl)
+        batch.step(ids, nstep=nstep)
+    return time.perf_counter() - start
+
+
+def raw_observation(env: BatchEnv) -> np.ndarray:
+    """A view of the state rows that is the unclipped observation: ``qpos[1:]`` then ``qvel``
+    are adjacent in each ``mujoco.batch`` state row."""
+    state = env.batch.state
+    qpos_at = (env.batch.bind("qpos").ctypes.data - state.ctypes.data) // state.itemsize
+    return state[:, qpos_at + 1 : qpos_at + env.model.nq + env.model.nv]
+
+
+def _active_schedule(lengths: np.ndarray) -> list[np.ndarray | None]:
+    """Per control step, the ids of the simulations still running (None: all of them)."""
+    schedule: list[np.ndarray | None] = []
+    ids: np.ndarray | None = None
+    for t in range(int(lengths.max())):
+        running = lengths > t
+        if running.all():
+            ids = None
+        elif ids is None or len(ids) != running.sum():
+            ids = np.flatnonzero(running).astype(np.int32)
+        schedule.append(ids)
+    return schedule
+
+
+def time_gymnasium(spec: EnvSpec, policy: tuple[np.ndarray, ...], steps: int) -> tuple[float, int]:
+    """(c): seconds and env-steps of a plain Gymnasium v5 loop, one episode per policy."""
+    import gymnasium as gym
+
+    W, b, mean, std = policy
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with known_mujoco_warnings_dropped():
+            env = gym.make(spec.gymnasium_id, max_episode_steps=steps)
+        n_steps, start = 0, time.perf_counter()
+        for p in range(len(W)):
+            obs, _ = env.reset(seed=p)
+            for _ in range(steps):
+                action = np.clip(W[p] @ ((obs - mean[p]) / std[p]) + b[p], -1.0, 1.0)
+                obs, _, terminated, truncated, _ = env.step(action)
+                n_steps += 1
+                if terminated or truncated:
+                    break
+        seconds = time.perf_counter() - start
+        env.close()
+    return seconds, n_steps
+
+
+def bench_rollout(
+    env_name: str,
+    policies: int = 100,
+    steps: int = 1000,
+    threads: int | None = None,
+    gym_policies: int = 10,
+    repeats: int = 1,
+) -> dict[str, Any]:
+    """Time (a), (b) and (c); best of ``repeats`` for each. Returns the numbers and ratios."""
+    spec = env_spec(env_name)
+    env = BatchEnv(spec.name, policies, threads)
+    policy = benchmark_policies(spec, policies)
+    load_before = os.getloadavg()[0]
+    best_rollout = best_raw = best_gym = float("inf")
+    for _ in range(repeats):
+        seconds, result = time_rollout(env, policy, steps)
+        best_rollout = min(best_rollout, seconds)
+        best_raw = min(best_raw, time_raw(env, policy[0], result.lengths))
+        gym_seconds, gym_steps = time_gymnasium(
+            spec, tuple(part[:gym_policies] for part in policy), steps
+        )
+        best_gym = min(best_gym, gym_seconds)
+    rollout_rate = result.steps_taken / best_rollout
+    raw_rate = result.steps_taken / best_raw
+    gym_rate = gym_steps / best_gym
+    return {
+        "env": spec.name,
+        "policies": policies,
+        "steps": steps,
+        "threads": env.nthread,
+        "env_steps": result.steps_taken,
+        "gymnasium_env_steps": gym_steps,
+        "rollout_steps_per_s": rollout_rate,
+        "raw_steps_per_s": raw_rate,
+        "gymnasium_steps_per_s": gym_rate,
+        "rollout_over_raw": rollout_rate / raw_rate,
+        "rollout_over_gymnasium": rollout_rate / gym_rate,
+        "repeats": repeats,
+        "cpu_count": os.cpu_count(),
+        "load_average_before": load_before,
+        "load_average_after": os.getloadavg()[0],
+    }

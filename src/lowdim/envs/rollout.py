@@ -1,0 +1,155 @@
+"""Closed-loop rollouts of many linear policies at once, one policy per simulation.
+
+ARS (paper, Section 3; Mania et al. 2018) evaluates hundreds of perturbed linear policies per
+epoch. Here policy ``p`` drives simulation ``p`` of a :class:`~lowdim.envs.BatchEnv`, and the
+actions of all of them are one vectorised expression per control step,
+
+    action[p] = clip(W[p] @ ((obs_seen[p] - mean[p]) / std[p]) + b[p], -1, 1)  (+ action noise),
+
+computed with ``np.einsum`` into a preallocated buffer. The loop below is the whole inner loop of
+training: every array it touches is allocated before it starts (recorded states included), and
+simulations that terminate stop stepping unless ``continue_after_termination``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from lowdim.envs.batch_env import BatchEnv, _generator
+from lowdim.envs.disturbances import Push, Pusher, add_gaussian
+
+
+@dataclass
+class Rollout:
+    """What :func:`rollout` returns, one entry per policy (= simulation)."""
+
+    returns: np.ndarray  # (P,) rewards summed until first termination or return_steps
+    lengths: np.ndarray  # (P,) int: control steps until first termination (inclusive), else steps
+    terminated: np.ndarray  # (P,) bool: became unhealthy at some step
+    states: np.ndarray | None  # (P, steps, obs_dim): true observation acted on at each step
+    final_x: np.ndarray  # (P,) torso x position at the end
+    steps_taken: int  # env-steps simulated, summed over simulations
+
+
+def rollout(
+    env: BatchEnv,
+    W: np.ndarray,
+    b: np.ndarray,
+    mean: np.ndarray,
+    std: np.ndarray,
+    *,
+    steps: int = 1000,
+    rng: np.random.Generator,
+    record_states: bool = False,
+    action_std: float = 0.0,
+    obs_std: float = 0.0,
+    push: Push | None = None,
+    continue_after_termination: bool = False,
+    return_steps: int | None = None,
+    init_qpos: np.ndarray | None = None,
+    init_qvel: np.ndarray | None = None,
+) -> Rollout:
+    """Run policy ``p`` on simulation ``p`` of ``env`` for ``steps`` control steps.
+
+    ``W`` ``(P, act, obs)``, ``b`` ``(P, act)``, ``mean``/``std`` ``(P, obs)`` with ``P ==
+    env.nsim``, or one unbatched policy for all. The env is reset with Gymnasium's reset noise
+    from ``rng`` (or started at ``init_qpos``/``init_qvel``); the same ``rng`` then draws the
+    disturbances in the order documented in :mod:`lowdim.envs.disturbances`. A return is
+    Gymnasium's episode return: rewards up to the first termination (its step included) within
+    the first ``return_steps`` (default ``steps``) steps. ``states[:, t]`` is the noise-free
+    observation the policy acted on at step ``t``; rows after termination are NaN unless
+    ``continue_after_termination``, with which terminated simulations keep stepping (the
+    authors' long rollouts did).
+    """
+    P, n_act, n_obs = env.nsim, env.act_dim, env.obs_dim
+    W = _policy_part(W, (P, n_act, n_obs), "W")
+    b = _policy_part(b, (P, n_act), "b")
+    mean = _policy_part(mean, (P, n_obs), "mean")
+    std = _policy_part(std, (P, n_obs), "std")
+    if not (std > 0).all():
+        raise ValueError("std must be > 0 everywhere (it divides the observation)")
+    steps = _count(steps, "steps")
+    return_steps = steps if return_steps is None else _count(return_steps, "return_steps")
+    action_std, obs_std = _noise_std(action_std, "action_std"), _noise_std(obs_std, "obs_std")
+    rng = _generator(rng)
+    if (init_qpos is None) != (init_qvel is None):
+        raise ValueError("give both init_qpos and init_qvel, or neither (then: reset noise)")
+    if init_qpos is None:
+        env.reset(rng)
+    else:
+        env.set_state(init_qpos, init_qvel)
+
+    obs, reward, terminated = env._obs, env._reward, env._terminated  # live env buffers
+    seen, obs_noise = np.zeros((P, n_obs)), np.zeros((P, n_obs))
+    z, actions, action_noise = np.zeros((P, n_obs)), np.zeros((P, n_act)), np.zeros((P, n_act))
+    states = np.full((P, steps, n_obs), np.nan) if record_states else None
+    returns, lengths = np.zeros(P), np.full(P, steps, dtype=np.int64)
+    alive, newly_terminated = np.ones(P, dtype=bool), np.zeros(P, dtype=bool)
+    pusher = None if push is None else Pusher(push, env.xfrc_applied, env.torso_id)
+    stop = not continue_after_termination
+
+    for t in range(steps):
+        if states is not None:
+            states[:, t] = obs
+        observed = add_gaussian(obs, obs_std, rng, obs_noise, out=seen) if obs_std else obs
+        np.subtract(observed, mean, out=z)
+        np.divide(z, std, out=z)
+        np.einsum("pao,po->pa", W, z, out=actions)
+        actions += b
+        np.clip(actions, -1.0, 1.0, out=actions)
+        if action_std:
+            add_gaussian(actions, action_std, rng, action_noise, out=actions)
+        if pusher is not None:
+            pusher.draw(rng)
+        env._advance(actions, stop_terminated=stop)
+        if t < return_steps:  # return_steps > steps counts to the end
+            np.add(returns, reward, out=returns, where=alive)
+        np.logical_and(terminated, alive, out=newly_terminated)
+        if newly_terminated.any():  # rare: at most once per simulation
+            lengths[newly_terminated] = t + 1
+            alive ^= newly_terminated
+            if stop and not alive.any():
+                break
+
+    if states is not None and stop:
+        for p in np.flatnonzero(lengths < steps):
+            states[p, lengths[p] :] = np.nan
+    return Rollout(
+        returns=returns,
+        lengths=lengths,
+        terminated=~alive,
+        states=states,
+        final_x=env.x_position,
+        steps_taken=int(lengths.sum()) if stop else P * steps,
+    )
+
+
+def _policy_part(value: np.ndarray, shape: tuple[int, ...], what: str) -> np.ndarray:
+    """``value`` as a contiguous float64 array of ``shape`` (an unbatched one is broadcast)."""
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be a numeric array of shape {shape}") from None
+    if array.shape not in (shape, shape[1:]):
+        raise ValueError(
+            f"{what} must have shape {shape} (one per simulation) or {shape[1:]}, got {array.shape}"
+        )
+    if not np.isfinite(array).all():
+        raise ValueError(f"{what} contains NaN or inf")
+    return np.ascontiguousarray(np.broadcast_to(array, shape))
+
+
+def _count(value: object, what: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+        raise ValueError(f"{what} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def _noise_std(value: float, what: str) -> float:
+    value = float(value)
+    if not (math.isfinite(value) and value >= 0):
+        raise ValueError(f"{what} must be finite and >= 0, got {value}")
+    return value
