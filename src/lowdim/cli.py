@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from lowdim.commands import demo as _demo  # noqa: F401  (registers commands)
 from lowdim.commands import dims as _dims  # noqa: F401  (registers commands)
+from lowdim.commands import envs as _envs  # noqa: F401  (bench rollout)
 from lowdim.commands import learn as _learn  # noqa: F401  (train, evaluate, bench learn)
 from lowdim.commands._common import app
 
