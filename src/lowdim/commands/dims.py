@@ -37,6 +37,9 @@ def load_trajectory(path: Path) -> np.ndarray:
     suffix = path.suffix.lower()
     try:
         if suffix == ".npy":
+            with path.open("rb") as f:
+                if f.read(6) != b"\x93NUMPY":
+                    raise ValueError("not a NumPy .npy file (no .npy header)")
             return np.load(path, allow_pickle=False)
         if suffix == ".csv":
             return _load_csv(path)

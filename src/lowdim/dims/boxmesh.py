@@ -19,10 +19,12 @@ Counting distinct keys fast, without a Python loop over states (:func:`mesh_size
    the product of their spans would pass 2**53, so every code is an integer below 2**53 and the
    packing (one small matrix product) is exact in float64 and collision-free by construction.
 3. One chunk: the codes are the keys; sort and count. Several chunks: combine the chunk codes
-   with a multiplicative hash into one uint64 per state, sort and count. Distinct hashes imply
-   distinct keys, so when every hash differs the count is exact. When some hashes repeat, the
-   repeated pairs are checked code by code; a genuine collision (never seen in practice) falls
-   back to ``np.unique(..., axis=0)`` on the codes. The count is therefore always exact.
+   with a multiplicative hash, keep its high bits and put the state's index in the low bits,
+   sort these uint64 words and count distinct hashes. Distinct hashes imply distinct keys, so
+   when every hash differs the count is exact. When some hashes repeat, the index bits say
+   which states to compare, and the repeated pairs are checked code by code; a genuine
+   collision (never seen in practice) falls back to ``np.unique(..., axis=0)`` on the codes.
+   The count is therefore always exact.
 
 Extra memory is a few arrays of the data's size, whatever the box size.
 """
@@ -166,17 +168,24 @@ class _MeshSizeCounter:
         if int_codes.shape[0] == 1:
             return _count_distinct(int_codes[0])
 
-        hashes = _combine(int_codes)
-        n_distinct = _count_distinct(hashes)
-        if n_distinct == n_states:
-            return n_distinct  # distinct hashes imply distinct keys
-        order = np.argsort(hashes)
-        sorted_hashes = hashes[order]
+        # Sort hash and state index together in one uint64 (hash in the high bits, index in
+        # the low ones): one plain sort then yields both the distinct count and, for repeated
+        # hashes, which states to compare. Cheaper than an argsort.
+        index_bits = max(1, (n_states - 1).bit_length())
+        low_mask = np.uint64((1 << index_bits) - 1)
+        tagged = _combine(int_codes) >> np.uint64(index_bits)
+        tagged <<= np.uint64(index_bits)
+        tagged |= np.arange(n_states, dtype=np.uint64)
+        tagged.sort()
+        sorted_hashes = tagged >> np.uint64(index_bits)
         same = np.flatnonzero(sorted_hashes[1:] == sorted_hashes[:-1])
-        first, second = int_codes[:, order[same]], int_codes[:, order[same + 1]]
-        if np.array_equal(first, second):
-            return n_distinct
-        # A genuine 64-bit collision: count the exact codes instead.
+        if same.size == 0:
+            return n_states  # distinct hashes imply distinct keys
+        state = (tagged & low_mask).astype(np.intp)
+        first, second = state[same], state[same + 1]
+        if all(np.array_equal(chunk[first], chunk[second]) for chunk in int_codes):
+            return n_states - int(same.size)
+        # A genuine collision of the truncated hash: count the exact codes instead.
         return int(np.unique(int_codes.T, axis=0).shape[0])
 
     @staticmethod
