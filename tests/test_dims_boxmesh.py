@@ -77,6 +77,16 @@ def test_hash_collisions_are_detected_and_counted_exactly(monkeypatch):
     assert mesh_sizes(x, ds).tolist() == [reference_size(x, d) for d in ds] == [200, 200, 200]
 
 
+@pytest.mark.parametrize("max_tagged", [2**24, 10])
+def test_both_hash_sorts_are_exact(monkeypatch, max_tagged):
+    # Beyond _TAGGED_SORT_MAX_STATES states the hashes are argsorted instead of tagged.
+    monkeypatch.setattr(boxmesh, "_TAGGED_SORT_MAX_STATES", max_tagged)
+    rng = np.random.default_rng(11)
+    x = np.repeat(rng.normal(size=(400, 20)), 2, axis=0) + rng.normal(size=(800, 20)) * 0.01
+    ds = [1e-3, 0.02, 0.1]
+    assert mesh_sizes(x, ds).tolist() == [reference_size(x, d) for d in ds]
+
+
 def test_rounding_is_half_to_even_like_python_round():
     x = np.array([[0.5], [1.5], [2.5], [-0.5], [-1.5]])
     mesh = BoxMesh(x, 1.0)

@@ -42,6 +42,9 @@ __all__ = ["BoxMesh", "as_trajectory", "mesh_sizes"]
 # the packing product) exactly.
 _EXACT_FLOAT_INT = 2**53
 
+# Up to this many states the hash keeps 40+ bits next to the state index (see _sort_hashes).
+_TAGGED_SORT_MAX_STATES = 2**24
+
 # Odd 64-bit multipliers for combining chunk codes (fixed: results never depend on a seed).
 _HASH_MULTIPLIERS = np.array(
     [
@@ -168,20 +171,10 @@ class _MeshSizeCounter:
         if int_codes.shape[0] == 1:
             return _count_distinct(int_codes[0])
 
-        # Sort hash and state index together in one uint64 (hash in the high bits, index in
-        # the low ones): one plain sort then yields both the distinct count and, for repeated
-        # hashes, which states to compare. Cheaper than an argsort.
-        index_bits = max(1, (n_states - 1).bit_length())
-        low_mask = np.uint64((1 << index_bits) - 1)
-        tagged = _combine(int_codes) >> np.uint64(index_bits)
-        tagged <<= np.uint64(index_bits)
-        tagged |= np.arange(n_states, dtype=np.uint64)
-        tagged.sort()
-        sorted_hashes = tagged >> np.uint64(index_bits)
+        sorted_hashes, state = _sort_hashes(_combine(int_codes))
         same = np.flatnonzero(sorted_hashes[1:] == sorted_hashes[:-1])
         if same.size == 0:
             return n_states  # distinct hashes imply distinct keys
-        state = (tagged & low_mask).astype(np.intp)
         first, second = state[same], state[same + 1]
         if all(np.array_equal(chunk[first], chunk[second]) for chunk in int_codes):
             return n_states - int(same.size)
@@ -222,6 +215,28 @@ def _combine(int_codes: np.ndarray) -> np.ndarray:
         hashes += codes[i] * multipliers[i]
         hashes ^= hashes >> np.uint64(29)  # mix high bits down so chunks do not cancel
     return hashes
+
+
+def _sort_hashes(hashes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sorted hashes and, for each, the state it came from.
+
+    Up to ``_TAGGED_SORT_MAX_STATES`` states, hash and state index share one uint64 (hash in
+    the high bits, index in the low ones), so one plain sort gives both; cheaper than an
+    argsort. The hash loses the index's bits, which only makes a (verified) repeat a little
+    likelier. Beyond that, the full hashes are argsorted.
+    """
+    n_states = hashes.shape[0]
+    index_bits = max(1, (n_states - 1).bit_length())
+    if n_states > _TAGGED_SORT_MAX_STATES:
+        order = np.argsort(hashes)
+        return hashes[order], order
+    shift = np.uint64(index_bits)
+    tagged = hashes >> shift
+    tagged <<= shift
+    tagged |= np.arange(n_states, dtype=np.uint64)
+    tagged.sort()
+    state = (tagged & np.uint64((1 << index_bits) - 1)).astype(np.intp)
+    return tagged >> shift, state
 
 
 def _count_distinct(values: np.ndarray) -> int:
