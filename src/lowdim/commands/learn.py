@@ -284,6 +284,7 @@ def bench_learn(
     rollout_steps: int = typer.Option(1000, help="Steps per rollout (paper: 1000)."),
     timing_epochs: int = typer.Option(3, help="Epochs timed per post-processor."),
     threads: int | None = typer.Option(None, help="Simulation threads [all cores]."),
+    save: Path | None = typer.Option(None, help="Also save each seed's policy as DIR/seedK.npz."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
     """Learning quality (final returns, paper hyper-parameters) and lower-mesh epoch cost."""
@@ -310,6 +311,8 @@ def bench_learn(
         ret = mean_return(state.policy, name, episodes=5, steps=1000, seed=10_000 + seed)
         finals.append(ret)
         policies.append(state.policy)
+        if save is not None:
+            state.policy.save(save / f"seed{seed}.npz")
         last = state.metrics[-1]["return_mean"]
         stderr.print(
             f"seed {seed}: final return {ret:.1f} (last epoch's mean {last:.1f}, "

@@ -1,0 +1,132 @@
+"""Post-processors (paper Section 3.1): clipping rules, ordering by dimension, the registry."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lowdim.dims import madogram, mesh_dimension, variogram
+from lowdim.postprocess import (
+    POSTPROCESSORS,
+    PostProcessor,
+    make_postprocessor,
+    postprocessor_names,
+    register,
+)
+
+N_OBS = 6
+T = 1000
+
+
+def circle(n=T, phase=0.0):
+    """A closed curve (dimension 1) in N_OBS dimensions."""
+    t = np.linspace(0, 8 * np.pi, n) + phase
+    out = np.zeros((n, N_OBS))
+    out[:, 0], out[:, 1] = np.cos(t), np.sin(t)
+    return out
+
+
+def noise(n=T, seed=0):
+    """Scattered points: a high mesh dimension (clipped to N_OBS / 2)."""
+    return np.random.default_rng(seed).uniform(-1, 1, (n, N_OBS))
+
+
+def batch(*trajectories):
+    return np.stack(trajectories)
+
+
+def test_identity_leaves_returns_unchanged():
+    post = make_postprocessor("identity")
+    returns = np.array([1234.5, -17.25, 0.0])
+    out = post(returns, None, np.full(3, T), np.array([False, True, False]))
+    np.testing.assert_array_equal(out.returns, returns)
+    np.testing.assert_array_equal(out.dims, np.ones(3))
+
+
+@pytest.mark.parametrize("name", ["lower-mesh", "upper-mesh"])
+def test_terminated_rollout_gets_half_the_topological_dimension(name):
+    post = make_postprocessor(name)
+    states = batch(circle(), circle())
+    out = post(np.array([100.0, 100.0]), states, np.array([T, 600]), np.array([False, True]))
+    assert out.dims[1] == N_OBS / 2
+    assert out.returns[1] == 100.0 / (N_OBS / 2)
+    assert out.dims[0] < N_OBS / 2
+
+
+@pytest.mark.parametrize("name", ["lower-mesh", "upper-mesh", "madogram", "variogram"])
+def test_lower_dimension_gets_larger_post_processed_return(name):
+    post = make_postprocessor(name)
+    returns = np.array([500.0, 500.0])
+    out = post(returns, batch(circle(), noise()), np.full(2, T), np.zeros(2, bool))
+    assert out.dims[0] < out.dims[1]
+    assert out.returns[0] > out.returns[1]
+
+
+def test_mesh_dimension_is_clipped_and_skips_the_transient():
+    post = make_postprocessor("lower-mesh")
+    still = np.zeros((T, N_OBS))
+    wild_start = circle()
+    wild_start[:200] = noise(200)  # the transient must not count
+    out = post(np.ones(3), batch(still, noise(), wild_start), np.full(3, T), np.zeros(3, bool))
+    assert out.dims[0] == 1.0  # dimension 0 clipped up to 1
+    assert out.dims[1] == N_OBS / 2  # noise in 6-D clipped down to 3
+    expected = np.clip(mesh_dimension(circle()[200:]).lower, 1, N_OBS / 2)
+    assert out.dims[2] == expected
+
+
+def test_upper_mesh_uses_the_upper_bound():
+    states = circle(phase=0.3) + 0.01 * noise(seed=4)
+    out = make_postprocessor("upper-mesh")(
+        np.ones(1), states[None], np.array([T]), np.zeros(1, bool)
+    )
+    assert out.dims[0] == np.clip(mesh_dimension(states[200:]).upper, 1, N_OBS / 2)
+
+
+def test_variational_ones_measure_the_whole_rollout_until_termination():
+    states = circle() + 0.05 * noise(seed=1)
+    lengths = np.array([T, 400, 2])
+    terminated = np.array([False, True, True])
+    out = make_postprocessor("madogram")(
+        np.ones(3), batch(states, states, states), lengths, terminated
+    )
+    assert out.dims[0] == madogram(states)
+    assert out.dims[1] == madogram(states[:400])
+    assert out.dims[2] == N_OBS / 2  # too short to measure
+    paper = make_postprocessor("variogram")
+    authors = make_postprocessor("variogram", authors=True)
+    assert paper.dimension(states, False) == variogram(states)
+    assert authors.dimension(states, False) == variogram(states, norm="authors")
+
+
+def test_result_does_not_depend_on_thread_count():
+    post = make_postprocessor("lower-mesh")
+    states = batch(*(circle(phase=k) + 0.02 * k * noise(seed=k) for k in range(6)))
+    args = (np.arange(6.0), states, np.full(6, T), np.zeros(6, bool))
+    one, four = post(*args, threads=1), post(*args, threads=4)
+    np.testing.assert_array_equal(one.dims, four.dims)
+    np.testing.assert_array_equal(one.returns, four.returns)
+
+
+def test_registry_plugs_in_new_post_processors_and_rejects_unknown_names():
+    class Length(PostProcessor):
+        name = "test-length"
+
+        def dimension(self, states, terminated):
+            return float(len(states))
+
+    register(Length)
+    try:
+        post = make_postprocessor("test-length")
+        out = post(np.array([10.0]), circle()[None], np.array([5]), np.zeros(1, bool))
+        assert out.dims[0] == 5.0 and out.returns[0] == 2.0
+    finally:
+        POSTPROCESSORS.pop("test-length")
+    assert set(postprocessor_names()) >= {
+        "identity",
+        "madogram",
+        "variogram",
+        "lower-mesh",
+        "upper-mesh",
+    }
+    with pytest.raises(ValueError, match="unknown post-processor 'box'.*lower-mesh"):
+        make_postprocessor("box")

@@ -1,0 +1,186 @@
+"""``lowdim train``: run folders, determinism, exact resume after a real signal, bad inputs."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_ars_fakes import LinearQuadratic, lq_rollout
+from typer.testing import CliRunner
+
+from lowdim.ars import ARSConfig, TrainingDiverged
+from lowdim.cli import app
+from lowdim.policy import LinearPolicy, load_policy
+from lowdim.run import TIMING_FIELDS, RunFolder, TrainConfig, train
+
+TINY = ["--directions", "3", "--top", "2", "--rollout-steps", "250", "--transient", "50"]
+LOWDIM = str(Path(sys.executable).with_name("lowdim"))
+
+
+def run_cli(*args: str):
+    return CliRunner().invoke(app, [*map(str, args)])
+
+
+def read_rows(path: Path) -> list[dict[str, str]]:
+    with (path / "metrics.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+def reproducible(rows):
+    return [{k: v for k, v in row.items() if k not in TIMING_FIELDS} for row in rows]
+
+
+def assert_same_policy(a: Path, b: Path) -> None:
+    with np.load(a / "policy.npz") as pa, np.load(b / "policy.npz") as pb:
+        assert set(pa.files) == set(pb.files)
+        for key in pa.files:
+            np.testing.assert_array_equal(pa[key], pb[key], err_msg=key)
+
+
+def train_args(out, *extra, epochs=4, post="lower-mesh"):
+    return ["train", "--env", "HalfCheetah", "--post", post, "--epochs", epochs, "--seed", 7,
+            "--out", out, *TINY, "--no-progress", *extra]  # fmt: skip
+
+
+def test_run_folder_and_same_seed_is_identical_across_runs_and_thread_counts(tmp_path):
+    one, two = tmp_path / "one", tmp_path / "two"
+    r1 = run_cli(*train_args(one, "--threads", "1", "--json"))
+    assert r1.exit_code == 0, r1.output
+    r2 = run_cli(*train_args(two, "--threads", "2"))
+    assert r2.exit_code == 0, r2.output
+    assert {p.name for p in one.iterdir()} >= {
+        "config.json",
+        "metrics.csv",
+        "policy.npz",
+        "checkpoint.npz",
+    }
+    rows = read_rows(one)
+    assert [int(r["epoch"]) for r in rows] == [1, 2, 3, 4]
+    assert int(rows[-1]["timesteps"]) == 4 * 6 * 250  # HalfCheetah never terminates
+    for key in ("return_mean", "return_max", "post_return_mean", "dim_mean", "wall_s"):
+        assert np.isfinite(float(rows[-1][key]))
+    assert 1.0 <= float(rows[-1]["dim_mean"]) <= 17 / 2
+    assert reproducible(rows) == reproducible(read_rows(two))
+    assert_same_policy(one, two)
+    config = json.loads((one / "config.json").read_text())
+    assert config["env"] == "HalfCheetah" and config["post"] == "lower-mesh"
+    assert config["ars"]["directions"] == 3 and config["seed"] == 7
+    summary = json.loads(r1.stdout.strip().splitlines()[-1])
+    assert summary["epochs"] == 4
+    assert load_policy(one / "policy.npz", env="HalfCheetah").stats.count == 4 * 6 * 250
+
+
+QUICK = ["--directions", "2", "--top", "1", "--rollout-steps", "60", "--checkpoint-every", "1000",
+         "--threads", "1"]  # fmt: skip
+
+
+def quick_args(out, epochs):
+    return ["train", "--env", "HalfCheetah", "--epochs", epochs, "--seed", 3, "--out", out,
+            *QUICK, "--no-progress"]  # fmt: skip
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_interrupt_with_a_real_signal_then_resume_is_bit_identical(tmp_path, signum):
+    epochs = 60
+    reference, interrupted = tmp_path / "reference", tmp_path / "interrupted"
+    proc = subprocess.Popen(
+        [LOWDIM, *map(str, quick_args(interrupted, epochs))],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        while not (interrupted / "metrics.csv").exists() or len(read_rows(interrupted)) < 2:
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.01)
+        proc.send_signal(signum)
+        _, err = proc.communicate(timeout=600)
+    finally:
+        proc.kill()
+    assert proc.returncode == 128 + signum, err
+    assert "--resume" in err
+    stopped = RunFolder(interrupted).load_checkpoint().epoch
+    assert 2 <= stopped < epochs  # the signal's checkpoint, not a periodic one
+    assert len(read_rows(interrupted)) == stopped
+
+    resumed = run_cli("train", "--resume", "--out", interrupted, "--no-progress")
+    assert resumed.exit_code == 0, resumed.output
+    full = run_cli(*quick_args(reference, epochs))
+    assert full.exit_code == 0, full.output
+    assert_same_policy(reference, interrupted)
+    assert reproducible(read_rows(reference)) == reproducible(read_rows(interrupted))
+
+
+def test_init_from_a_run_folder_continues_its_policy(tmp_path):
+    base, cont = tmp_path / "base", tmp_path / "cont"
+    assert run_cli(*train_args(base, epochs=2, post="identity")).exit_code == 0
+    r = run_cli(*train_args(cont, "--init", base, epochs=1))
+    assert r.exit_code == 0, r.output
+    start = load_policy(base / "policy.npz")
+    after = load_policy(cont / "policy.npz")
+    assert after.stats.count == start.stats.count + 6 * 250  # the normaliser continued
+    assert not np.array_equal(after.W, start.W)
+    assert np.linalg.norm(after.W - start.W) < 1.0  # one step from the init, not from zero
+    LinearPolicy.zeros(11, 3, "Hopper").save(tmp_path / "hopper.npz")
+    bad = run_cli(*train_args(tmp_path / "x", "--init", tmp_path / "hopper.npz", epochs=1))
+    assert bad.exit_code == 2 and "Hopper" in bad.output
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--env", "Ant"], "HalfCheetah"),
+        (["--post", "box-count"], "unknown post-processor"),
+        (["--directions", "4", "--top", "5"], "b=5"),
+        (["--step-size", "-0.1"], "step size must be a positive number"),
+        (["--noise", "-1"], "exploration noise"),
+        (["--rollout-steps", "100", "--transient", "200"], "fewer than 2"),
+    ],
+)
+def test_bad_inputs_exit_2_with_a_clear_message(tmp_path, args, message):
+    base = ["train", "--env", "HalfCheetah", "--post", "lower-mesh", "--epochs", "1", "--out",
+            tmp_path / "run", "--no-progress"]  # fmt: skip
+    r = run_cli(*base, *args)
+    assert r.exit_code == 2, r.output
+    assert message in r.output and "lowdim: error:" in r.output
+
+
+def test_existing_runs_and_resume_mismatches_are_refused(tmp_path):
+    out = tmp_path / "run"
+    assert run_cli(*train_args(out, epochs=1, post="identity")).exit_code == 0
+    again = run_cli(*train_args(out, epochs=1, post="identity"))
+    assert again.exit_code == 2 and "--resume" in again.output
+    other = run_cli("train", "--resume", "--out", out, "--post", "madogram", "--no-progress")
+    assert other.exit_code == 2 and "post" in other.output
+    nothing = run_cli("train", "--resume", "--out", tmp_path / "none", "--no-progress")
+    assert nothing.exit_code == 2 and "holds no run" in nothing.output
+    longer = run_cli("train", "--resume", "--out", out, "--epochs", "2", "--no-progress")
+    assert longer.exit_code == 0 and len(read_rows(out)) == 2
+
+
+def test_divergence_stops_with_a_message_and_keeps_the_last_good_checkpoint(tmp_path):
+    # Rewards turn NaN once a weight exceeds 0.05: a few large steps get there.
+    env = LinearQuadratic(nsim=8, nan_after_norm=0.05)
+    ars = ARSConfig(step_size=0.02, noise=0.02, directions=4, top=2, rollout_steps=10)
+    config = TrainConfig(env="LQ", epochs=50, seed=0, ars=ars, checkpoint_every=1000)
+    with pytest.raises(TrainingDiverged, match=r"diverged in epoch (\d+).*last good checkpoint"):
+        train(config, tmp_path, env=env, rollout_fn=lq_rollout)
+    folder = RunFolder(tmp_path)
+    state = folder.load_checkpoint()
+    assert 1 <= state.epoch < 50
+    assert len(read_rows(tmp_path)) == state.epoch
+    assert np.all(np.isfinite(state.policy.W))
+    assert np.array_equal(load_policy(tmp_path / "policy.npz").W, state.policy.W)
+
+
+def test_lowdim_subprocess_environment_is_importable():
+    # The interrupt test runs the console script; it must be the one of this interpreter.
+    assert os.access(LOWDIM, os.X_OK)
