@@ -108,8 +108,8 @@ def dim_command(
             "skip": skip,
             "normalized": normalize,
             "variation_norm": variation_norm,
-            "box_sizes": mesh.box_sizes,
-            "mesh_sizes": mesh.mesh_sizes,
+            "box_sizes": mesh.box_sizes.tolist(),
+            "mesh_sizes": mesh.mesh_sizes.tolist(),
         }
     except ValueError as err:
         fail(str(err))
