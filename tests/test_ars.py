@@ -6,11 +6,11 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from test_ars_fakes import LinearQuadratic, lq_rollout
 
 from lowdim.ars import ARSConfig, TrainingDiverged, ars_epoch, epoch_rng
 from lowdim.policy import LinearPolicy, RunningStats
 from lowdim.postprocess import make_postprocessor
+from test_ars_fakes import LinearQuadratic, lq_rollout
 
 IDENTITY = make_postprocessor("identity")
 

@@ -128,5 +128,5 @@ def test_registry_plugs_in_new_post_processors_and_rejects_unknown_names():
         "lower-mesh",
         "upper-mesh",
     }
-    with pytest.raises(ValueError, match="unknown post-processor 'box'.*lower-mesh"):
+    with pytest.raises(ValueError, match=r"unknown post-processor 'box'.*lower-mesh"):
         make_postprocessor("box")

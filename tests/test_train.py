@@ -13,13 +13,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_ars_fakes import LinearQuadratic, lq_rollout
 from typer.testing import CliRunner
 
 from lowdim.ars import ARSConfig, TrainingDiverged
 from lowdim.cli import app
 from lowdim.policy import LinearPolicy, load_policy
 from lowdim.run import TIMING_FIELDS, RunFolder, TrainConfig, train
+from test_ars_fakes import LinearQuadratic, lq_rollout
 
 TINY = ["--directions", "3", "--top", "2", "--rollout-steps", "250", "--transient", "50"]
 LOWDIM = str(Path(sys.executable).with_name("lowdim"))
