@@ -71,7 +71,7 @@ def emit(result: Mapping[str, Any], as_json: bool, title: str | None = None) -> 
     table.add_column("value", justify="right")
     for key, value in result.items():
         if isinstance(value, float):
-            text = f"{value:.4g}"
+            text = f"{value:.6g}"
         elif isinstance(value, list | tuple) and len(value) > 8:
             text = f"[{len(value)} values]"
         else:
