@@ -149,7 +149,9 @@ class LinearPolicy:
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Actions for observations ``obs`` of shape (n_obs,) or (n, n_obs)."""
         z = self.normalize(obs)
-        return np.clip(z @ self.W.T + self.b, -1.0, 1.0)
+        # einsum as in lowdim.envs.rollout: the same summation order gives bit-identical actions,
+        # which matters because the locomotion tasks amplify a 1-ulp difference within steps.
+        return np.clip(np.einsum("ao,...o->...a", self.W, z) + self.b, -1.0, 1.0)
 
     def copy(self) -> LinearPolicy:
         return LinearPolicy(self.W.copy(), self.b.copy(), self.stats.copy(), self.env)
