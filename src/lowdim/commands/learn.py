@@ -292,7 +292,7 @@ def bench_learn(
     from lowdim.envs import BatchEnv
     from lowdim.evaluate import mean_return
     from lowdim.postprocess import make_postprocessor
-    from lowdim.run import TrainConfig, _cpu_count
+    from lowdim.run import TrainConfig, TrainingInterrupted, _cpu_count
     from lowdim.run import train as run_training
 
     name = _env_name(env)
@@ -307,7 +307,11 @@ def bench_learn(
     finals, policies = [], []
     for seed in range(seeds):
         config = TrainConfig(env=name, post="identity", epochs=epochs, seed=seed, ars=ars)
-        state = run_training(config, None, env=batch, threads=threads)
+        try:
+            state = run_training(config, None, env=batch, threads=threads)
+        except TrainingInterrupted as exc:
+            typer.echo(f"lowdim: {exc}", err=True)
+            raise typer.Exit(code=128 + exc.signum) from None
         ret = mean_return(state.policy, name, episodes=5, steps=1000, seed=10_000 + seed)
         finals.append(ret)
         policies.append(state.policy)
