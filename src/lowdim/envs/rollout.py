@@ -62,7 +62,8 @@ def rollout(
     the first ``return_steps`` (default ``steps``) steps. ``states[:, t]`` is the noise-free
     observation the policy acted on at step ``t``; rows after termination are NaN unless
     ``continue_after_termination``, with which terminated simulations keep stepping (the
-    authors' long rollouts did).
+    authors' long rollouts did). Action noise is added after the clip; MuJoCo clamps the noisy
+    action to the control range and the control cost is charged on it, as Gymnasium would.
     """
     P, n_act, n_obs = env.nsim, env.act_dim, env.obs_dim
     W = _policy_part(W, (P, n_act, n_obs), "W")
