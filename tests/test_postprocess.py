@@ -102,9 +102,14 @@ def test_result_does_not_depend_on_thread_count():
     post = make_postprocessor("lower-mesh")
     states = batch(*(circle(phase=k) + 0.02 * k * noise(seed=k) for k in range(6)))
     args = (np.arange(6.0), states, np.full(6, T), np.zeros(6, bool))
-    one, four = post(*args, threads=1), post(*args, threads=4)
+    one, four = post(*args, threads=1), post(*args, threads=4)  # worker processes
     np.testing.assert_array_equal(one.dims, four.dims)
     np.testing.assert_array_equal(one.returns, four.returns)
+
+    class Local(type(post)):  # cannot be pickled: measured on threads instead
+        name = "local"
+
+    np.testing.assert_array_equal(Local()(*args, threads=3).dims, one.dims)
 
 
 def test_registry_plugs_in_new_post_processors_and_rejects_unknown_names():

@@ -21,14 +21,21 @@ on the states the policy acted on, normalised with the policy's running mean/std
 
 A post-processor is a small object with a ``name``: subclass :class:`PostProcessor`, implement
 ``dimension`` for one rollout, and :func:`register` it; :func:`make_postprocessor` builds one by
-name. A batch of rollouts is measured on a thread pool (NumPy releases the GIL while it sorts,
-which is most of a mesh's cost); the result does not depend on the number of threads.
+name. With ``workers > 1`` a batch of rollouts is measured in parallel: on a pool of worker
+processes (a mesh dimension of a 1000-step rollout is many small NumPy calls, so threads would
+mostly wait for the GIL), or on threads where processes cannot start. Each rollout's ``D`` is a
+pure function of its states, so the result never depends on the number of workers.
 """
 
 from __future__ import annotations
 
+import itertools
+import multiprocessing
+import pickle
+import signal
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -74,13 +81,56 @@ class PostProcessor:
         if states is None:
             raise ValueError(f"the {self.name} post-processor needs the rollouts' states")
         jobs = [(states[i, : int(lengths[i])], bool(terminated[i])) for i in range(len(returns))]
-        if threads > 1 and len(jobs) > 1:
-            with ThreadPoolExecutor(max_workers=threads) as pool:
-                dims = list(pool.map(lambda job: self.dimension(*job), jobs))
-        else:
-            dims = [self.dimension(*job) for job in jobs]
+        workers = min(threads, len(jobs))
+        dims = _parallel_dimensions(self, jobs, workers) if workers > 1 else _dimensions(self, jobs)
         dims = np.asarray(dims, dtype=np.float64)
         return PostProcessed(returns / dims, dims)
+
+
+def _dimensions(post: PostProcessor, jobs: list[tuple[np.ndarray, bool]]) -> list[float]:
+    return [post.dimension(states, terminated) for states, terminated in jobs]
+
+
+_PROCESS_POOLS: dict[int, ProcessPoolExecutor] = {}
+
+
+def _ignore_interrupts() -> None:
+    # Ctrl-C reaches the whole process group; the training loop handles it, not the workers.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _process_pool(workers: int) -> ProcessPoolExecutor | None:
+    """A lasting pool of ``workers`` processes (forkserver: safe beside MuJoCo's threads)."""
+    if workers not in _PROCESS_POOLS:
+        try:
+            context = multiprocessing.get_context("forkserver")
+            _PROCESS_POOLS[workers] = ProcessPoolExecutor(
+                workers, mp_context=context, initializer=_ignore_interrupts
+            )
+        except (OSError, ValueError):
+            return None
+    return _PROCESS_POOLS[workers]
+
+
+def _parallel_dimensions(
+    post: PostProcessor, jobs: list[tuple[np.ndarray, bool]], workers: int
+) -> list[float]:
+    """``D`` of every job on ``workers`` processes, one contiguous slice each, in job order."""
+    bounds = [k * len(jobs) // workers for k in range(workers + 1)]
+    slices = [jobs[lo:hi] for lo, hi in itertools.pairwise(bounds)]
+    pool = _process_pool(workers)
+    if pool is not None:
+        try:
+            parts = list(pool.map(_dimensions, [post] * workers, slices))
+            return [d for part in parts for d in part]
+        except BrokenProcessPool:  # a worker died: start a fresh pool next time
+            _PROCESS_POOLS.pop(workers, None)
+            pool.shutdown(wait=False, cancel_futures=True)
+        except (pickle.PicklingError, AttributeError, TypeError):
+            pass  # e.g. a post-processor class defined inside a function: use threads
+    with ThreadPoolExecutor(max_workers=workers) as threads:
+        parts = list(threads.map(_dimensions, [post] * workers, slices))
+    return [d for part in parts for d in part]
 
 
 def _worst(states: np.ndarray) -> float:
