@@ -239,3 +239,24 @@ def test_bench_rollout_command():
     bad = runner.invoke(app, ["bench", "rollout", "--env", "Ant"])
     assert bad.exit_code == 2
     assert "HalfCheetah, Hopper, Walker2d" in bad.stderr
+
+
+def test_step_freezes_terminated_sims_until_reset():
+    env = BatchEnv("Hopper", 3, 2)
+    env.reset(np.random.default_rng(0))
+    actions = np.array([[1.0, -1.0, 1.0], [1.0, -1.0, 1.0], [0.0, 0.0, 0.0]])
+    for _ in range(300):
+        _, reward, terminated = env.step(actions)
+        if terminated[0]:
+            break
+    assert terminated[0] and not env.active[0]
+    frozen = env.qpos[0]
+    for _ in range(3):
+        _, reward, terminated = env.step(actions)
+        assert np.array_equal(env.qpos[0], frozen)
+        assert reward[0] == 0.0 and terminated[0]
+    assert env.active[2] and reward[2] != 0.0
+    with pytest.raises(ValueError, match="read-only"):
+        env.active[0] = True
+    env.reset(np.random.default_rng(0))
+    assert env.active.all()
