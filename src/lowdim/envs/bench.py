@@ -36,25 +36,38 @@ def benchmark_policies(spec: EnvSpec, n: int, seed: int = 0) -> tuple[np.ndarray
     return W, np.zeros((n, spec.act_dim)), np.zeros((n, spec.obs_dim)), np.ones((n, spec.obs_dim))
 
 
-def time_rollout(env: BatchEnv, policy: tuple[np.ndarray, ...], steps: int) -> tuple[float, Any]:
-    """(a): seconds of one :func:`rollout` call, and its result."""
-    start = time.perf_counter()
-    result = rollout(env, *policy, steps=steps, rng=np.random.default_rng(1))
-    return time.perf_counter() - start, result
+class Timer:
+    """Wall and process CPU seconds (all threads) of a ``with`` block: ``cpu / wall`` is the
+    number of cores the process actually got, which shows a busy machine."""
+
+    def __enter__(self) -> Timer:
+        self._wall, self._cpu = time.perf_counter(), time.process_time()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.wall = time.perf_counter() - self._wall
+        self.cpu = time.process_time() - self._cpu
 
 
-def time_raw(env: BatchEnv, W: np.ndarray, lengths: np.ndarray) -> float:
-    """(b): seconds of the minimal loop, stepping sim ``p`` for its first ``lengths[p]`` steps."""
+def time_rollout(env: BatchEnv, policy: tuple[np.ndarray, ...], steps: int) -> tuple[Timer, Any]:
+    """(a): timing of one :func:`rollout` call, and its result."""
+    with Timer() as timer:
+        result = rollout(env, *policy, steps=steps, rng=np.random.default_rng(1))
+    return timer, result
+
+
+def time_raw(env: BatchEnv, W: np.ndarray, lengths: np.ndarray) -> Timer:
+    """(b): timing of the minimal loop, stepping sim ``p`` for its first ``lengths[p]`` steps."""
     schedule = _active_schedule(lengths)
     env.reset(np.random.default_rng(1))  # the same initial states as (a)
     batch, nstep = env.batch, env.spec.frame_skip
     obs = raw_observation(env)
     ctrl, actions = batch.bind("ctrl"), np.zeros((env.nsim, env.act_dim))
-    start = time.perf_counter()
-    for ids in schedule:
-        np.clip(np.einsum("pao,po->pa", W, obs, out=actions), -1.0, 1.0, out=ctrl)
-        batch.step(ids, nstep=nstep)
-    return time.perf_counter() - start
+    with Timer() as timer:
+        for ids in schedule:
+            np.clip(np.einsum("pao,po->pa", W, obs, out=actions), -1.0, 1.0, out=ctrl)
+            batch.step(ids, nstep=nstep)
+    return timer
 
 
 def raw_observation(env: BatchEnv) -> np.ndarray:
@@ -79,8 +92,8 @@ def _active_schedule(lengths: np.ndarray) -> list[np.ndarray | None]:
     return schedule
 
 
-def time_gymnasium(spec: EnvSpec, policy: tuple[np.ndarray, ...], steps: int) -> tuple[float, int]:
-    """(c): seconds and env-steps of a plain Gymnasium v5 loop, one episode per policy."""
+def time_gymnasium(spec: EnvSpec, policy: tuple[np.ndarray, ...], steps: int) -> tuple[Timer, int]:
+    """(c): timing and env-steps of a plain Gymnasium v5 loop, one episode per policy."""
     import gymnasium as gym
 
     W, b, mean, std = policy
@@ -88,18 +101,18 @@ def time_gymnasium(spec: EnvSpec, policy: tuple[np.ndarray, ...], steps: int) ->
         warnings.simplefilter("ignore")
         with known_mujoco_warnings_dropped():
             env = gym.make(spec.gymnasium_id, max_episode_steps=steps)
-        n_steps, start = 0, time.perf_counter()
-        for p in range(len(W)):
-            obs, _ = env.reset(seed=p)
-            for _ in range(steps):
-                action = np.clip(W[p] @ ((obs - mean[p]) / std[p]) + b[p], -1.0, 1.0)
-                obs, _, terminated, truncated, _ = env.step(action)
-                n_steps += 1
-                if terminated or truncated:
-                    break
-        seconds = time.perf_counter() - start
+        n_steps = 0
+        with Timer() as timer:
+            for p in range(len(W)):
+                obs, _ = env.reset(seed=p)
+                for _ in range(steps):
+                    action = np.clip(W[p] @ ((obs - mean[p]) / std[p]) + b[p], -1.0, 1.0)
+                    obs, _, terminated, truncated, _ = env.step(action)
+                    n_steps += 1
+                    if terminated or truncated:
+                        break
         env.close()
-    return seconds, n_steps
+    return timer, n_steps
 
 
 def bench_rollout(
@@ -115,18 +128,19 @@ def bench_rollout(
     env = BatchEnv(spec.name, policies, threads)
     policy = benchmark_policies(spec, policies)
     load_before = os.getloadavg()[0]
-    best_rollout = best_raw = best_gym = float("inf")
+    runs: dict[str, list[Timer]] = {"rollout": [], "raw": [], "gymnasium": []}
     for _ in range(repeats):
-        seconds, result = time_rollout(env, policy, steps)
-        best_rollout = min(best_rollout, seconds)
-        best_raw = min(best_raw, time_raw(env, policy[0], result.lengths))
-        gym_seconds, gym_steps = time_gymnasium(
+        timer, result = time_rollout(env, policy, steps)
+        runs["rollout"].append(timer)
+        runs["raw"].append(time_raw(env, policy[0], result.lengths))
+        timer, gym_steps = time_gymnasium(
             spec, tuple(part[:gym_policies] for part in policy), steps
         )
-        best_gym = min(best_gym, gym_seconds)
-    rollout_rate = result.steps_taken / best_rollout
-    raw_rate = result.steps_taken / best_raw
-    gym_rate = gym_steps / best_gym
+        runs["gymnasium"].append(timer)
+    best = {name: min(timers, key=lambda t: t.wall) for name, timers in runs.items()}
+    rollout_rate = result.steps_taken / best["rollout"].wall
+    raw_rate = result.steps_taken / best["raw"].wall
+    gym_rate = gym_steps / best["gymnasium"].wall
     return {
         "env": spec.name,
         "policies": policies,
@@ -139,6 +153,11 @@ def bench_rollout(
         "gymnasium_steps_per_s": gym_rate,
         "rollout_over_raw": rollout_rate / raw_rate,
         "rollout_over_gymnasium": rollout_rate / gym_rate,
+        # cores the process got during the best runs: below `threads` means a busy machine
+        "rollout_cores_used": best["rollout"].cpu / best["rollout"].wall,
+        "raw_cores_used": best["raw"].cpu / best["raw"].wall,
+        "rollout_steps_per_cpu_s": result.steps_taken / max(best["rollout"].cpu, 1e-9),
+        "gymnasium_steps_per_cpu_s": gym_steps / max(best["gymnasium"].cpu, 1e-9),
         "repeats": repeats,
         "cpu_count": os.cpu_count(),
         "load_average_before": load_before,
