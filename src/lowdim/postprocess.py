@@ -100,16 +100,33 @@ def _ignore_interrupts() -> None:
 
 
 def _process_pool(workers: int) -> ProcessPoolExecutor | None:
-    """A lasting pool of ``workers`` processes (forkserver: safe beside MuJoCo's threads)."""
+    """A lasting pool of ``workers`` processes, forked (None where fork is unavailable).
+
+    Fork, not spawn: a spawned worker re-imports the user's ``__main__`` script, which breaks
+    scripts without an ``if __name__ == "__main__"`` guard. The workers only run NumPy code, and
+    :func:`start_workers` lets callers fork them before any simulation thread exists.
+    """
     if workers not in _PROCESS_POOLS:
-        try:
-            context = multiprocessing.get_context("forkserver")
-            _PROCESS_POOLS[workers] = ProcessPoolExecutor(
-                workers, mp_context=context, initializer=_ignore_interrupts
-            )
-        except (OSError, ValueError):
+        if "fork" not in multiprocessing.get_all_start_methods():
             return None
+        try:
+            pool = ProcessPoolExecutor(
+                workers,
+                mp_context=multiprocessing.get_context("fork"),
+                initializer=_ignore_interrupts,
+            )
+            list(pool.map(abs, range(workers)))  # fork every worker now
+        except (OSError, ValueError, BrokenProcessPool):
+            return None
+        _PROCESS_POOLS[workers] = pool
     return _PROCESS_POOLS[workers]
+
+
+def start_workers(workers: int) -> None:
+    """Fork the worker processes of ``workers``-way post-processing now (before simulation
+    threads start); later calls with ``threads=workers`` reuse them."""
+    if workers > 1:
+        _process_pool(workers)
 
 
 def _parallel_dimensions(

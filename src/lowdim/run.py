@@ -44,7 +44,7 @@ from lowdim.ars import (
     prepare_postprocessor,
 )
 from lowdim.policy import LinearPolicy, RunningStats, load_policy
-from lowdim.postprocess import make_postprocessor
+from lowdim.postprocess import make_postprocessor, start_workers
 
 METRIC_FIELDS = [
     "epoch",
@@ -275,10 +275,12 @@ def train(
         raise ValueError(f"checkpoint_every must be >= 1, got {config.checkpoint_every}")
     post = prepare_postprocessor(make_postprocessor(config.post), config.ars)
     folder = RunFolder(out) if out is not None else None
+    post_threads = threads if threads is not None else _cpu_count()
+    if post.needs_states:
+        start_workers(post_threads)  # fork the dimension workers before simulation threads
     if env is None:
         env = env_factory(config.env, 2 * config.ars.directions, threads)
     n_obs, n_act = env_dims(env)
-    post_threads = threads if threads is not None else _cpu_count()
 
     if resume and folder is not None and folder.checkpoint_path.is_file():
         state = folder.load_checkpoint()

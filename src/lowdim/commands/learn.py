@@ -291,7 +291,7 @@ def bench_learn(
     from lowdim.ars import ARSConfig, ars_epoch, epoch_rng, prepare_postprocessor
     from lowdim.envs import BatchEnv
     from lowdim.evaluate import mean_return
-    from lowdim.postprocess import make_postprocessor
+    from lowdim.postprocess import make_postprocessor, start_workers
     from lowdim.run import TrainConfig, TrainingInterrupted, _cpu_count
     from lowdim.run import train as run_training
 
@@ -302,6 +302,7 @@ def bench_learn(
         fail(str(exc))
     if epochs < 1 or seeds < 1 or timing_epochs < 1:
         fail("--epochs, --seeds and --timing-epochs must be >= 1")
+    start_workers(threads or _cpu_count())  # fork the dimension workers before MuJoCo's threads
     batch = BatchEnv(name, 2 * directions, nthread=threads)
     started = time.perf_counter()
     finals, policies = [], []
