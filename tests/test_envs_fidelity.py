@@ -220,3 +220,58 @@ def test_reset_noise_distribution(name):
     assert np.abs(dv.mean(axis=0)).max() < 4 * dv.std() / np.sqrt(n)
     # every simulation's draw differs (no shared noise)
     assert len(np.unique(dq[:, 0])) == n
+
+
+# One edit of Gymnasium's reset state per case: (qpos or qvel, index, added value) and the
+# health checks it fails after one zero-action step (empty: still healthy).
+HEALTH_CASES = {
+    "Hopper": [
+        ("qvel", 5, 50.0, set()),
+        ("qpos", 1, -0.6, {"z_low"}),
+        ("qpos", 2, 0.21, {"angle_high"}),
+        ("qpos", 2, -0.21, {"angle_low"}),
+        ("qvel", 5, 300.0, {"state_high"}),  # the unclipped qvel: the observation shows 10
+        ("qvel", 5, -300.0, {"state_low"}),
+    ],
+    "Walker2d": [
+        ("qvel", 5, 50.0, set()),
+        ("qpos", 1, -0.5, {"z_low"}),
+        ("qpos", 1, 0.8, {"z_high"}),
+        ("qpos", 2, 1.1, {"angle_high"}),
+        ("qpos", 2, -1.1, {"angle_low"}),
+    ],
+}
+
+
+def failed_health_checks(env) -> set[str]:
+    """Which of Gymnasium's health checks the env's current state fails."""
+    z, angle = env.data.qpos[1:3]
+    (z_lo, z_hi), (a_lo, a_hi) = env._healthy_z_range, env._healthy_angle_range
+    failed = {"z_low": not z > z_lo, "z_high": not z < z_hi}
+    failed |= {"angle_low": not angle > a_lo, "angle_high": not angle < a_hi}
+    if hasattr(env, "_healthy_state_range"):
+        lo, hi = env._healthy_state_range
+        state = env.state_vector()[2:]
+        failed |= {"state_low": not (state > lo).all(), "state_high": not (state < hi).all()}
+    return {check for check, fails in failed.items() if fails}
+
+
+@pytest.mark.parametrize("name", list(HEALTH_CASES))
+def test_each_health_check_terminates_as_in_gymnasium(name):
+    """States that fail exactly one of Gymnasium's health checks (z, angle, Hopper's state
+    range, each bound) terminate here too, with the same reward; the others do not."""
+    cases = HEALTH_CASES[name]
+    envs, qpos, qvel = gym_envs(name, len(cases))
+    for i, (field, index, delta, _) in enumerate(cases):
+        (qpos if field == "qpos" else qvel)[i, index] += delta
+    batch = BatchEnv(name, len(cases), 2)
+    batch.set_state(qpos, qvel)
+    actions = np.zeros((len(cases), batch.act_dim))
+    _, reward, terminated = batch.step(actions)
+    for i, env in enumerate(envs):
+        env.set_state(qpos[i], qvel[i])
+        _, g_reward, g_terminated = gym_step(env, actions[i])
+        assert failed_health_checks(env) == cases[i][3], cases[i]  # the case isolates its check
+        assert terminated[i] == g_terminated == bool(cases[i][3]), cases[i]
+        assert abs(reward[i] - g_reward) <= TOL, cases[i]
+    assert np.array_equal(batch.active, ~terminated)
