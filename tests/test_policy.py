@@ -89,3 +89,20 @@ def test_wrong_environment_and_shapes_are_named(tmp_path):
     np.savez(tmp_path / "other.npz", x=np.zeros(3))
     with pytest.raises(ValueError, match="needs W, b, mean, std"):
         load_policy(tmp_path / "other.npz")
+
+
+def test_unusable_weights_are_refused_with_a_message(tmp_path):
+    # Found in review: a 1-D W crashed with IndexError, and a NaN policy passed as --init only
+    # failed inside the first epoch, after the run folder had been written.
+    good = {"b": np.zeros(3), "mean": np.zeros(11), "std": np.ones(11), "env": np.array("Hopper")}
+    np.savez(tmp_path / "vector.npz", W=np.zeros(3), **good)
+    with pytest.raises(ValueError, match=r"W must be a matrix .*\(3,\)"):
+        load_policy(tmp_path / "vector.npz")
+    np.savez(tmp_path / "text.npz", W=np.full((3, 11), "x"), **good)
+    with pytest.raises(ValueError, match="W is not a numeric array"):
+        load_policy(tmp_path / "text.npz")
+    W = np.zeros((3, 11))
+    W[1, 2] = np.nan
+    np.savez(tmp_path / "nan.npz", W=W, **good)
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        load_policy(tmp_path / "nan.npz", env="Hopper")

@@ -184,6 +184,17 @@ def _stats_from_mean_std(mean: np.ndarray, std: np.ndarray, count: float) -> Run
     return RunningStats(mean.size, floor, count, mean, std**2 * count)
 
 
+def _weights(value: object, path: Path) -> np.ndarray:
+    """The policy matrix ``W`` of a file, or an error saying why it cannot be one."""
+    try:
+        W = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"policy {str(path)!r}: W is not a numeric array") from None
+    if W.ndim != 2:
+        raise ValueError(f"policy {str(path)!r}: W must be a matrix (n_act, n_obs), got {W.shape}")
+    return W
+
+
 def load_policy(
     path: str | os.PathLike[str],
     *,
@@ -206,7 +217,7 @@ def load_policy(
     except Exception as exc:
         raise ValueError(f"{str(path)!r} is not a readable .npz policy file ({exc})") from exc
     if {"W", "mean", "std"} <= keys:
-        W = np.asarray(data["W"], dtype=np.float64)
+        W = _weights(data["W"], path)
         b = np.asarray(data["b"], dtype=np.float64) if "b" in keys else np.zeros(W.shape[0])
         saved_env = str(data["env"]) if "env" in keys else ""
         if "m2" in keys and "count" in keys:
@@ -223,7 +234,7 @@ def load_policy(
                 f"{str(path)!r} holds one array of shape {packed.shape}; a lin_policy_plus.npz "
                 "holds an object array [M, mean, std]"
             )
-        W = np.asarray(packed[0], dtype=np.float64)
+        W = _weights(packed[0], path)
         b = np.zeros(W.shape[0])
         stats = _stats_from_mean_std(packed[1], packed[2], 1.0)
         saved_env = ""
@@ -249,6 +260,8 @@ def load_policy(
         raise ValueError(
             f"policy {str(path)!r}: W has shape {W.shape} but mean/std have {stats.dim} entries"
         )
+    if not (np.isfinite(W).all() and np.isfinite(b).all() and np.isfinite(stats.mean).all()):
+        raise ValueError(f"policy {str(path)!r} holds NaN or infinite weights or mean")
     if shape is not None and tuple(W.shape) != tuple(shape):
         raise ValueError(
             f"policy {str(path)!r} has W of shape {W.shape} (n_act, n_obs) but the environment "
