@@ -184,3 +184,19 @@ def test_divergence_stops_with_a_message_and_keeps_the_last_good_checkpoint(tmp_
 def test_lowdim_subprocess_environment_is_importable():
     # The interrupt test runs the console script; it must be the one of this interpreter.
     assert os.access(LOWDIM, os.X_OK)
+
+
+def test_unusable_out_folders_exit_2_without_a_traceback(tmp_path):
+    # Found in review: these raised FileExistsError, JSONDecodeError and ValueError tracebacks.
+    (tmp_path / "file").write_text("not a folder")
+    r = run_cli(*quick_args(tmp_path / "file", 1))
+    assert r.exit_code == 2 and "is a file" in r.output
+    out = tmp_path / "run"
+    assert run_cli(*quick_args(out, 2)).exit_code == 0
+    rows = (out / "metrics.csv").read_text().splitlines()
+    (out / "metrics.csv").write_text("\n".join(rows[:2]) + "\n")  # one row, checkpoint at 2
+    r = run_cli("train", "--resume", "--out", out, "--no-progress")
+    assert r.exit_code == 2 and "damaged" in r.output, r.output
+    (out / "config.json").write_text("{not json")
+    r = run_cli("train", "--resume", "--out", out, "--no-progress")
+    assert r.exit_code == 2 and "config.json is damaged" in r.output, r.output

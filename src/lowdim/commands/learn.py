@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import statistics
 import time
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -113,6 +114,8 @@ def train(
     from lowdim.run import train as run_training
 
     folder = RunFolder(out)
+    if out.exists() and not out.is_dir():
+        fail(f"--out {str(out)!r} is a file; pass a folder for the run")
     ars_given = {
         "step_size": step_size,
         "noise": noise,
@@ -128,7 +131,10 @@ def train(
             fail(
                 f"--resume: {str(out)!r} holds no run (no config.json); start one without --resume"
             )
-        config = folder.read_config()
+        try:
+            config = folder.read_config()
+        except (ValueError, TypeError) as exc:  # bad JSON, unknown hyper-parameter names
+            fail(f"--resume: {folder.config_path} is damaged ({exc})")
         given = {"env": env and _env_name(env), "post": post and _check_post(post), "seed": seed}
         given.update({f"ars.{k}": v for k, v in ars_given.items()})
         for key, value in given.items():
@@ -165,7 +171,12 @@ def train(
         fail(f"--checkpoint-every must be >= 1, got {config.checkpoint_every}")
     if threads is not None and threads < 1:
         fail(f"--threads must be >= 1, got {threads}")
-    done = folder.load_checkpoint().epoch if resume and folder.checkpoint_path.is_file() else 0
+    done = 0
+    if resume and folder.checkpoint_path.is_file():
+        try:
+            done = folder.load_checkpoint().epoch
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
+            fail(f"--resume: cannot continue the run in {str(out)!r}: {exc}")
     try:
         with _EpochProgress(config.epochs, done, progress) as bar:
             state = run_training(config, out, resume=resume, threads=threads, on_epoch=bar)
