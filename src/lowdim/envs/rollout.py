@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lowdim.envs.batch_env import BatchEnv, _generator
+from lowdim.envs.batch_env import BatchEnv, _generator, _positive_int
 from lowdim.envs.disturbances import Push, Pusher, add_gaussian
 
 
@@ -72,8 +72,8 @@ def rollout(
     std = _policy_part(std, (P, n_obs), "std")
     if not (std > 0).all():
         raise ValueError("std must be > 0 everywhere (it divides the observation)")
-    steps = _count(steps, "steps")
-    return_steps = steps if return_steps is None else _count(return_steps, "return_steps")
+    steps = _positive_int(steps, "steps")
+    return_steps = steps if return_steps is None else _positive_int(return_steps, "return_steps")
     action_std, obs_std = _noise_std(action_std, "action_std"), _noise_std(obs_std, "obs_std")
     rng = _generator(rng)
     if (init_qpos is None) != (init_qvel is None):
@@ -141,12 +141,6 @@ def _policy_part(value: np.ndarray, shape: tuple[int, ...], what: str) -> np.nda
     if not np.isfinite(array).all():
         raise ValueError(f"{what} contains NaN or inf")
     return np.ascontiguousarray(np.broadcast_to(array, shape))
-
-
-def _count(value: object, what: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-        raise ValueError(f"{what} must be a positive integer, got {value!r}")
-    return int(value)
 
 
 def _noise_std(value: float, what: str) -> float:
