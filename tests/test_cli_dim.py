@@ -102,6 +102,17 @@ def test_bad_files_exit_2_with_one_line(tmp_path):
         assert result.stdout == "", name
 
 
+def test_too_few_states_say_how_many_are_needed(tmp_path):
+    for rows, message in ((0, "is empty"), (1, "has 1 state;"), (2, "has 2 states;")):
+        np.save(tmp_path / f"{rows}.npy", np.ones((rows, 2)))
+        result = run("dim", tmp_path / f"{rows}.npy")
+        assert result.exit_code == 2
+        assert message in result.stderr and "need at least 3 states" in result.stderr, rows
+    np.save(tmp_path / "5.npy", np.ones((5, 2)))
+    result = run("dim", tmp_path / "5.npy", "--skip", 3)
+    assert result.exit_code == 2 and "2 states after --skip 3; need at least 3" in result.stderr
+
+
 def test_bad_options_exit_2(tmp_path, circle_states):
     path = tmp_path / "traj.npy"
     np.save(path, circle_states)

@@ -91,10 +91,9 @@ def dim_command(
     if variation_norm not in _VARIATION_NORMS:
         fail(f"--variation-norm must be 'euclidean' or 'authors', got {variation_norm!r}")
     try:
-        states = as_trajectory(load_trajectory(file), min_states=1, name=str(file))[skip:]
+        states = as_trajectory(load_trajectory(file), min_states=3, name=str(file))[skip:]
         if states.shape[0] < 3:
-            after = f" after --skip {skip}" if skip else ""
-            fail(f"{file} has {states.shape[0]} states{after}; need at least 3 states")
+            fail(f"{file} has {states.shape[0]} states after --skip {skip}; need at least 3")
         if normalize:
             states = zscore(states)
         mesh = mesh_dimension(states)
