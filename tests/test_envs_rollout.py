@@ -241,6 +241,14 @@ def test_bench_rollout_command():
     assert "HalfCheetah, Hopper, Walker2d" in bad.stderr
 
 
+def test_default_threads_are_the_cores_this_process_may_use(monkeypatch):
+    # A cluster job pinned to 1 core of a big node: os.cpu_count() counts the node.
+    monkeypatch.setattr("os.sched_getaffinity", lambda pid: {3}, raising=False)
+    monkeypatch.setattr("os.cpu_count", lambda: 64)
+    assert BatchEnv("Hopper", 2).nthread == 1
+    assert BatchEnv("Hopper", 2, nthread=3).nthread == 3
+
+
 def test_step_freezes_terminated_sims_until_reset():
     env = BatchEnv("Hopper", 3, 2)
     env.reset(np.random.default_rng(0))

@@ -29,8 +29,9 @@ from lowdim.envs.specs import EnvSpec, env_spec, load_model
 class BatchEnv:
     """``nsim`` simulations of one task (Gymnasium v5 semantics) on ``nthread`` threads.
 
-    ``nthread=None`` uses ``os.cpu_count()``; results do not depend on it. Arrays returned by
-    :meth:`reset`, :meth:`set_state` and :meth:`step` are fresh copies.
+    ``nthread=None`` uses every core this process may run on (its CPU affinity, which a cluster
+    scheduler narrows; ``os.cpu_count()`` would count the whole node); results do not depend on
+    it. Arrays returned by :meth:`reset`, :meth:`set_state` and :meth:`step` are fresh copies.
     """
 
     def __init__(self, name: str, nsim: int, nthread: int | None = None) -> None:
@@ -38,7 +39,7 @@ class BatchEnv:
 
         spec = env_spec(name)
         nsim = _positive_int(nsim, "nsim")
-        nthread = _positive_int(os.cpu_count() or 1 if nthread is None else nthread, "nthread")
+        nthread = _positive_int(available_cores() if nthread is None else nthread, "nthread")
         model = load_model(spec)
         self.spec: EnvSpec = spec
         self.model = model
@@ -251,6 +252,13 @@ class BatchEnv:
                 np.greater(values, lo, out=above)
                 above &= np.less(values, hi, out=below)
                 healthy &= np.all(above, axis=1, out=flags)
+
+
+def available_cores() -> int:
+    """Cores this process may run on: its CPU affinity where the OS has one, else all."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
 
 
 def _positive_int(value: object, what: str) -> int:
