@@ -2,16 +2,22 @@
 
 from __future__ import annotations
 
+import signal
+import threading
+
 import numpy as np
 import pytest
 
 from lowdim.dims import madogram, mesh_dimension, variogram
 from lowdim.postprocess import (
+    _PROCESS_POOLS,
     POSTPROCESSORS,
     PostProcessor,
+    _process_pool,
     make_postprocessor,
     postprocessor_names,
     register,
+    start_workers,
 )
 
 N_OBS = 6
@@ -135,3 +141,48 @@ def test_registry_plugs_in_new_post_processors_and_rejects_unknown_names():
     }
     with pytest.raises(ValueError, match=r"unknown post-processor 'box'.*lower-mesh"):
         make_postprocessor("box")
+
+
+def _jobs(k):
+    states = batch(*(circle(phase=j) + 0.02 * j * noise(seed=j) for j in range(k)))
+    return np.arange(float(k)), states, np.full(k, T), np.zeros(k, bool)
+
+
+def test_fewer_rollouts_than_workers_reuse_the_started_pool():
+    # Found in review: 3 rollouts with threads=4 forked a second pool of 3 mid-training
+    # (after MuJoCo's threads and the SIGTERM handler existed) instead of using the 4 started.
+    rollouts = 1 + max(_PROCESS_POOLS, default=1)  # no pool of this size was started
+    start_workers(rollouts + 1)
+    pools = dict(_PROCESS_POOLS)
+    post = make_postprocessor("lower-mesh")
+    out = post(*_jobs(rollouts), threads=rollouts + 1)
+    assert _PROCESS_POOLS == pools
+    np.testing.assert_array_equal(out.dims, post(*_jobs(rollouts), threads=1).dims)
+
+
+def test_no_fork_while_another_python_thread_runs():
+    size = 1 + max(_PROCESS_POOLS, default=1)  # bigger than every started pool
+    post = make_postprocessor("lower-mesh")
+    stop = threading.Event()
+    other = threading.Thread(target=stop.wait)  # e.g. a progress bar's refresh thread
+    other.start()
+    try:
+        pools = dict(_PROCESS_POOLS)
+        out = post(*_jobs(size), threads=size)
+        assert _PROCESS_POOLS == pools  # measured on threads
+    finally:
+        stop.set()
+        other.join()
+    np.testing.assert_array_equal(out.dims, post(*_jobs(size), threads=1).dims)
+
+
+def test_workers_forked_under_a_sigterm_handler_die_on_sigterm():
+    size = 1 + max(_PROCESS_POOLS, default=1)
+    previous = signal.signal(signal.SIGTERM, lambda *_: None)  # like the training loop's guard
+    try:
+        pool = _process_pool(size)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert pool is not None
+    assert pool.submit(signal.getsignal, signal.SIGTERM).result() == signal.SIG_DFL
+    assert pool.submit(signal.getsignal, signal.SIGINT).result() == signal.SIG_IGN

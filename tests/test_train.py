@@ -200,3 +200,14 @@ def test_unusable_out_folders_exit_2_without_a_traceback(tmp_path):
     (out / "config.json").write_text("{not json")
     r = run_cli("train", "--resume", "--out", out, "--no-progress")
     assert r.exit_code == 2 and "config.json is damaged" in r.output, r.output
+
+
+def test_progress_bar_starts_no_thread():
+    # A refresh thread would make forking the dimension workers unsafe (lowdim.postprocess).
+    import threading
+
+    from lowdim.commands.learn import _EpochProgress
+
+    before = set(threading.enumerate())
+    with _EpochProgress(3, 0, True):
+        assert set(threading.enumerate()) == before

@@ -23,8 +23,10 @@ A post-processor is a small object with a ``name``: subclass :class:`PostProcess
 ``dimension`` for one rollout, and :func:`register` it; :func:`make_postprocessor` builds one by
 name. With ``workers > 1`` a batch of rollouts is measured in parallel: on a pool of worker
 processes (a mesh dimension of a 1000-step rollout is many small NumPy calls, so threads would
-mostly wait for the GIL), or on threads where processes cannot start. Each rollout's ``D`` is a
-pure function of its states, so the result never depends on the number of workers.
+mostly wait for the GIL), or on threads where processes cannot be forked safely (another Python
+thread is running: a progress bar, Ray, Jupyter). Call :func:`start_workers` early to fork them
+while the process is still single-threaded. Each rollout's ``D`` is a pure function of its
+states, so the result never depends on the number or kind of workers.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ import itertools
 import multiprocessing
 import pickle
 import signal
+import threading
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -92,39 +95,57 @@ def _dimensions(post: PostProcessor, jobs: list[tuple[np.ndarray, bool]]) -> lis
 
 
 _PROCESS_POOLS: dict[int, ProcessPoolExecutor] = {}
+"""Started pools by size; they last until the interpreter exits (concurrent.futures joins them)."""
+_POOL_THREADS: set[threading.Thread] = set()
+"""The Python threads our pools run (their manager and queue feeder): no reason not to fork."""
 
 
-def _ignore_interrupts() -> None:
+def _init_worker() -> None:
     # Ctrl-C reaches the whole process group; the training loop handles it, not the workers.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # A worker forked while the training loop's SIGTERM handler was installed would run it.
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def _fork_is_safe() -> bool:
+    """Fork only from a process with no other Python thread: one that holds a lock at the fork
+    (a progress bar writing to stderr, Ray's or Jupyter's service threads) leaves it locked
+    forever in the child, which can hang the worker and the training that waits on it. Native
+    threads (MuJoCo's, OpenBLAS's) hold no Python lock, and glibc and OpenBLAS handle fork."""
+    others = set(threading.enumerate()) - _POOL_THREADS - {threading.main_thread()}
+    return "fork" in multiprocessing.get_all_start_methods() and not others
 
 
 def _process_pool(workers: int) -> ProcessPoolExecutor | None:
-    """A lasting pool of ``workers`` processes, forked (None where fork is unavailable).
+    """A lasting pool of at least ``workers`` processes (None: use threads instead).
 
-    Fork, not spawn: a spawned worker re-imports the user's ``__main__`` script, which breaks
-    scripts without an ``if __name__ == "__main__"`` guard. The workers only run NumPy code, and
-    :func:`start_workers` lets callers fork them before any simulation thread exists.
+    A started pool that is large enough is reused; a new one is forked only where
+    :func:`_fork_is_safe`. Fork, not spawn: a spawned worker re-imports the user's ``__main__``
+    script, which breaks scripts without an ``if __name__ == "__main__"`` guard. The workers only
+    run NumPy code, and :func:`start_workers` lets callers fork them early.
     """
-    if workers not in _PROCESS_POOLS:
-        if "fork" not in multiprocessing.get_all_start_methods():
-            return None
-        try:
-            pool = ProcessPoolExecutor(
-                workers,
-                mp_context=multiprocessing.get_context("fork"),
-                initializer=_ignore_interrupts,
-            )
-            list(pool.map(abs, range(workers)))  # fork every worker now
-        except (OSError, ValueError, BrokenProcessPool):
-            return None
-        _PROCESS_POOLS[workers] = pool
-    return _PROCESS_POOLS[workers]
+    large_enough = [size for size in _PROCESS_POOLS if size >= workers]
+    if large_enough:
+        return _PROCESS_POOLS[min(large_enough)]
+    if not _fork_is_safe():
+        return None
+    before = set(threading.enumerate())
+    try:
+        pool = ProcessPoolExecutor(
+            workers, mp_context=multiprocessing.get_context("fork"), initializer=_init_worker
+        )
+        list(pool.map(abs, range(workers)))  # fork every worker now
+    except (OSError, ValueError, BrokenProcessPool):
+        return None
+    finally:
+        _POOL_THREADS.update(set(threading.enumerate()) - before)
+    _PROCESS_POOLS[workers] = pool
+    return pool
 
 
 def start_workers(workers: int) -> None:
-    """Fork the worker processes of ``workers``-way post-processing now (before simulation
-    threads start); later calls with ``threads=workers`` reuse them."""
+    """Fork the worker processes of ``workers``-way post-processing now, before simulation
+    threads or a progress bar start; later calls with ``threads <= workers`` reuse them."""
     if workers > 1:
         _process_pool(workers)
 
@@ -141,7 +162,8 @@ def _parallel_dimensions(
             parts = list(pool.map(_dimensions, [post] * workers, slices))
             return [d for part in parts for d in part]
         except BrokenProcessPool:  # a worker died: start a fresh pool next time
-            _PROCESS_POOLS.pop(workers, None)
+            for size in [size for size, p in _PROCESS_POOLS.items() if p is pool]:
+                del _PROCESS_POOLS[size]
             pool.shutdown(wait=False, cancel_futures=True)
         except (pickle.PicklingError, AttributeError, TypeError):
             pass  # e.g. a post-processor class defined inside a function: use threads

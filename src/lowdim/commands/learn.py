@@ -58,6 +58,9 @@ class _EpochProgress:
             TextColumn("{task.fields[sps]} steps/s"),
             console=stderr,
             disable=not enabled,
+            # No refresh thread: the dimension workers are forked once training starts, and a
+            # thread writing to stderr at that moment could leave a worker locked for ever.
+            auto_refresh=False,
         )
         self.task = self.progress.add_task(
             "train", total=total, completed=done, ret="-", post="-", dim="-", sps="-"
@@ -78,6 +81,7 @@ class _EpochProgress:
             post=f"{row['post_return_mean']:.1f}",
             dim=f"{row['dim_mean']:.2f}",
             sps=f"{row['steps_per_s']:.0f}",
+            refresh=True,
         )
 
 
