@@ -126,6 +126,7 @@ def evaluate_policy(
 ) -> Evaluation:
     """Run ``episodes`` rollouts of ``steps`` steps in one batch and measure them (see module)."""
     from lowdim.envs import BatchEnv, canonical_env_name, rollout
+    from lowdim.envs.batch_env import available_cores
 
     name = canonical_env_name(env)
     if episodes < 1:
@@ -160,7 +161,7 @@ def evaluate_policy(
     )
     normalized = policy.normalize(result.states)
     trajectories = [normalized[i, transient : int(_valid(result, i))] for i in range(episodes)]
-    workers = max(1, min(episodes, threads or _default_threads()))
+    workers = max(1, min(episodes, threads or available_cores()))
     with ThreadPoolExecutor(max_workers=workers) as pool:
         dims = np.array(
             list(
@@ -199,12 +200,6 @@ def _valid(result: Any, i: int) -> int:
     states = result.states[i]
     finite = np.isfinite(states).all(axis=1)
     return len(states) if finite.all() else int(np.argmin(finite))
-
-
-def _default_threads() -> int:
-    import os
-
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def mean_return(

@@ -275,7 +275,9 @@ def train(
         raise ValueError(f"checkpoint_every must be >= 1, got {config.checkpoint_every}")
     post = prepare_postprocessor(make_postprocessor(config.post), config.ars)
     folder = RunFolder(out) if out is not None else None
-    post_threads = threads if threads is not None else _cpu_count()
+    from lowdim.envs.batch_env import available_cores
+
+    post_threads = threads if threads is not None else available_cores()
     if post.needs_states:
         start_workers(post_threads)  # fork the dimension workers before simulation threads
     if env is None:
@@ -362,9 +364,3 @@ def _advance(
     row.update(full)
     new.metrics = [*state.metrics, full]
     return new
-
-
-def _cpu_count() -> int:
-    import os
-
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1

@@ -305,9 +305,10 @@ def bench_learn(
     """Learning quality (final returns, paper hyper-parameters) and lower-mesh epoch cost."""
     from lowdim.ars import ARSConfig, ars_epoch, epoch_rng, prepare_postprocessor
     from lowdim.envs import BatchEnv
+    from lowdim.envs.batch_env import available_cores
     from lowdim.evaluate import mean_return
     from lowdim.postprocess import make_postprocessor, start_workers
-    from lowdim.run import TrainConfig, TrainingInterrupted, _cpu_count
+    from lowdim.run import TrainConfig, TrainingInterrupted
     from lowdim.run import train as run_training
 
     name = _env_name(env)
@@ -317,7 +318,7 @@ def bench_learn(
         fail(str(exc))
     if epochs < 1 or seeds < 1 or timing_epochs < 1:
         fail("--epochs, --seeds and --timing-epochs must be >= 1")
-    start_workers(threads or _cpu_count())  # fork the dimension workers before MuJoCo's threads
+    start_workers(threads or available_cores())  # fork the dimension workers before MuJoCo's
     batch = BatchEnv(name, 2 * directions, nthread=threads)
     started = time.perf_counter()
     finals, policies = [], []
@@ -344,7 +345,7 @@ def bench_learn(
         p: prepare_postprocessor(make_postprocessor(p), ars) for p in ("identity", "lower-mesh")
     }
     times: dict[str, list[float]] = {p: [] for p in posts}
-    post_threads = threads or _cpu_count()
+    post_threads = threads or available_cores()
     for k in range(timing_epochs):
         for p, post in posts.items():
             t0 = time.perf_counter()
