@@ -1,17 +1,20 @@
 """``lowdim demo``: the paper's idea end to end in about a minute, written up as a report.
 
-The embedded default (:data:`DEMO`) is the paper's protocol in miniature on HalfCheetah:
+The embedded default (:data:`DEMO`) is the paper's mesh protocol in miniature on HalfCheetah
+(Section 3.4: the mesh post-processors continue from a working identity policy):
 
-1. train a policy with plain ARS (the identity post-processor) from zero;
-2. continue it with the lower-mesh-dimension post-processor (Section 3.1), as the paper does
-   for the mesh post-processors (Section 3.4);
+1. start from the embedded identity policy, ``data/halfcheetah-identity-seed0.npz``: exactly
+   what ``lowdim train --env HalfCheetah --post identity --epochs 100 --seed 0`` produces
+   (plain ARS with the paper's hyper-parameters; training is deterministic);
+2. continue it for a few epochs with the lower-mesh-dimension post-processor (Section 3.1);
 3. evaluate both policies on long noiseless rollouts: return, lower/upper mesh dimension,
    madogram and variogram;
 4. write ``report.md`` (+ ``report.json``), the mesh-size curves of both policies and the
    training curve into ``--out``.
 
-Numbers from so few epochs and directions are a smoke test of the pipeline, not the paper's
-results; ``lowdim train`` and ``lowdim evaluate`` with their defaults are the real thing.
+Few epochs with few directions make this a demonstration, not the paper's statistics (10
+seeds, 250 epochs of N = 50); ``lowdim train`` and ``lowdim evaluate`` with their defaults are
+the real thing.
 """
 
 from __future__ import annotations
@@ -28,33 +31,43 @@ from lowdim.commands._common import app, emit, fail, stderr
 DEMO: dict[str, Any] = {
     "env": "HalfCheetah",
     "seed": 0,
-    "identity_epochs": 30,
-    "mesh_epochs": 15,
-    "directions": 8,
-    "top": 4,
+    "start_policy": "halfcheetah-identity-seed0.npz",
+    "mesh_epochs": 20,
+    "directions": 16,
+    "top": 8,
     "eval_episodes": 3,
     "eval_steps": 5000,
 }
-"""The embedded default experiment (small enough for a laptop in about a minute)."""
+"""The embedded default experiment (about a minute on two cores)."""
 
 
-def _train(name: str, post: str, epochs: int, init: Path | None, out: Path) -> Any:
+def embedded_policy_path() -> Path:
+    """The identity policy shipped with the package (see the module docstring)."""
+    from importlib.resources import files
+
+    return Path(str(files("lowdim") / "data" / DEMO["start_policy"]))
+
+
+def _train_lower_mesh(init: Path, out: Path) -> Any:
     from lowdim.ars import ARSConfig
     from lowdim.commands.learn import _EpochProgress
     from lowdim.run import TrainConfig, train
 
     config = TrainConfig(
         env=DEMO["env"],
-        post=post,
-        epochs=epochs,
+        post="lower-mesh",
+        epochs=DEMO["mesh_epochs"],
         seed=DEMO["seed"],
-        init=None if init is None else str(init),
+        init=str(init),
         ars=ARSConfig(directions=DEMO["directions"], top=DEMO["top"]),
     )
     if out.exists():  # a previous demo's run: the demo always starts over
         shutil.rmtree(out)
-    stderr.print(f"[bold]{name}[/bold]: {epochs} epochs of ARS with the {post} post-processor")
-    with _EpochProgress(epochs, 0, True) as bar:
+    stderr.print(
+        f"training: {config.epochs} epochs of ARS (N={DEMO['directions']}) with the "
+        "lower-mesh post-processor, from the embedded identity policy"
+    )
+    with _EpochProgress(config.epochs, 0, True) as bar:
         return train(config, out, on_epoch=bar)
 
 
@@ -63,65 +76,62 @@ def _evaluate(policy_path: Path) -> Any:
     from lowdim.policy import load_policy
 
     policy = load_policy(policy_path)
-    return evaluate_policy(
+    evaluation = evaluate_policy(
         policy,
         DEMO["env"],
         episodes=DEMO["eval_episodes"],
         steps=DEMO["eval_steps"],
         seed=DEMO["seed"],
         keep_states=True,
-    ), policy
+    )
+    return evaluation, policy
 
 
-def _plot_mesh_curves(curves: dict[str, Any], path: Path) -> None:
+def _figure() -> Any:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt.subplots(figsize=(6, 4))
+
+
+def _save_figure(fig: Any, path: Path) -> None:
+    import io
+
+    import matplotlib.pyplot as plt
+
     from lowdim._io import atomic_write_bytes
 
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=120)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _plot_mesh_curves(curves: dict[str, Any], path: Path) -> None:
+    fig, ax = _figure()
     for label, mesh in curves.items():
         ax.plot(np.log(mesh.box_sizes), np.log(mesh.mesh_sizes), "o-", ms=3, label=label)
     ax.set_xlabel("log box size d")
     ax.set_ylabel("log mesh size")
     ax.set_title(f"{DEMO['env']}: mesh size over box size (first episode)")
     ax.legend()
-    fig.tight_layout()
-    _save_figure(fig, path, atomic_write_bytes)
-    plt.close(fig)
+    _save_figure(fig, path)
 
 
-def _plot_training(runs: dict[str, list[dict[str, Any]]], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from lowdim._io import atomic_write_bytes
-
-    fig, ax = plt.subplots(figsize=(6, 4))
-    offset = 0
-    for label, rows in runs.items():
-        epochs = [offset + int(r["epoch"]) for r in rows]
-        ax.plot(epochs, [float(r["return_mean"]) for r in rows], label=label)
-        offset = epochs[-1] if epochs else offset
-    ax.set_xlabel("epoch")
-    ax.set_ylabel("mean training return")
-    ax.set_title(f"{DEMO['env']}: ARS training")
-    ax.legend()
-    fig.tight_layout()
-    _save_figure(fig, path, atomic_write_bytes)
-    plt.close(fig)
-
-
-def _save_figure(fig: Any, path: Path, writer: Any) -> None:
-    import io
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120)
-    writer(path, buf.getvalue())
+def _plot_training(rows: list[dict[str, Any]], path: Path) -> None:
+    fig, ax = _figure()
+    epochs = [int(r["epoch"]) for r in rows]
+    ax.plot(epochs, [float(r["return_mean"]) for r in rows], color="C0", label="return")
+    ax.set_xlabel("epoch (lower-mesh post-processor)")
+    ax.set_ylabel("mean training return", color="C0")
+    dims = ax.twinx()
+    dims.plot(epochs, [float(r["dim_mean"]) for r in rows], color="C1")
+    dims.set_ylabel("mean clipped lower mesh dimension D", color="C1")
+    ax.set_title(f"{DEMO['env']}: ARS with the lower-mesh post-processor")
+    _save_figure(fig, path)
 
 
 def _report_markdown(rows: list[dict[str, Any]], seconds: float) -> str:
@@ -130,8 +140,9 @@ def _report_markdown(rows: list[dict[str, Any]], seconds: float) -> str:
     lines = [
         f"# lowdim demo: {DEMO['env']}",
         "",
-        "The paper's protocol in miniature (Gillen & Byl 2020, Sections 3.1 and 3.4): plain ARS,",
-        "then the same policy trained further with the lower-mesh-dimension post-processor.",
+        "The paper's mesh protocol in miniature (Gillen & Byl 2020, Sections 3.1 and 3.4): a",
+        "working identity policy (plain ARS, 100 epochs, seed 0, shipped with lowdim), trained",
+        f"{DEMO['mesh_epochs']} epochs more with the lower-mesh-dimension post-processor.",
         "Settings: " + ", ".join(f"{k} {v}" for k, v in DEMO.items()) + f"; {seconds:.0f} s.",
         "",
         f"Evaluation: {DEMO['eval_episodes']} noiseless rollouts of {DEMO['eval_steps']} steps;",
@@ -153,8 +164,8 @@ def _report_markdown(rows: list[dict[str, Any]], seconds: float) -> str:
         "",
         "![training](training.png)",
         "",
-        "A handful of epochs with 8 directions is a smoke test of the pipeline, not the paper's",
-        "numbers: run `lowdim train` with its defaults (the paper's hyper-parameters) for those.",
+        "One seed, few epochs and 16 directions make this a demonstration, not the paper's",
+        "statistics (10 seeds, 250 epochs, N = 50): run `lowdim train` with its defaults.",
         "",
     ]
     return "\n".join(lines)
@@ -167,8 +178,8 @@ def demo(
 ) -> None:
     """Run a short end-to-end experiment on the embedded default and write a report.
 
-    Trains HalfCheetah with plain ARS, continues with the lower-mesh-dimension post-processor,
-    evaluates both and writes report.md, report.json and two figures into --out.
+    Continues the embedded HalfCheetah identity policy with the lower-mesh-dimension
+    post-processor, evaluates both and writes report.md, report.json and two figures into --out.
     """
     import time
 
@@ -178,25 +189,19 @@ def demo(
     if out.exists() and not out.is_dir():
         fail(f"--out {str(out)!r} is a file, not a folder")
     started = time.perf_counter()
-    runs = out / "runs"
-    identity = _train("1/2 identity", "identity", DEMO["identity_epochs"], None, runs / "identity")
-    mesh = _train(
-        "2/2 lower-mesh",
-        "lower-mesh",
-        DEMO["mesh_epochs"],
-        runs / "identity" / "policy.npz",
-        runs / "lower-mesh",
-    )
+    identity_policy = embedded_policy_path()
+    mesh_run = out / "runs" / "lower-mesh"
+    mesh = _train_lower_mesh(identity_policy, mesh_run)
     rows, curves = [], {}
-    for label in ("identity", "lower-mesh"):
+    for label, path in (("identity", identity_policy), ("lower-mesh", mesh_run / "policy.npz")):
         stderr.print(f"evaluating the {label} policy")
-        evaluation, policy = _evaluate(runs / label / "policy.npz")
+        evaluation, policy = _evaluate(path)
         rows.append({"policy": label, **evaluation.summary()})
         first = policy.normalize(evaluation.states[0])[200:]
         curves[label] = mesh_dimension(first)
     seconds = time.perf_counter() - started
     _plot_mesh_curves(curves, out / "mesh_sizes.png")
-    _plot_training({"identity": identity.metrics, "lower-mesh": mesh.metrics}, out / "training.png")
+    _plot_training(mesh.metrics, out / "training.png")
     atomic_write_text(out / "report.md", _report_markdown(rows, seconds))
     atomic_write_json(out / "report.json", {"settings": DEMO, "policies": rows})
     summary: dict[str, Any] = {"report": str(out / "report.md"), "wall_s": round(seconds, 1)}
