@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import os
 import signal
+import subprocess
+import sys
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -186,3 +190,35 @@ def test_workers_forked_under_a_sigterm_handler_die_on_sigterm():
     assert pool is not None
     assert pool.submit(signal.getsignal, signal.SIGTERM).result() == signal.SIG_DFL
     assert pool.submit(signal.getsignal, signal.SIGINT).result() == signal.SIG_IGN
+
+
+def _alive(pid):
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"  # a zombie has exited
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs /proc")
+def test_workers_exit_when_their_parent_is_killed(tmp_path):
+    # Found in review: after SIGKILL of a training process its workers waited for work for ever.
+    script = (
+        "import sys, time\n"
+        "from lowdim.postprocess import _PROCESS_POOLS, start_workers\n"
+        "start_workers(2)\n"
+        "print(*_PROCESS_POOLS[2]._processes, flush=True)\n"
+        "time.sleep(600)\n"
+    )
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        workers = [int(p) for p in parent.stdout.readline().split()]
+        assert len(workers) == 2 and all(_alive(p) for p in workers)
+    finally:
+        parent.kill()
+        parent.wait()
+    for _ in range(600):  # they poll their parent once a second
+        if not any(_alive(p) for p in workers):
+            break
+        time.sleep(0.1)
+    assert not any(_alive(p) for p in workers)
