@@ -168,3 +168,40 @@ def test_paper_defaults():
         1000,
         True,
     )
+
+
+def test_post_processor_sees_each_rollouts_states_normalised_with_the_epoch_snapshot():
+    # DESIGN.md: dimensions are measured on states normalised with the policy's statistics.
+    from lowdim.postprocess import PostProcessor
+
+    class Recording(PostProcessor):
+        name = "recording"
+
+        def __init__(self):
+            self.seen = []
+
+        def dimension(self, states, terminated):
+            self.seen.append((states.copy(), terminated))
+            return 2.0
+
+    n_obs, N = 3, 4
+    fake = RecordingRollout(np.zeros((1, n_obs + 1)), n_obs, steps=6)
+    lengths = np.array([6, 2, 6, 6, 3, 6, 6, 6])
+
+    def shortened(*args, **kwargs):
+        res = fake(*args, **kwargs)
+        res.lengths, res.terminated = lengths, lengths < 6
+        return res
+
+    stats = RunningStats(n_obs)
+    stats.update(np.random.default_rng(2).normal(5.0, 3.0, (40, n_obs)))
+    policy = LinearPolicy(np.ones((1, n_obs)), np.zeros(1), stats)
+    post = Recording()
+    config = ARSConfig(directions=N, top=2, rollout_steps=6)
+    _, metrics = ars_epoch(policy, None, post, config, epoch_rng(0, 0), rollout_fn=shortened)
+    states = fake.calls[0].states
+    assert len(post.seen) == 2 * N and metrics["dim_mean"] == 2.0
+    for k, (seen, terminated) in enumerate(post.seen):
+        expected = (states[k, : lengths[k]] - policy.mean) / policy.std
+        np.testing.assert_array_equal(seen, expected)
+        assert terminated == (lengths[k] < 6)
