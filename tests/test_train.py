@@ -162,8 +162,12 @@ def test_existing_runs_and_resume_mismatches_are_refused(tmp_path):
     assert other.exit_code == 2 and "post" in other.output
     nothing = run_cli("train", "--resume", "--out", tmp_path / "none", "--no-progress")
     assert nothing.exit_code == 2 and "holds no run" in nothing.output
-    longer = run_cli("train", "--resume", "--out", out, "--epochs", "2", "--no-progress")
+    init = run_cli("train", "--resume", "--out", out, "--init", tmp_path, "--no-progress")
+    assert init.exit_code == 2 and "init" in init.output  # was silently ignored
+    longer = run_cli("train", "--resume", "--out", out, "--epochs", "2", "--no-progress",
+                     "--checkpoint-every", "7")  # fmt: skip
     assert longer.exit_code == 0 and len(read_rows(out)) == 2
+    assert RunFolder(out).read_config().checkpoint_every == 7
 
 
 def test_divergence_stops_with_a_message_and_keeps_the_last_good_checkpoint(tmp_path):

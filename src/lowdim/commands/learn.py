@@ -140,6 +140,7 @@ def train(
         except (ValueError, TypeError) as exc:  # bad JSON, unknown hyper-parameter names
             fail(f"--resume: {folder.config_path} is damaged ({exc})")
         given = {"env": env and _env_name(env), "post": post and _check_post(post), "seed": seed}
+        given["init"] = init  # the checkpoint, not --init, is where a resumed run continues
         given.update({f"ars.{k}": v for k, v in ars_given.items()})
         for key, value in given.items():
             saved = getattr(config.ars, key[4:]) if key.startswith("ars.") else getattr(config, key)
@@ -147,6 +148,8 @@ def train(
                 fail(f"--resume: the run in {str(out)!r} has {key}={saved!r}, not {value!r}")
         if epochs is not None:
             config = replace(config, epochs=epochs)
+        if checkpoint_every is not None:  # how often to save does not change the result
+            config = replace(config, checkpoint_every=checkpoint_every)
     else:
         if env is None:
             fail("--env is required (HalfCheetah, Hopper or Walker2d)")
