@@ -215,3 +215,49 @@ def test_progress_bar_starts_no_thread():
     before = set(threading.enumerate())
     with _EpochProgress(3, 0, True):
         assert set(threading.enumerate()) == before
+
+
+class Crash(BaseException):
+    """Stands for SIGKILL or a power cut in the middle of saving."""
+
+
+@pytest.mark.parametrize("crash_at", range(4, 13))
+def test_a_crash_between_any_two_writes_still_resumes_exactly(tmp_path, monkeypatch, crash_at):
+    # Found in review: the checkpoint was written before metrics.csv, so a crash between the
+    # two left a checkpoint at epoch k beside k-1 rows, which --resume refused as damaged.
+    import lowdim.policy
+    import lowdim.run
+
+    env = LinearQuadratic(nsim=4)
+    ars = ARSConfig(directions=2, top=1, rollout_steps=5)
+    config = TrainConfig(env="LQ", epochs=4, seed=1, ars=ars, checkpoint_every=1)
+    reference = train(config, tmp_path / "reference", env=env, rollout_fn=lq_rollout)
+
+    writes = {"n": 0}
+
+    def counted(write):
+        def wrapper(*args, **kwargs):
+            writes["n"] += 1
+            if writes["n"] == crash_at:
+                raise Crash
+            return write(*args, **kwargs)
+
+        return wrapper
+
+    with monkeypatch.context() as patch:
+        writers = [
+            (lowdim.run, "atomic_save_npz"),
+            (lowdim.run, "atomic_write_csv"),
+            (lowdim.run, "atomic_write_json"),
+            (lowdim.policy, "atomic_save_npz"),
+        ]
+        for module, name in writers:
+            patch.setattr(module, name, counted(getattr(module, name)))
+        with pytest.raises(Crash):
+            train(config, tmp_path / "run", env=env, rollout_fn=lq_rollout)
+    resumed = train(config, tmp_path / "run", resume=True, env=env, rollout_fn=lq_rollout)
+    np.testing.assert_array_equal(resumed.policy.W, reference.policy.W)
+    np.testing.assert_array_equal(resumed.policy.stats.m2, reference.policy.stats.m2)
+    assert reproducible(read_rows(tmp_path / "run")) == reproducible(
+        read_rows(tmp_path / "reference")
+    )

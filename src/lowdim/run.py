@@ -140,6 +140,9 @@ class RunFolder:
         return [{k: _number(v) for k, v in row.items()} for row in rows]
 
     def save_checkpoint(self, state: TrainState) -> None:
+        # Metrics first: a crash before the checkpoint is replaced leaves rows past the old
+        # checkpoint, which loading drops; the other order would leave a row missing.
+        self.write_metrics(state.metrics[: state.epoch])
         p = state.policy
         atomic_save_npz(
             self.checkpoint_path,
@@ -154,7 +157,6 @@ class RunFolder:
             timesteps=np.array(state.timesteps),
             wall_s=np.array(state.wall_s),
         )
-        self.write_metrics(state.metrics[: state.epoch])
         p.save(self.policy_path)
 
     def load_checkpoint(self) -> TrainState:
