@@ -281,7 +281,8 @@ def train(
 
     post_threads = threads if threads is not None else available_cores()
     if post.needs_states:
-        start_workers(post_threads)  # fork the dimension workers before simulation threads
+        # Fork the dimension workers before simulation threads; no more than rollouts per epoch.
+        start_workers(min(post_threads, 2 * config.ars.directions))
     if env is None:
         env = env_factory(config.env, 2 * config.ars.directions, threads)
     n_obs, n_act = env_dims(env)
