@@ -21,6 +21,9 @@ def test_bench_learn_tiny(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["seed0.npz", "seed1.npz"]
 
 
-def test_bench_learn_bad_sizes_exit_2():
+def test_bench_learn_bad_sizes_exit_2(tmp_path):
     r = CliRunner().invoke(app, ["bench", "learn", "--directions", "3", "--top", "4"])
     assert r.exit_code == 2 and "b=4" in r.output
+    (tmp_path / "file").write_text("")  # was a FileExistsError after all the training
+    r = CliRunner().invoke(app, ["bench", "learn", "--save", str(tmp_path / "file")])
+    assert r.exit_code == 2 and "is a file" in r.output

@@ -321,6 +321,8 @@ def bench_learn(
         fail(str(exc))
     if epochs < 1 or seeds < 1 or timing_epochs < 1:
         fail("--epochs, --seeds and --timing-epochs must be >= 1")
+    if save is not None and save.exists() and not save.is_dir():
+        fail(f"--save {str(save)!r} is a file; pass a folder for the policies")
     # Fork the dimension workers before MuJoCo's threads; no more than rollouts per epoch.
     start_workers(min(threads or available_cores(), 2 * directions))
     batch = BatchEnv(name, 2 * directions, nthread=threads)
