@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import signal
 import subprocess
@@ -155,11 +156,12 @@ def _jobs(k):
 def test_fewer_rollouts_than_workers_reuse_the_started_pool():
     # Found in review: 3 rollouts with threads=4 forked a second pool of 3 mid-training
     # (after MuJoCo's threads and the SIGTERM handler existed) instead of using the 4 started.
-    rollouts = 1 + max(_PROCESS_POOLS, default=1)  # no pool of this size was started
-    start_workers(rollouts + 1)
+    rollouts = next(k for k in itertools.count(2) if k not in _PROCESS_POOLS)  # no such pool
+    if max(_PROCESS_POOLS, default=0) <= rollouts:
+        start_workers(rollouts + 1)
     pools = dict(_PROCESS_POOLS)
     post = make_postprocessor("lower-mesh")
-    out = post(*_jobs(rollouts), threads=rollouts + 1)
+    out = post(*_jobs(rollouts), threads=max(_PROCESS_POOLS))
     assert _PROCESS_POOLS == pools
     np.testing.assert_array_equal(out.dims, post(*_jobs(rollouts), threads=1).dims)
 
