@@ -205,6 +205,181 @@ class _MeshSizeCounter:
         return int(np.unique(keys, axis=0).shape[0])
 
 
+# Short trajectories (the training loop's 800 x 17) are dominated by NumPy's per-call overhead
+# when counted one box size at a time, so they are counted a block of box sizes at a time:
+# at most this many key elements (box sizes x states x dims) per block, a few MB of float64.
+_BLOCK_ELEMENTS = 2**19
+
+# Blocks pay off only when several box sizes fit in one; larger data is counted per box size.
+_MIN_BLOCK_SIZES = 4
+
+
+class _BlockMeshSizeCounter:
+    """Counts the boxes of one short trajectory for a block of box sizes in one pass.
+
+    The same counting as :meth:`_MeshSizeCounter.count`, vectorised over box sizes: keys
+    ``rint(x / d)`` for all ``d`` of the block as one ``(k, n_states, n_dims)`` array, shifted
+    to start at 0 and packed mixed-radix into exact float64 chunk codes by one batched matrix
+    product (each box size its own strides). A box size whose codes fit one chunk small
+    enough to share a uint64 with the state index is counted exactly by one sort; the others
+    combine their chunk codes into a hash, and every pair of equal adjacent hashes is checked
+    code by code (a genuine collision falls back to ``np.unique`` on that box size's codes).
+    Box sizes whose keys overflow or pass 2**53 are left to the per-size counter (``None``),
+    so its errors are raised exactly where the one-at-a-time search would raise them.
+    """
+
+    def __init__(self, counter: _MeshSizeCounter):
+        self.counter = counter
+        self.states = counter.states
+        n_states, n_dims = counter.states.shape
+        self.max_block = _BLOCK_ELEMENTS // (n_states * n_dims)
+        self.index_bits = max(1, (n_states - 1).bit_length())
+        # Codes below this bound leave room for the state index in the low bits of a uint64.
+        self.tag_bound = float(2 ** (64 - self.index_bits))
+        self.state_index = np.arange(n_states, dtype=np.uint64)
+
+    @classmethod
+    def applies(cls, counter: _MeshSizeCounter) -> bool:
+        n_states, n_dims = counter.states.shape
+        return (
+            n_states * n_dims * _MIN_BLOCK_SIZES <= _BLOCK_ELEMENTS
+            and n_states <= _TAGGED_SORT_MAX_STATES
+        )
+
+    def counts(self, box_sizes: list[float]) -> list[int | None]:
+        """Mesh size for each box size (``None``: count it with ``counter.count``)."""
+        result: list[int | None] = []
+        for start in range(0, len(box_sizes), self.max_block):
+            result.extend(self._block(box_sizes[start : start + self.max_block]))
+        return result
+
+    def _block(self, box_sizes: list[float]) -> list[int | None]:
+        d = np.array(box_sizes)
+        counter = self.counter
+        with np.errstate(over="ignore"):
+            lo = np.rint(counter.col_min / d[:, None])  # (k, n_dims), as count() computes it
+            hi = np.rint(counter.col_max / d[:, None])
+        radius = np.maximum(np.abs(lo), np.abs(hi))
+        # Rows with huge keys (or overflow: count() raises) go back to the per-size counter.
+        # Below 2**52, every width 2 * radius + 1 is below 2**53 and fits a chunk alone.
+        with np.errstate(invalid="ignore"):
+            regular = (radius < _EXACT_FLOAT_INT / 2).all(axis=1)  # False for inf
+        result: list[int | None] = [None] * len(box_sizes)
+        varying = lo != hi
+        one_box = ~varying.any(axis=1)
+        for row in np.flatnonzero(regular & one_box).tolist():
+            result[row] = 1  # every state in one box
+        rows = np.flatnonzero(regular & ~one_box)
+        if rows.size == 0:
+            return result
+        # Keys lie in -radius .. radius: balanced mixed radix needs no shift to start at 0.
+        width = np.where(varying[rows], 2.0 * radius[rows] + 1.0, 1.0)
+        strides, n_chunks, total = _balanced_strides(width)
+        # One-chunk codes spanning fewer than 2**(64 - index_bits) values are exact next to
+        # the state index; the others are hashed. Hashed rows first, most chunks first, so
+        # each chunk's and the hash's box sizes are leading slices of the block.
+        exact = (n_chunks == 1) & (total < self.tag_bound)
+        order = np.argsort(-(2 * n_chunks + ~exact), kind="stable")
+        rows, strides, n_chunks, exact = (
+            rows[order],
+            strides[:, order],
+            n_chunks[order],
+            exact[order],
+        )
+        n_hashed = int(np.count_nonzero(~exact))
+
+        # (box sizes, dims, states): every column operation runs over contiguous states.
+        keys = np.divide(counter.columns[None, :, :], d[rows, None, None])
+        np.rint(keys, out=keys)
+        # One matrix-vector product per chunk, exact integers of magnitude below 2**52.
+        codes = np.zeros((strides.shape[0], rows.size, self.state_index.size))
+        for chunk, chunk_strides in enumerate(strides):
+            used = int(np.count_nonzero(n_chunks > chunk))
+            codes[chunk, :used] = np.matmul(chunk_strides[:used], keys[:used])[:, 0, :]
+        int_codes = codes.astype(np.int64).view(np.uint64)
+
+        shift = np.uint64(self.index_bits)
+        tagged = np.left_shift(int_codes[0], shift)
+        if n_hashed:
+            hashes = _block_hashes(int_codes[:, :n_hashed])
+            tagged[:n_hashed] = np.left_shift(np.right_shift(hashes, shift), shift)
+        tagged |= self.state_index
+        tagged.sort(axis=1)
+        ordered = tagged >> shift  # codes or hashes, sorted; the low bits name the states
+        same = ordered[:, 1:] == ordered[:, :-1]
+        n_states = tagged.shape[1]
+        sizes = n_states - np.count_nonzero(same, axis=1)
+        # Equal exact codes are equal keys; only equal hashes need checking.
+        for i in self._collided(int_codes, tagged[:n_hashed], same[:n_hashed]):
+            # A genuine collision of the truncated hash: count the exact codes instead.
+            sizes[i] = np.unique(int_codes[:, i].T, axis=0).shape[0]
+        for row, size in zip(rows.tolist(), sizes.tolist(), strict=True):
+            result[row] = size
+        return result
+
+    def _collided(self, int_codes: np.ndarray, tagged: np.ndarray, same: np.ndarray) -> list[int]:
+        """Box sizes where a pair of equal adjacent hashes has different codes.
+
+        Distinct hashes imply distinct keys, and equal hashes of equal codes are equal keys,
+        so every other box size's count ``n_states - (equal adjacent pairs)`` is exact.
+        """
+        row, pos = np.nonzero(same)
+        if row.size == 0:
+            return []
+        low_bits = np.uint64((1 << self.index_bits) - 1)
+        first = (tagged[row, pos] & low_bits).astype(np.intp)
+        second = (tagged[row, pos + 1] & low_bits).astype(np.intp)
+        differ = (int_codes[:, row, first] != int_codes[:, row, second]).any(axis=0)
+        if not differ.any():
+            return []
+        return np.unique(row[differ]).tolist()
+
+
+def _balanced_strides(width: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Balanced mixed-radix strides ``(n_chunks, k, 1, n_dims)``, chunk counts, code ranges.
+
+    Column ``j`` of a row holds keys in ``-r .. r`` with ``width = 2 r + 1`` (1: constant,
+    stride 0). Chunks take the columns in order while the product of their widths stays below
+    2**53 (greedy), so every code, and every partial sum of the packing product, is an integer
+    of magnitude below 2**52: exact in float64 whatever order the product sums in. A float
+    cumulative product is below 2**53 exactly when the integer one is (both factors exact).
+    Returns the widths' product per row (the code range) for one-chunk rows.
+    """
+    k, n_dims = width.shape
+    chunk_of = np.zeros((k, n_dims), dtype=np.intp)
+    stride_of = np.zeros((k, n_dims))
+    left = width > 1.0  # columns not yet in a chunk
+    chunk = 0
+    while left.any():
+        left_width = np.where(left, width, 1.0)
+        with np.errstate(over="ignore"):
+            product = np.cumprod(left_width, axis=1)
+        # Each width is below 2**53, so a chunk always takes the first column left.
+        take = left & (product < _EXACT_FLOAT_INT)
+        chunk_of = np.where(take, chunk, chunk_of)
+        stride_of = np.where(take, product / left_width, stride_of)  # exact: both < 2**53
+        left &= ~take
+        chunk += 1
+    n_chunks = chunk_of.max(axis=1) + 1
+    with np.errstate(over="ignore"):
+        total = width.prod(axis=1)  # exact where n_chunks == 1
+    packed = np.zeros((chunk, k, 1, n_dims))
+    rows, cols = np.indices((k, n_dims))
+    packed[chunk_of, rows, 0, cols] = stride_of
+    return packed, n_chunks, total
+
+
+def _block_hashes(int_codes: np.ndarray) -> np.ndarray:
+    """One uint64 hash per (box size, state) from its chunk codes ``(chunks, k, n_states)``."""
+    n_chunks = int_codes.shape[0]
+    multipliers = np.resize(_HASH_MULTIPLIERS, n_chunks)
+    hashes = int_codes[0] * multipliers[0]
+    for i in range(1, n_chunks):
+        hashes += int_codes[i] * multipliers[i]
+        hashes ^= hashes >> np.uint64(29)  # mix high bits down so chunks do not cancel
+    return hashes
+
+
 def _combine(int_codes: np.ndarray) -> np.ndarray:
     """One uint64 hash per state from several chunk codes (wrapping multiply-add)."""
     codes = int_codes.view(np.uint64)

@@ -28,7 +28,12 @@ from typing import Any
 
 import numpy as np
 
-from lowdim.dims.boxmesh import _check_box_size, _MeshSizeCounter, as_trajectory
+from lowdim.dims.boxmesh import (
+    _BlockMeshSizeCounter,
+    _check_box_size,
+    _MeshSizeCounter,
+    as_trajectory,
+)
 
 __all__ = ["MeshDimension", "mesh_dimension"]
 
@@ -58,6 +63,8 @@ def _box_size_search(
     counter: _MeshSizeCounter, scale: float, d0: float, mesh_size_upper: int, d_min: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Step 1 of Algorithm 2: box sizes and mesh sizes, box size ascending."""
+    if _BlockMeshSizeCounter.applies(counter):
+        return _block_box_size_search(counter, scale, d0, mesh_size_upper, d_min)
     d = d0
     smaller_d, smaller_m = [d], [counter.count(d)]
     while smaller_m[-1] < mesh_size_upper and d > d_min:
@@ -75,6 +82,93 @@ def _box_size_search(
     box_sizes = np.array(smaller_d[::-1] + larger_d)
     sizes = np.array(smaller_m[::-1] + larger_m, dtype=np.int64)
     return box_sizes, sizes
+
+
+# Box sizes below d0 counted in the first block, before any mesh size is known.
+_FIRST_SMALLER_GUESS = 0
+
+
+def _block_box_size_search(
+    counter: _MeshSizeCounter, scale: float, d0: float, mesh_size_upper: int, d_min: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The same search as :func:`_box_size_search`, with mesh sizes counted in blocks.
+
+    Same box sizes (the same repeated division and multiplication), same stopping rules, same
+    exact counts, so the same result bit for bit. The larger side's end is known up front:
+    the mesh is one box exactly when every column's smallest and largest state share a key.
+    The smaller side's end depends on mesh sizes, so candidates are counted a block ahead
+    and a block that does not reach the end is followed by another, sized by extrapolation.
+    """
+    block = _BlockMeshSizeCounter(counter)
+    larger_d = [] if _one_box_sizes(counter, [d0])[0] else _larger_box_sizes(counter, d0, scale)
+
+    def resolve(d: float, size: int | None) -> int:
+        return counter.count(d) if size is None else size  # count() raises where it would
+
+    smaller_d, smaller_m = [], []
+    candidates = [d0]
+    d = d0
+    while d > d_min and len(candidates) < 1 + _FIRST_SMALLER_GUESS:
+        d /= scale  # repeated division, as the authors' code does
+        candidates.append(d)
+    counted = block.counts(candidates + larger_d[:-1])
+    larger_counted = counted[len(candidates) :]
+    counted = counted[: len(candidates)]
+    while True:
+        for d, size in zip(candidates, counted, strict=True):
+            smaller_d.append(d)
+            smaller_m.append(resolve(d, size))
+            if smaller_m[-1] >= mesh_size_upper or d <= d_min:
+                break
+        else:
+            if smaller_m[-1] < mesh_size_upper and smaller_d[-1] > d_min:
+                d = smaller_d[-1]
+                candidates = []
+                for _ in range(_next_block_size(smaller_m, mesh_size_upper, block.max_block)):
+                    d /= scale
+                    candidates.append(d)
+                    if d <= d_min:
+                        break
+                counted = block.counts(candidates)
+                continue
+        break
+
+    larger_m = [resolve(d, size) for d, size in zip(larger_d, larger_counted, strict=False)]
+    larger_m += [1] * (len(larger_d) - len(larger_m))  # the last: the one-box mesh
+    box_sizes = np.array(smaller_d[::-1] + larger_d)
+    sizes = np.array(smaller_m[::-1] + larger_m, dtype=np.int64)
+    return box_sizes, sizes
+
+
+def _one_box_sizes(counter: _MeshSizeCounter, box_sizes: list[float]) -> np.ndarray:
+    """For each box size: is the mesh one box? (Every state shares the extremes' keys.)"""
+    d = np.array(box_sizes)[:, None]
+    with np.errstate(over="ignore"):
+        return (np.rint(counter.col_min / d) == np.rint(counter.col_max / d)).all(axis=1)
+
+
+def _larger_box_sizes(counter: _MeshSizeCounter, d0: float, scale: float) -> list[float]:
+    """``d0 * scale``, ``* scale`` again, ... up to and including the first one-box mesh."""
+    sizes: list[float] = []
+    d = d0
+    while True:
+        batch = []
+        for _ in range(32):
+            d *= scale  # repeated multiplication, as the authors' code does
+            batch.append(d)
+        one_box = np.flatnonzero(_one_box_sizes(counter, batch))
+        if one_box.size:
+            return sizes + batch[: int(one_box[0]) + 1]
+        sizes += batch
+
+
+def _next_block_size(smaller_m: list[int], mesh_size_upper: int, max_block: int) -> int:
+    """How many more halvings-by-scale the mesh likely needs to reach ``mesh_size_upper``."""
+    steps = 4
+    if len(smaller_m) >= 2 and smaller_m[-1] > smaller_m[-2] > 0:
+        growth = np.log(smaller_m[-1] / smaller_m[-2])
+        steps = int(np.ceil(np.log(mesh_size_upper / smaller_m[-1]) / growth)) + 1
+    return int(min(max(steps, 2), max(max_block, 1)))
 
 
 def mesh_dimension(
