@@ -51,7 +51,7 @@ def test_block_counts_are_the_distinct_key_rows(x, ds):
 
 def colliding_hash(int_codes):
     # Three hash values in all: almost every pair collides, only verification keeps it exact.
-    return (int_codes[0] % np.uint64(3)) << np.uint64(60)
+    return (int_codes[:, :, 0] % np.uint64(3)) << np.uint64(60)
 
 
 @settings(max_examples=60, deadline=None)
@@ -68,9 +68,18 @@ def test_forced_collisions_on_many_chunks_and_repeats():
     ds = [1e-3, 0.01, 0.5, 5.0, 50.0]
     expected = [unique_key_rows(x, d) for d in ds]
     assert expected[:3] == [200, 200, 200]
+    collided: list[list[int]] = []
+    find_collisions = _BlockMeshSizeCounter._collided
+
+    def recording(self, *args):
+        collided.append(find_collisions(self, *args))
+        return collided[-1]
+
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(boxmesh, "_block_hashes", colliding_hash)
+        patch.setattr(_BlockMeshSizeCounter, "_collided", recording)
         assert block_counts(x, ds) == expected
+    assert any(collided)  # the genuine-collision fallback ran
     assert block_counts(x, ds) == expected
 
 
@@ -101,6 +110,8 @@ def assert_identical(a, b):
     assert (a.fit_start, a.upper_segment, a.n_states) == (b.fit_start, b.upper_segment, b.n_states)
 
 
+# d0 <= d_min with a one-box mesh at d0 leaves a single point: a NaN fit on both paths.
+@pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")
 @settings(max_examples=80, deadline=None)
 @given(
     x=trajectories(max_states=120),

@@ -27,6 +27,11 @@ Counting distinct keys fast, without a Python loop over states (:func:`mesh_size
    The count is therefore always exact.
 
 Extra memory is a few arrays of the data's size, whatever the box size.
+
+Short trajectories (the training loop's 800 x 17 states) spend most of that time in NumPy's
+per-call overhead, so :func:`lowdim.dims.mesh_dimension` counts them a block of box sizes at a
+time (``_BlockMeshSizeCounter``): the same exact counts from a few calls on ``(box sizes,
+states, dims)`` arrays, whose size is capped at ``_BLOCK_ELEMENTS``.
 """
 
 from __future__ import annotations
@@ -217,15 +222,17 @@ _MIN_BLOCK_SIZES = 4
 class _BlockMeshSizeCounter:
     """Counts the boxes of one short trajectory for a block of box sizes in one pass.
 
-    The same counting as :meth:`_MeshSizeCounter.count`, vectorised over box sizes: keys
-    ``rint(x / d)`` for all ``d`` of the block as one ``(k, n_states, n_dims)`` array, shifted
-    to start at 0 and packed mixed-radix into exact float64 chunk codes by one batched matrix
-    product (each box size its own strides). A box size whose codes fit one chunk small
-    enough to share a uint64 with the state index is counted exactly by one sort; the others
-    combine their chunk codes into a hash, and every pair of equal adjacent hashes is checked
-    code by code (a genuine collision falls back to ``np.unique`` on that box size's codes).
-    Box sizes whose keys overflow or pass 2**53 are left to the per-size counter (``None``),
-    so its errors are raised exactly where the one-at-a-time search would raise them.
+    The same exact count as :meth:`_MeshSizeCounter.count`, vectorised over box sizes. The
+    keys ``rint(x / d)`` of column ``j`` lie in ``-r_j .. r_j`` with ``r_j`` read off the
+    column's extremes, and ``r_j`` only shrinks as ``d`` grows. So one *balanced* mixed-radix
+    packing (digits ``-r .. r``, no shift to 0 needed), built for the smallest box size of a
+    group, packs every box size of the group exactly and injectively into float64 chunk codes,
+    all with one matrix product. Two groups: box sizes whose codes fit one chunk (counted by
+    one sort of code-and-state-index words, exact by construction) and the others (chunk codes
+    hashed to one uint64, every pair of equal adjacent hashes checked code by code, and a
+    genuine collision counted by ``np.unique`` on that box size's codes). Box sizes whose keys
+    overflow or pass 2**51 are left to the per-size counter (``None``), so its errors are
+    raised exactly where the one-at-a-time search would raise them.
     """
 
     def __init__(self, counter: _MeshSizeCounter):
@@ -261,61 +268,59 @@ class _BlockMeshSizeCounter:
             hi = np.rint(counter.col_max / d[:, None])
         radius = np.maximum(np.abs(lo), np.abs(hi))
         # Rows with huge keys (or overflow: count() raises) go back to the per-size counter.
-        # Below 2**52, every width 2 * radius + 1 is below 2**53 and fits a chunk alone.
+        # Below 2**51, every width 2 * radius + 1 is below 2**52 and fits a chunk alone.
         with np.errstate(invalid="ignore"):
-            regular = (radius < _EXACT_FLOAT_INT / 2).all(axis=1)  # False for inf
+            regular = (radius < _EXACT_FLOAT_INT / 4).all(axis=1)  # False for inf
         result: list[int | None] = [None] * len(box_sizes)
-        varying = lo != hi
-        one_box = ~varying.any(axis=1)
+        one_box = (lo == hi).all(axis=1)
         for row in np.flatnonzero(regular & one_box).tolist():
             result[row] = 1  # every state in one box
-        rows = np.flatnonzero(regular & ~one_box)
-        if rows.size == 0:
-            return result
-        # Keys lie in -radius .. radius: balanced mixed radix needs no shift to start at 0.
-        width = np.where(varying[rows], 2.0 * radius[rows] + 1.0, 1.0)
-        strides, n_chunks, total = _balanced_strides(width)
-        # One-chunk codes spanning fewer than 2**(64 - index_bits) values are exact next to
-        # the state index; the others are hashed. Hashed rows first, most chunks first, so
-        # each chunk's and the hash's box sizes are leading slices of the block.
-        exact = (n_chunks == 1) & (total < self.tag_bound)
-        order = np.argsort(-(2 * n_chunks + ~exact), kind="stable")
-        rows, strides, n_chunks, exact = (
-            rows[order],
-            strides[:, order],
-            n_chunks[order],
-            exact[order],
-        )
-        n_hashed = int(np.count_nonzero(~exact))
-
-        # (box sizes, dims, states): every column operation runs over contiguous states.
-        keys = np.divide(counter.columns[None, :, :], d[rows, None, None])
-        np.rint(keys, out=keys)
-        # One matrix-vector product per chunk, exact integers of magnitude below 2**52.
-        codes = np.zeros((strides.shape[0], rows.size, self.state_index.size))
-        for chunk, chunk_strides in enumerate(strides):
-            used = int(np.count_nonzero(n_chunks > chunk))
-            codes[chunk, :used] = np.matmul(chunk_strides[:used], keys[:used])[:, 0, :]
-        int_codes = codes.astype(np.int64).view(np.uint64)
-
-        shift = np.uint64(self.index_bits)
-        tagged = np.left_shift(int_codes[0], shift)
-        if n_hashed:
-            hashes = _block_hashes(int_codes[:, :n_hashed])
-            tagged[:n_hashed] = np.left_shift(np.right_shift(hashes, shift), shift)
-        tagged |= self.state_index
-        tagged.sort(axis=1)
-        ordered = tagged >> shift  # codes or hashes, sorted; the low bits name the states
-        same = ordered[:, 1:] == ordered[:, :-1]
-        n_states = tagged.shape[1]
-        sizes = n_states - np.count_nonzero(same, axis=1)
-        # Equal exact codes are equal keys; only equal hashes need checking.
-        for i in self._collided(int_codes, tagged[:n_hashed], same[:n_hashed]):
-            # A genuine collision of the truncated hash: count the exact codes instead.
-            sizes[i] = np.unique(int_codes[:, i].T, axis=0).shape[0]
-        for row, size in zip(rows.tolist(), sizes.tolist(), strict=True):
-            result[row] = size
+        width = 2.0 * radius + 1.0  # keys lie in -radius .. radius
+        with np.errstate(over="ignore", invalid="ignore"):
+            code_range = width.prod(axis=1)  # exact below 2**53 (all partial products are)
+        todo = regular & ~one_box
+        # Two groups: box sizes whose codes fit one chunk, and the rest. Widths only shrink as
+        # d grows, so the strides of a group's smallest box size serve the whole group.
+        groups = [np.flatnonzero(todo & (code_range >= _EXACT_FLOAT_INT))]
+        groups.append(np.flatnonzero(todo & (code_range < _EXACT_FLOAT_INT)))
+        for rows in groups:
+            if rows.size:
+                reference = int(rows[np.argmin(d[rows])])
+                sizes = self._group_sizes(d[rows], width[reference], code_range[reference])
+                for row, size in zip(rows.tolist(), sizes, strict=True):
+                    result[row] = size
         return result
+
+    def _group_sizes(self, d: np.ndarray, width: np.ndarray, code_range: float) -> list[int]:
+        """Mesh sizes for box sizes ``d`` whose keys all lie within ``-r .. r`` (``width``)."""
+        strides = _balanced_strides(width.tolist())  # (n_chunks, n_dims)
+        n_states, n_dims = self.states.shape
+        # (box sizes, states, dims): one matrix product packs every box size at once.
+        keys = np.divide(self.states[None, :, :], d[:, None, None])
+        np.rint(keys, out=keys)
+        codes = keys.reshape(-1, n_dims) @ strides.T  # exact integers of magnitude < 2**52
+        int_codes = codes.astype(np.int64).view(np.uint64).reshape(d.size, n_states, -1)
+
+        # One-chunk codes spanning fewer than 2**(64 - index_bits) values are exact next to
+        # the state index; the others are hashed, and equal hashes verified.
+        exact = strides.shape[0] == 1 and code_range < self.tag_bound
+        shift = np.uint64(self.index_bits)
+        if exact:
+            tagged = int_codes[:, :, 0] << shift
+        else:
+            tagged = (_block_hashes(int_codes) >> shift) << shift
+        tagged |= self.state_index
+        # Sorting the words as signed integers (faster) still puts equal high bits side by
+        # side: all that counting needs.
+        tagged.view(np.int64).sort(axis=1)
+        ordered = tagged >> shift  # codes or hashes, grouped; the low bits name the states
+        same = ordered[:, 1:] == ordered[:, :-1]
+        sizes = n_states - np.count_nonzero(same, axis=1)
+        if not exact:
+            for i in self._collided(int_codes, tagged, same):
+                # A genuine collision of the truncated hash: count the exact codes instead.
+                sizes[i] = np.unique(int_codes[i], axis=0).shape[0]
+        return sizes.tolist()
 
     def _collided(self, int_codes: np.ndarray, tagged: np.ndarray, same: np.ndarray) -> list[int]:
         """Box sizes where a pair of equal adjacent hashes has different codes.
@@ -329,53 +334,45 @@ class _BlockMeshSizeCounter:
         low_bits = np.uint64((1 << self.index_bits) - 1)
         first = (tagged[row, pos] & low_bits).astype(np.intp)
         second = (tagged[row, pos + 1] & low_bits).astype(np.intp)
-        differ = (int_codes[:, row, first] != int_codes[:, row, second]).any(axis=0)
+        differ = (int_codes[row, first] != int_codes[row, second]).any(axis=1)
         if not differ.any():
             return []
         return np.unique(row[differ]).tolist()
 
 
-def _balanced_strides(width: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Balanced mixed-radix strides ``(n_chunks, k, 1, n_dims)``, chunk counts, code ranges.
+def _balanced_strides(width: list[float]) -> np.ndarray:
+    """Balanced mixed-radix strides ``(n_chunks, n_dims)`` for keys in ``-r .. r`` per column.
 
-    Column ``j`` of a row holds keys in ``-r .. r`` with ``width = 2 r + 1`` (1: constant,
-    stride 0). Chunks take the columns in order while the product of their widths stays below
-    2**53 (greedy), so every code, and every partial sum of the packing product, is an integer
-    of magnitude below 2**52: exact in float64 whatever order the product sums in. A float
-    cumulative product is below 2**53 exactly when the integer one is (both factors exact).
-    Returns the widths' product per row (the code range) for one-chunk rows.
+    ``width`` is ``2 r + 1`` per column (each below 2**52). A chunk takes columns in order
+    while the product of their widths stays below 2**53 (a float product of exact integers is
+    below 2**53 exactly when the integer product is), so every code, and every partial sum of
+    the packing product, is an integer of magnitude below 2**52: exact in float64 whatever
+    order the matrix product sums in. Keys that lie in narrower ranges (larger box sizes) are
+    packed as exactly and as injectively.
     """
-    k, n_dims = width.shape
-    chunk_of = np.zeros((k, n_dims), dtype=np.intp)
-    stride_of = np.zeros((k, n_dims))
-    left = width > 1.0  # columns not yet in a chunk
-    chunk = 0
-    while left.any():
-        left_width = np.where(left, width, 1.0)
-        with np.errstate(over="ignore"):
-            product = np.cumprod(left_width, axis=1)
-        # Each width is below 2**53, so a chunk always takes the first column left.
-        take = left & (product < _EXACT_FLOAT_INT)
-        chunk_of = np.where(take, chunk, chunk_of)
-        stride_of = np.where(take, product / left_width, stride_of)  # exact: both < 2**53
-        left &= ~take
-        chunk += 1
-    n_chunks = chunk_of.max(axis=1) + 1
-    with np.errstate(over="ignore"):
-        total = width.prod(axis=1)  # exact where n_chunks == 1
-    packed = np.zeros((chunk, k, 1, n_dims))
-    rows, cols = np.indices((k, n_dims))
-    packed[chunk_of, rows, 0, cols] = stride_of
-    return packed, n_chunks, total
+    rows: list[list[float]] = []
+    row = [0.0] * len(width)
+    stride = 1.0
+    for j, w in enumerate(width):
+        if w == 1.0:
+            continue  # keys all 0: stride 0
+        if stride * w >= _EXACT_FLOAT_INT:
+            rows.append(row)
+            row = [0.0] * len(width)
+            stride = 1.0
+        row[j] = stride
+        stride *= w
+    rows.append(row)
+    return np.array(rows)
 
 
 def _block_hashes(int_codes: np.ndarray) -> np.ndarray:
-    """One uint64 hash per (box size, state) from its chunk codes ``(chunks, k, n_states)``."""
-    n_chunks = int_codes.shape[0]
+    """One uint64 hash per (box size, state) from its chunk codes ``(k, n_states, chunks)``."""
+    n_chunks = int_codes.shape[2]
     multipliers = np.resize(_HASH_MULTIPLIERS, n_chunks)
-    hashes = int_codes[0] * multipliers[0]
+    hashes = int_codes[:, :, 0] * multipliers[0]
     for i in range(1, n_chunks):
-        hashes += int_codes[i] * multipliers[i]
+        hashes += int_codes[:, :, i] * multipliers[i]
         hashes ^= hashes >> np.uint64(29)  # mix high bits down so chunks do not cancel
     return hashes
 
