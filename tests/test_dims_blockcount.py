@@ -51,7 +51,7 @@ def test_block_counts_are_the_distinct_key_rows(x, ds):
 
 def colliding_hash(int_codes):
     # Three hash values in all: almost every pair collides, only verification keeps it exact.
-    return (int_codes[:, :, 0] % np.uint64(3)) << np.uint64(60)
+    return (int_codes[0] % np.uint64(3)) << np.uint64(60)
 
 
 @settings(max_examples=60, deadline=None)

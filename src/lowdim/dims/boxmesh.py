@@ -294,19 +294,19 @@ class _BlockMeshSizeCounter:
     def _group_sizes(self, d: np.ndarray, width: np.ndarray, code_range: float) -> list[int]:
         """Mesh sizes for box sizes ``d`` whose keys all lie within ``-r .. r`` (``width``)."""
         strides = _balanced_strides(width.tolist())  # (n_chunks, n_dims)
-        n_states, n_dims = self.states.shape
-        # (box sizes, states, dims): one matrix product packs every box size at once.
-        keys = np.divide(self.states[None, :, :], d[:, None, None])
+        n_states = self.states.shape[0]
+        # (box sizes, dims, states); one vector-matrix product per chunk packs all box sizes.
+        keys = np.divide(self.counter.columns[None, :, :], d[:, None, None])
         np.rint(keys, out=keys)
-        codes = keys.reshape(-1, n_dims) @ strides.T  # exact integers of magnitude < 2**52
-        int_codes = codes.astype(np.int64).view(np.uint64).reshape(d.size, n_states, -1)
+        codes = np.stack([chunk @ keys for chunk in strides])  # exact, magnitude < 2**52
+        int_codes = codes.astype(np.int64).view(np.uint64)  # (chunks, box sizes, states)
 
         # One-chunk codes spanning fewer than 2**(64 - index_bits) values are exact next to
         # the state index; the others are hashed, and equal hashes verified.
         exact = strides.shape[0] == 1 and code_range < self.tag_bound
         shift = np.uint64(self.index_bits)
         if exact:
-            tagged = int_codes[:, :, 0] << shift
+            tagged = int_codes[0] << shift
         else:
             tagged = (_block_hashes(int_codes) >> shift) << shift
         tagged |= self.state_index
@@ -319,7 +319,7 @@ class _BlockMeshSizeCounter:
         if not exact:
             for i in self._collided(int_codes, tagged, same):
                 # A genuine collision of the truncated hash: count the exact codes instead.
-                sizes[i] = np.unique(int_codes[i], axis=0).shape[0]
+                sizes[i] = np.unique(int_codes[:, i].T, axis=0).shape[0]
         return sizes.tolist()
 
     def _collided(self, int_codes: np.ndarray, tagged: np.ndarray, same: np.ndarray) -> list[int]:
@@ -334,7 +334,7 @@ class _BlockMeshSizeCounter:
         low_bits = np.uint64((1 << self.index_bits) - 1)
         first = (tagged[row, pos] & low_bits).astype(np.intp)
         second = (tagged[row, pos + 1] & low_bits).astype(np.intp)
-        differ = (int_codes[row, first] != int_codes[row, second]).any(axis=1)
+        differ = (int_codes[:, row, first] != int_codes[:, row, second]).any(axis=0)
         if not differ.any():
             return []
         return np.unique(row[differ]).tolist()
@@ -367,12 +367,12 @@ def _balanced_strides(width: list[float]) -> np.ndarray:
 
 
 def _block_hashes(int_codes: np.ndarray) -> np.ndarray:
-    """One uint64 hash per (box size, state) from its chunk codes ``(k, n_states, chunks)``."""
-    n_chunks = int_codes.shape[2]
+    """One uint64 hash per (box size, state) from its chunk codes ``(chunks, k, n_states)``."""
+    n_chunks = int_codes.shape[0]
     multipliers = np.resize(_HASH_MULTIPLIERS, n_chunks)
-    hashes = int_codes[:, :, 0] * multipliers[0]
+    hashes = int_codes[0] * multipliers[0]
     for i in range(1, n_chunks):
-        hashes += int_codes[:, :, i] * multipliers[i]
+        hashes += int_codes[i] * multipliers[i]
         hashes ^= hashes >> np.uint64(29)  # mix high bits down so chunks do not cancel
     return hashes
 

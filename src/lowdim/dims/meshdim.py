@@ -100,7 +100,7 @@ def _block_box_size_search(
     and a block that does not reach the end is followed by another, sized by extrapolation.
     """
     block = _BlockMeshSizeCounter(counter)
-    larger_d = [] if _one_box_sizes(counter, [d0])[0] else _larger_box_sizes(counter, d0, scale)
+    larger_d = _larger_box_sizes(counter, d0, scale)
 
     def resolve(d: float, size: int | None) -> int:
         return counter.count(d) if size is None else size  # count() raises where it would
@@ -120,17 +120,17 @@ def _block_box_size_search(
             smaller_m.append(resolve(d, size))
             if smaller_m[-1] >= mesh_size_upper or d <= d_min:
                 break
-        else:
-            if smaller_m[-1] < mesh_size_upper and smaller_d[-1] > d_min:
-                d = smaller_d[-1]
-                candidates = []
-                for _ in range(_next_block_size(smaller_m, mesh_size_upper, block.max_block)):
-                    d /= scale
-                    candidates.append(d)
-                    if d <= d_min:
-                        break
-                counted = block.counts(candidates)
-                continue
+        else:  # no stop in this block: count the next one
+            d = smaller_d[-1]
+            steps = _next_block_size(smaller_m, mesh_size_upper, len(candidates))
+            candidates = []
+            for _ in range(min(steps, max(block.max_block, 1))):
+                d /= scale
+                candidates.append(d)
+                if d <= d_min:
+                    break
+            counted = block.counts(candidates)
+            continue
         break
 
     larger_m = [resolve(d, size) for d, size in zip(larger_d, larger_counted, strict=False)]
@@ -148,27 +148,30 @@ def _one_box_sizes(counter: _MeshSizeCounter, box_sizes: list[float]) -> np.ndar
 
 
 def _larger_box_sizes(counter: _MeshSizeCounter, d0: float, scale: float) -> list[float]:
-    """``d0 * scale``, ``* scale`` again, ... up to and including the first one-box mesh."""
-    sizes: list[float] = []
+    """``d0 * scale``, ``* scale`` again, ... up to and including the first one-box mesh;
+    none when the mesh at ``d0`` is one box already."""
+    sizes: list[float] = [d0]
     d = d0
     while True:
         batch = []
         for _ in range(32):
             d *= scale  # repeated multiplication, as the authors' code does
             batch.append(d)
-        one_box = np.flatnonzero(_one_box_sizes(counter, batch))
-        if one_box.size:
-            return sizes + batch[: int(one_box[0]) + 1]
         sizes += batch
+        one_box = np.flatnonzero(_one_box_sizes(counter, sizes[-33:]))
+        if one_box.size:
+            end = len(sizes) - 33 + int(one_box[0])  # index of the first one-box mesh
+            return sizes[1 : end + 1] if end > 0 else []
 
 
-def _next_block_size(smaller_m: list[int], mesh_size_upper: int, max_block: int) -> int:
-    """How many more halvings-by-scale the mesh likely needs to reach ``mesh_size_upper``."""
-    steps = 4
+def _next_block_size(smaller_m: list[int], mesh_size_upper: int, previous: int) -> int:
+    """How many more divisions by scale the mesh likely needs to reach ``mesh_size_upper``:
+    extrapolated from the last growth, or twice the previous block when it did not grow
+    (a trajectory standing still runs all the way down to ``d_min``)."""
     if len(smaller_m) >= 2 and smaller_m[-1] > smaller_m[-2] > 0:
         growth = np.log(smaller_m[-1] / smaller_m[-2])
-        steps = int(np.ceil(np.log(mesh_size_upper / smaller_m[-1]) / growth)) + 1
-    return int(min(max(steps, 2), max(max_block, 1)))
+        return max(2, int(np.ceil(np.log(mesh_size_upper / smaller_m[-1]) / growth)) + 1)
+    return max(4, 2 * previous)
 
 
 def mesh_dimension(
