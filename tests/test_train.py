@@ -168,6 +168,9 @@ def test_existing_runs_and_resume_mismatches_are_refused(tmp_path):
                      "--checkpoint-every", "7")  # fmt: skip
     assert longer.exit_code == 0 and len(read_rows(out)) == 2
     assert RunFolder(out).read_config().checkpoint_every == 7
+    shorter = run_cli("train", "--resume", "--out", out, "--epochs", "1", "--no-progress")
+    assert shorter.exit_code == 2 and "already has 2 epochs" in shorter.output
+    assert RunFolder(out).read_config().epochs == 2  # was rewritten to 1 while doing nothing
 
 
 def test_divergence_stops_with_a_message_and_keeps_the_last_good_checkpoint(tmp_path):

@@ -184,6 +184,11 @@ def train(
             done = folder.load_checkpoint().epoch
         except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
             fail(f"--resume: cannot continue the run in {str(out)!r}: {exc}")
+    if done > config.epochs:
+        fail(
+            f"--resume --epochs {config.epochs}: the run in {str(out)!r} already has {done} "
+            "epochs; give at least that many (a finished run cannot be shortened)"
+        )
     try:
         with _EpochProgress(config.epochs, done, progress) as bar:
             state = run_training(config, out, resume=resume, threads=threads, on_epoch=bar)
