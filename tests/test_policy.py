@@ -73,6 +73,10 @@ def test_reference_ars_lin_policy_plus_loads(tmp_path):
     np.testing.assert_array_equal(policy.mean, mean)
     np.testing.assert_allclose(policy.std, std, rtol=1e-15)
     assert policy.env == "Hopper"
+    # Continuing to train from it (--init) must not throw its normaliser away: one epoch of
+    # states far from its mean barely moves it (it once counted as a single state).
+    policy.stats.update(rng.normal(loc=10.0, size=(100_000, 11)))
+    np.testing.assert_allclose(policy.mean, mean, atol=0.2)
 
 
 def test_wrong_environment_and_shapes_are_named(tmp_path):

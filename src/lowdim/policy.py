@@ -171,6 +171,14 @@ class LinearPolicy:
         )
 
 
+IMPORTED_STATE_COUNT = 1e7
+"""How many states a file's (mean, std) are taken to summarise when it does not say (the
+reference ``lin_policy_plus.npz``): a finished ARS run's worth (100 epochs of 2 x 50 rollouts of
+1000 steps), so that continuing to train (``--init``, the paper's mesh protocol) moves the
+normaliser slowly, as the reference's own would, instead of replacing it with one epoch's states
+under weights that were tuned for it."""
+
+
 def _stats_from_mean_std(mean: np.ndarray, std: np.ndarray, count: float) -> RunningStats:
     """Statistics that reproduce a saved (mean, std) exactly, for policies without ``m2``."""
     mean = np.asarray(mean, dtype=np.float64).ravel()
@@ -224,7 +232,7 @@ def load_policy(
             floor = float(data["std_floor"]) if "std_floor" in keys else DEFAULT_STD_FLOOR
             stats = RunningStats(W.shape[1], floor, float(data["count"]), data["mean"], data["m2"])
         else:
-            stats = _stats_from_mean_std(data["mean"], data["std"], 1.0)
+            stats = _stats_from_mean_std(data["mean"], data["std"], IMPORTED_STATE_COUNT)
     elif keys == {"arr_0"}:
         # Reference ARS: np.savez(path, np.asarray([M, mean, std], dtype=object)).
         data = np.load(path, allow_pickle=True)
@@ -236,7 +244,7 @@ def load_policy(
             )
         W = _weights(packed[0], path)
         b = np.zeros(W.shape[0])
-        stats = _stats_from_mean_std(packed[1], packed[2], 1.0)
+        stats = _stats_from_mean_std(packed[1], packed[2], IMPORTED_STATE_COUNT)
         saved_env = ""
     else:
         raise ValueError(
