@@ -264,3 +264,18 @@ def test_a_crash_between_any_two_writes_still_resumes_exactly(tmp_path, monkeypa
     assert reproducible(read_rows(tmp_path / "run")) == reproducible(
         read_rows(tmp_path / "reference")
     )
+
+
+def test_authors_variation_option_trains_with_the_authors_variogram(tmp_path):
+    paper, authors = tmp_path / "paper", tmp_path / "authors"
+    assert run_cli(*train_args(paper, epochs=1, post="variogram")).exit_code == 0
+    r = run_cli(*train_args(authors, "--authors-variation", epochs=1, post="variogram"))
+    assert r.exit_code == 0, r.output
+    assert RunFolder(authors).read_config().authors_variation is True
+    paper_dim = float(read_rows(paper)[0]["dim_mean"])
+    authors_dim = float(read_rows(authors)[0]["dim_mean"])
+    # Same rollouts; the authors' order-2 estimate 2 - H/2 sits above the paper's 2 - H.
+    assert authors_dim > paper_dim
+    mesh = run_cli(*train_args(tmp_path / "mesh", "--authors-variation", epochs=1))
+    assert mesh.exit_code == 2 and "madogram and variogram" in mesh.output
+    assert not (tmp_path / "mesh" / "config.json").exists()

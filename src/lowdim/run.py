@@ -44,7 +44,7 @@ from lowdim.ars import (
     prepare_postprocessor,
 )
 from lowdim.policy import LinearPolicy, RunningStats, load_policy
-from lowdim.postprocess import make_postprocessor, start_workers
+from lowdim.postprocess import PostProcessor, Variation, make_postprocessor, start_workers
 
 METRIC_FIELDS = [
     "epoch",
@@ -85,6 +85,8 @@ class TrainConfig:
     init: str | None = None
     ars: ARSConfig = field(default_factory=ARSConfig)
     checkpoint_every: int = CHECKPOINT_EVERY
+    # madogram/variogram as the authors' released code computed them (L1, not raised to p)
+    authors_variation: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         out = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "ars"}
@@ -252,6 +254,19 @@ def env_dims(env: Any) -> tuple[int, int]:
     return int(env.obs_dim), int(env.act_dim)
 
 
+def configured_postprocessor(config: TrainConfig) -> PostProcessor:
+    """The post-processor ``config`` names, with the authors' variation variant if asked."""
+    post = make_postprocessor(config.post)
+    if config.authors_variation:
+        if not isinstance(post, Variation):
+            raise ValueError(
+                "the authors' variation variant applies to madogram and variogram, "
+                f"not {config.post}"
+            )
+        post = make_postprocessor(config.post, authors=True)
+    return post
+
+
 def train(
     config: TrainConfig,
     out: str | Path | None = None,
@@ -275,7 +290,7 @@ def train(
         raise ValueError(f"epochs must be >= 0, got {config.epochs}")
     if config.checkpoint_every < 1:
         raise ValueError(f"checkpoint_every must be >= 1, got {config.checkpoint_every}")
-    post = prepare_postprocessor(make_postprocessor(config.post), config.ars)
+    post = prepare_postprocessor(configured_postprocessor(config), config.ars)
     folder = RunFolder(out) if out is not None else None
     from lowdim.envs.batch_env import available_cores
 

@@ -107,6 +107,10 @@ def train(
     bias: bool | None = typer.Option(None, "--bias/--no-bias", help="Policy bias term [on]."),
     transient: int | None = typer.Option(None, help="Tr: states left out by mesh posts [200]."),
     checkpoint_every: int | None = typer.Option(None, help="Checkpoint every K epochs [10]."),
+    authors_variation: bool = typer.Option(
+        False,
+        help="madogram/variogram as the authors' code computed them (L1 norm, not raised to p).",
+    ),
     progress: bool = typer.Option(True, help="Show the progress bar on stderr."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
@@ -141,6 +145,7 @@ def train(
             fail(f"--resume: {folder.config_path} is damaged ({exc})")
         given = {"env": env and _env_name(env), "post": post and _check_post(post), "seed": seed}
         given["init"] = init  # the checkpoint, not --init, is where a resumed run continues
+        given["authors_variation"] = authors_variation or None
         given.update({f"ars.{k}": v for k, v in ars_given.items()})
         for key, value in given.items():
             saved = getattr(config.ars, key[4:]) if key.startswith("ars.") else getattr(config, key)
@@ -169,6 +174,7 @@ def train(
             seed=0 if seed is None else seed,
             init=init,
             ars=ars,
+            authors_variation=authors_variation,
         )
         if checkpoint_every is not None:
             config = replace(config, checkpoint_every=checkpoint_every)
