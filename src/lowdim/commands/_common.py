@@ -42,11 +42,12 @@ class UsageError(Exception):
     """Bad input from the user: reported in one line, exit status 2."""
 
 
-def fail(message: str) -> NoReturn:
-    """Print ``lowdim: error: message`` on one line to stderr and exit with status 2."""
+def fail(message: str, code: int = 2) -> NoReturn:
+    """Print ``lowdim: error: message`` on one line to stderr and exit with ``code``
+    (2: bad input; 1: the work itself failed, e.g. training diverged)."""
     one_line = " ".join(str(message).split())
     typer.echo(f"lowdim: error: {one_line}", err=True)
-    raise typer.Exit(code=2)
+    raise typer.Exit(code=code)
 
 
 def _jsonable(value: Any) -> Any:

@@ -37,11 +37,6 @@ def _check_post(post: str) -> str:
         fail(str(exc))
 
 
-def _error_exit(message: str, code: int) -> None:
-    typer.echo("lowdim: error: " + " ".join(message.split()), err=True)
-    raise typer.Exit(code=code)
-
-
 class _EpochProgress:
     """Rich progress bar on stderr: epoch, return, post-processed return, dimension, steps/s."""
 
@@ -201,7 +196,7 @@ def train(
     except ValueError as exc:  # bad --init file, short rollouts for a mesh post, ...
         fail(str(exc))
     except TrainingDiverged as exc:
-        _error_exit(str(exc), 1)
+        fail(str(exc), code=1)
     except TrainingInterrupted as exc:
         typer.echo(f"lowdim: {exc}", err=True)
         raise typer.Exit(code=128 + exc.signum) from None
