@@ -20,19 +20,44 @@ from rich.table import Table
 
 app = typer.Typer(
     name="lowdim",
-    help=(
-        "Train reinforcement-learning policies whose trajectories have a low fractional "
-        "dimension, measure that dimension, and show what it buys (Gillen & Byl, CoRL 2020)."
-    ),
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    # Markdown, not Rich markup: help texts state defaults as "[100]", which Rich markup would
+    # take for a style tag and silently drop.
+    rich_markup_mode="markdown",
 )
 bench_app = typer.Typer(
     help="Benchmarks: each times the project's code against a baseline in the same process.",
     no_args_is_help=True,
 )
 app.add_typer(bench_app, name="bench")
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            typer.echo(f"lowdim {version('lowdim')}")
+        except PackageNotFoundError:  # run from a source tree that was never installed
+            typer.echo("lowdim (not installed: no version metadata)")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(
+    show_version: bool = typer.Option(
+        False,
+        "--version",
+        callback=_print_version,
+        is_eager=True,
+        help="Print the installed version of lowdim and exit.",
+    ),
+) -> None:
+    """Train reinforcement-learning policies whose trajectories have a low fractional
+    dimension, measure that dimension, and show what it buys (Gillen & Byl, CoRL 2020)."""
+
 
 stdout = Console()
 stderr = Console(stderr=True)

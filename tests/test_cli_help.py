@@ -1,0 +1,64 @@
+"""Every command's --help shows every help text as written, and --version works.
+
+Rich markup mode once took "[the one saved with the policy]" for a style tag and dropped it;
+walking the whole command tree catches any text that the help renderer swallows.
+"""
+
+from __future__ import annotations
+
+import re
+from importlib.metadata import version
+
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from lowdim.cli import app
+
+runner = CliRunner()
+BOX = re.compile(r"[│╭╮╰╯─┌┐└┘├┤┬┴┼]")
+
+
+def _words(text: str) -> str:
+    return " ".join(BOX.sub(" ", text).split())
+
+
+def _commands(group, path: tuple[str, ...] = ()):
+    yield path, group
+    for name, sub in getattr(group, "commands", {}).items():
+        yield from _commands(sub, (*path, name))
+
+
+COMMANDS = list(_commands(typer.main.get_command(app)))
+
+
+def test_the_tree_has_the_commands_design_md_names():
+    names = {" ".join(path) for path, _ in COMMANDS}
+    assert {"train", "evaluate", "dim", "demo", "bench rollout", "bench meshdim"} <= names
+
+
+@pytest.mark.parametrize(
+    "path,command", COMMANDS, ids=[" ".join(p) or "lowdim" for p, _ in COMMANDS]
+)
+def test_help_shows_every_text_as_written(path, command):
+    result = runner.invoke(app, [*path, "--help"], env={"COLUMNS": "200", "TERMINAL_WIDTH": "200"})
+    assert result.exit_code == 0, result.output
+    shown = _words(result.output)
+    texts = [p.help for p in command.params if getattr(p, "help", None)]
+    if command.help:
+        texts.append(command.help.split("\n\n")[0])
+    assert texts, f"{path}: no help texts at all"
+    for text in texts:
+        assert _words(text) in shown, f"lowdim {' '.join(path)} --help lost words of {text!r}"
+
+
+def test_help_keeps_bracketed_defaults():
+    """The regression itself: a bracketed default must survive rendering."""
+    result = runner.invoke(app, ["train", "--help"], env={"COLUMNS": "200"})
+    assert "[identity]" in result.output and "[100]" in result.output
+
+
+def test_version_prints_the_installed_version():
+    result = runner.invoke(app, ["--version"])
+    assert result.exit_code == 0
+    assert result.output.strip() == f"lowdim {version('lowdim')}"
