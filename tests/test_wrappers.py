@@ -83,3 +83,54 @@ def test_bad_normalizer_and_unknown_post_processor():
         make("Hopper", 10, "fractal")
     with pytest.raises(ValueError, match=r"\(11,\)"):
         make("Hopper", 10, "identity", normalizer=(np.zeros(3), np.ones(3)))
+
+
+@pytest.mark.filterwarnings("ignore:.*(unwrapped version|infinity).*:UserWarning")
+def test_check_env_accepts_the_wrapper():
+    from gymnasium.utils.env_checker import check_env
+
+    env = PostProcessReward(gym.make("Hopper-v5", max_episode_steps=300), "lower-mesh")
+    check_env(env, skip_render_check=True)  # raises on a failed check
+
+
+def test_spec_make_recreates_an_equal_wrapper():
+    mean, std = np.zeros(11), np.full(11, 3.0)
+    env = PostProcessReward(gym.make("Hopper-v5"), "madogram", normalizer=(mean, std))
+    again = env.spec.make()
+    assert isinstance(again, PostProcessReward)
+    assert again.post.name == "madogram" and again.spec.id == "Hopper-v5"
+    np.testing.assert_array_equal(again._fixed[0], mean)
+    np.testing.assert_array_equal(again._fixed[1], std)
+    # Equal wrappers pay equal rewards on the same episode.
+    env.action_space.seed(4)
+    first = play(env, seed=2)
+    again.action_space.seed(4)
+    second = play(again, seed=2)
+    np.testing.assert_array_equal(first[1], second[1])
+    assert first[3]["post_return"] == second[3]["post_return"]
+
+
+def test_vector_env_of_wrapped_envs_pays_the_single_env_post_returns():
+    seeds, steps = [5, 6], 120
+
+    def wrapped():
+        return PostProcessReward(gym.make("HalfCheetah-v5", max_episode_steps=steps), "madogram")
+
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, size=(steps, len(seeds), 6))
+    single = []
+    for i, seed in enumerate(seeds):
+        env = wrapped()
+        env.reset(seed=seed)
+        for t in range(steps):
+            *_, info = env.step(actions[t, i])
+        single.append(info["post_return"])
+    vec = gym.vector.SyncVectorEnv([wrapped for _ in seeds])
+    vec.reset(seed=seeds)
+    paid = np.zeros(len(seeds))
+    for t in range(steps):
+        _, reward, terminated, truncated, infos = vec.step(actions[t])
+        paid += reward
+    assert truncated.all() and not terminated.any()
+    np.testing.assert_array_equal(infos["post_return"], single)
+    np.testing.assert_allclose(paid, single, rtol=1e-12)

@@ -17,6 +17,10 @@ observation until the last step), normalised as ARS does: by default with a runn
 all observations of earlier episodes (``normalizer="running"``); ``normalizer=(mean, std)``
 fixes the statistics, ``normalizer=None`` measures raw observations. ``info`` of the last step
 carries ``post_return``, ``return`` and ``dimension``.
+
+The wrapper records its constructor arguments the Gymnasium way (``RecordConstructorArgs``), so
+``env.spec.make()`` recreates it and ``gymnasium.utils.env_checker.check_env`` accepts it; a
+recreated wrapper starts with a fresh running normaliser, as a new one would.
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ from lowdim.policy import RunningStats
 from lowdim.postprocess import PostProcessor, make_postprocessor
 
 
-class PostProcessReward(gym.Wrapper):
+class PostProcessReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Pays ``R_* - sum(r)`` at the last step of each episode (see the module docstring)."""
 
     def __init__(
@@ -40,7 +44,8 @@ class PostProcessReward(gym.Wrapper):
         *,
         normalizer: str | tuple[np.ndarray, np.ndarray] | None = "running",
     ) -> None:
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(self, post=post, normalizer=normalizer)
+        gym.Wrapper.__init__(self, env)
         self.post = make_postprocessor(post)
         shape = env.observation_space.shape
         if shape is None or len(shape) != 1:
