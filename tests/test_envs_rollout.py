@@ -219,7 +219,7 @@ def test_unknown_environment_lists_the_valid_names():
     assert canonical_env_name("hopper-v5") == "Hopper"
     assert canonical_env_name("HALFCHEETAH") == "HalfCheetah"
     assert canonical_env_name("Walker2d-v5") == "Walker2d"
-    for bad in ("Ant", "Hopper-v4", ""):
+    for bad in ("Ant", "Hopper-v3", ""):
         with pytest.raises(ValueError, match="HalfCheetah, Hopper, Walker2d"):
             BatchEnv(bad, 1)
     with pytest.raises(ValueError, match="nsim must be a positive integer"):

@@ -1,7 +1,9 @@
 """Batched MuJoCo locomotion with the exact semantics of Gymnasium v5 (HalfCheetah, Hopper,
-Walker2d), built on ``mujoco.batch``.
+Walker2d) or, named with a ``-v4`` suffix, of Gymnasium v4 (the v2-era models the paper's
+authors used), built on ``mujoco.batch``.
 
-- :mod:`~lowdim.envs.specs`: each task's constants, and its XML loaded from Gymnasium's package.
+- :mod:`~lowdim.envs.specs`: each task's constants per version, and its XML loaded from
+  Gymnasium's package.
 - :class:`BatchEnv`: ``nsim`` simulations stepped together on a thread pool; terminated ones
   stop stepping (``active``); results are independent of the thread count.
 - :func:`rollout`: closed-loop rollouts of ``nsim`` linear policies at once (returns, lengths,
@@ -17,10 +19,11 @@ Typical use (ARS evaluates 2N perturbed policies per epoch)::
 from lowdim.envs.batch_env import BatchEnv
 from lowdim.envs.disturbances import Push
 from lowdim.envs.rollout import Rollout, rollout
-from lowdim.envs.specs import ENV_NAMES, EnvSpec, canonical_env_name, env_spec
+from lowdim.envs.specs import ENV_NAMES, VERSIONS, EnvSpec, canonical_env_name, env_spec
 
 __all__ = [
     "ENV_NAMES",
+    "VERSIONS",
     "BatchEnv",
     "EnvSpec",
     "Push",

@@ -1,4 +1,4 @@
-"""Many copies of one Gymnasium v5 locomotion task, stepped together on ``mujoco.batch``.
+"""Many copies of one Gymnasium (v5 or v4) locomotion task, stepped together on ``mujoco.batch``.
 
 ``mujoco.batch.Batch`` keeps every simulation's integration state as one row of an array
 (time, qpos, qvel, warm start, ctrl, applied forces, ...) and steps the rows on a thread pool
@@ -9,7 +9,7 @@ task semantics around it, vectorised over the simulations:
     obs = env.reset(np.random.default_rng(0))          # (64, 11), Gymnasium's reset noise
     obs, reward, terminated = env.step(actions)        # actions (64, 3)
 
-Everything a step needs is a state field (qpos, qvel): Gymnasium v5's observation, reward and
+Everything a step needs is a state field (qpos, qvel): Gymnasium's observation, reward and
 health checks of these three tasks read nothing else, so no ``mj_forward`` is needed after the
 physics (derived fields such as ``xpos`` would be one substep behind, and are never read).
 Simulations that terminate stop stepping: they leave :attr:`BatchEnv.active`, are no longer
@@ -27,7 +27,10 @@ from lowdim.envs.specs import EnvSpec, env_spec, load_model
 
 
 class BatchEnv:
-    """``nsim`` simulations of one task (Gymnasium v5 semantics) on ``nthread`` threads.
+    """``nsim`` simulations of one task on ``nthread`` threads, with Gymnasium's semantics.
+
+    ``name`` is any name :func:`~lowdim.envs.specs.canonical_env_name` accepts: ``"Hopper"``
+    (Gymnasium v5) or ``"Hopper-v4"`` (v4, the v2-era models; see :mod:`lowdim.envs.specs`).
 
     ``nthread=None`` uses every core this process may run on (its CPU affinity, which a cluster
     scheduler narrows; ``os.cpu_count()`` would count the whole node); results do not depend on
@@ -78,7 +81,7 @@ class BatchEnv:
 
     # ----------------------------------------------------------------- state in and out
     def reset(self, rng: np.random.Generator) -> np.ndarray:
-        """Gymnasium v5 reset of every simulation; returns the observations ``(nsim, obs_dim)``.
+        """Gymnasium's reset of every simulation; returns the observations ``(nsim, obs_dim)``.
 
         Simulation by simulation (in order), as ``reset_model`` draws them: ``qpos = init_qpos +
         U(-s, s)``, then ``qvel = init_qvel + s * N(0, 1)`` (HalfCheetah) or ``+ U(-s, s)``
@@ -205,15 +208,20 @@ class BatchEnv:
             self.batch.step(self._ids, nstep=self.spec.frame_skip)
         self._observe()
         reward, spec = self._reward, self.spec
-        # Gymnasium: forward_weight * ((x_after - x_before) / dt) + healthy - ctrl_weight * sum(a^2)
+        # Gymnasium's reward = forward_reward + healthy_reward - ctrl_cost, summed in that order:
+        # forward_reward = forward_reward_weight * ((x_after - x_before) / dt)
         np.subtract(self._qpos[:, 0], self._x_before, out=reward)
         reward /= self._dt
         reward *= spec.forward_reward_weight
         if spec.terminates:
             self._update_health()
-            np.multiply(self._healthy, spec.healthy_reward, out=self._scratch)
-            reward += self._scratch
+            if spec.healthy_reward_every_step:  # v4: healthy_reward, healthy or not
+                reward += spec.healthy_reward
+            else:  # v5: healthy_reward = is_healthy * healthy_reward
+                np.multiply(self._healthy, spec.healthy_reward, out=self._scratch)
+                reward += self._scratch
             np.logical_not(self._healthy, out=self._terminated)
+        # ctrl_cost = ctrl_cost_weight * sum(action**2), on the action as given (not clamped)
         np.square(actions, out=self._squares)
         np.sum(self._squares, axis=1, out=self._ctrl_cost)
         self._ctrl_cost *= spec.ctrl_cost_weight

@@ -9,8 +9,8 @@ Scenario: ``policies`` linear policies with ``W`` entries drawn from N(0, 0.1^2)
 (b) raw: ``mujoco.batch`` stepping plus one numpy expression for the actions, reading the
     observation straight from the state rows, on the same simulations and threads, stepping at
     each control step exactly the simulations that (a) stepped: the physics bound of the API;
-(c) Gymnasium: ``gym.make("<Env>-v5")`` and a plain ``step`` loop with the same policies
-    (the first ``gym_policies`` of them), one episode each.
+(c) Gymnasium: ``gym.make(spec.gymnasium_id)`` (``"<Env>-v5"``, or ``-v4``) and a plain
+    ``step`` loop with the same policies (the first ``gym_policies`` of them), one episode each.
 
 Rates are env-steps (control steps of one simulation) per second of wall time.
 """
@@ -93,7 +93,7 @@ def _active_schedule(lengths: np.ndarray) -> list[np.ndarray | None]:
 
 
 def time_gymnasium(spec: EnvSpec, policy: tuple[np.ndarray, ...], steps: int) -> tuple[Timer, int]:
-    """(c): timing and env-steps of a plain Gymnasium v5 loop, one episode per policy."""
+    """(c): timing and env-steps of a plain Gymnasium loop (v5, or v4), one episode per policy."""
     import gymnasium as gym
 
     W, b, mean, std = policy

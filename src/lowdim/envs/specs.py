@@ -1,34 +1,59 @@
-"""What each locomotion task is: Gymnasium v5's HalfCheetah, Hopper and Walker2d, as data.
+"""What each locomotion task is: Gymnasium's HalfCheetah, Hopper and Walker2d, v5 and v4, as data.
 
-Every number here is a default of Gymnasium 1.4.0's ``half_cheetah_v5.py``, ``hopper_v5.py`` or
-``walker2d_v5.py``; the physics comes from the XML files installed with Gymnasium, loaded from
-the package (nothing copied, nothing downloaded). One control step is ``frame_skip`` MuJoCo steps,
-so ``dt = timestep * frame_skip``; the observation is ``qpos[1:]`` (the x position is left out)
-followed by ``qvel``, clipped to ``[-10, 10]`` for Hopper and Walker2d; the reward is
+Every number here is a default of Gymnasium 1.4.0's ``half_cheetah_v5.py``, ``hopper_v5.py`` and
+``walker2d_v5.py`` (or their ``*_v4.py``); the physics comes from the XML files installed with
+Gymnasium, loaded from the package (nothing copied, nothing downloaded). One control step is
+``frame_skip`` MuJoCo steps, so ``dt = timestep * frame_skip``; the observation is ``qpos[1:]``
+(the x position is left out) followed by ``qvel``, clipped to ``[-10, 10]`` for Hopper and
+Walker2d; the reward is the sum of three named terms,
 
-    forward_reward_weight * (x_after - x_before) / dt + healthy_reward * is_healthy
-    - ctrl_cost_weight * sum(action**2)
+    forward_reward = forward_reward_weight * (x_after - x_before) / dt
+    healthy_reward = spec.healthy_reward * is_healthy     (v4: every step, healthy or not)
+    ctrl_cost      = ctrl_cost_weight * sum(action**2)    (the action as given, even if MuJoCo
+                                                           clamps it to the control range)
+    reward = forward_reward + healthy_reward - ctrl_cost
 
 and Hopper and Walker2d terminate as soon as they are unhealthy (HalfCheetah never does).
+
+Two versions. The plain name (``"Hopper"``, or ``"Hopper-v5"``) is v5, lowdim's default;
+``"Hopper-v4"`` is v4, the semantics of the v2-era models the paper's authors trained on
+(``--profile authors``, issue 8 item 10). v4 differs from v5 in exactly two ways here:
+
+- the healthy reward of Hopper and Walker2d is paid on every step, the terminating one included
+  (``float(is_healthy or terminate_when_unhealthy)``; v5 fixed that, Gymnasium issue 526);
+- Walker2d-v4 loads ``walker2d.xml``, whose right foot (``foot_geom``) has friction 0.9 and left
+  foot 1.9; v5's ``walker2d_v5.xml`` gives both feet 1.9.
+
+Everything else (XMLs of HalfCheetah and Hopper, frame skips, reset noise, health ranges,
+observation clipping, control costs) is the same, so HalfCheetah-v4 steps exactly as v5.
 """
 
 from __future__ import annotations
 
 import importlib.util
+import re
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 ENV_NAMES: tuple[str, ...] = ("HalfCheetah", "Hopper", "Walker2d")
+VERSIONS: tuple[int, ...] = (5, 4)  # Gymnasium versions offered; the first is the default
 
 
 @dataclass(frozen=True)
 class EnvSpec:
-    """One task's constants (Gymnasium v5 defaults); ``dt`` is the control step in seconds."""
+    """One task's constants in one Gymnasium version; ``dt`` is the control step in seconds.
+
+    ``name`` is the canonical name, which :func:`env_spec` maps back to this spec: the task for
+    v5 (``"Hopper"``), the task and version otherwise (``"Hopper-v4"``); ``task`` is the task
+    alone and ``version`` the Gymnasium version.
+    """
 
     name: str
+    task: str
+    version: int
     xml_file: str
     obs_dim: int
     act_dim: int
@@ -45,6 +70,7 @@ class EnvSpec:
     healthy_z_range: tuple[float, float] | None
     healthy_angle_range: tuple[float, float] | None
     healthy_state_range: tuple[float, float] | None  # on state_vector()[2:] (Hopper only)
+    healthy_reward_every_step: bool  # v4: paid even on the unhealthy (terminating) step
 
     @property
     def dt(self) -> float:
@@ -54,12 +80,14 @@ class EnvSpec:
     @property
     def gymnasium_id(self) -> str:
         """The Gymnasium id these semantics are taken from, e.g. ``"Hopper-v5"``."""
-        return f"{self.name}-v5"
+        return f"{self.task}-v{self.version}"
 
 
-_SPECS: dict[str, EnvSpec] = {
+_V5: dict[str, EnvSpec] = {  # by task
     "HalfCheetah": EnvSpec(
         name="HalfCheetah",
+        task="HalfCheetah",
+        version=5,
         xml_file="half_cheetah.xml",
         obs_dim=17,
         act_dim=6,
@@ -76,9 +104,12 @@ _SPECS: dict[str, EnvSpec] = {
         healthy_z_range=None,
         healthy_angle_range=None,
         healthy_state_range=None,
+        healthy_reward_every_step=False,
     ),
     "Hopper": EnvSpec(
         name="Hopper",
+        task="Hopper",
+        version=5,
         xml_file="hopper.xml",
         obs_dim=11,
         act_dim=3,
@@ -95,9 +126,12 @@ _SPECS: dict[str, EnvSpec] = {
         healthy_z_range=(0.7, float("inf")),
         healthy_angle_range=(-0.2, 0.2),
         healthy_state_range=(-100.0, 100.0),
+        healthy_reward_every_step=False,
     ),
     "Walker2d": EnvSpec(
         name="Walker2d",
+        task="Walker2d",
+        version=5,
         xml_file="walker2d_v5.xml",
         obs_dim=17,
         act_dim=6,
@@ -114,23 +148,42 @@ _SPECS: dict[str, EnvSpec] = {
         healthy_z_range=(0.8, 2.0),
         healthy_angle_range=(-1.0, 1.0),
         healthy_state_range=None,
+        healthy_reward_every_step=False,
     ),
 }
 
 
-def canonical_env_name(name: str) -> str:
-    """``"hopper-v5"`` -> ``"Hopper"``: case-insensitive, optional ``-v5`` suffix.
+# v4 = v5 but for the healthy reward's bug and Walker2d's v2-era feet (module docstring)
+_V4: dict[str, EnvSpec] = {
+    task: replace(
+        spec,
+        name=f"{task}-v4",
+        version=4,
+        healthy_reward_every_step=spec.terminates,  # HalfCheetah has no healthy reward
+        xml_file="walker2d.xml" if task == "Walker2d" else spec.xml_file,
+    )
+    for task, spec in _V5.items()
+}
+_SPECS: dict[str, EnvSpec] = {spec.name: spec for spec in (*_V5.values(), *_V4.values())}
 
-    Raises ``ValueError`` listing the valid names for anything else.
+
+def canonical_env_name(name: str) -> str:
+    """``"hopper-v5"`` -> ``"Hopper"``, ``"hopper-v4"`` -> ``"Hopper-v4"``: case-insensitive.
+
+    No suffix or ``-v5`` is Gymnasium v5 (named by the task alone, so names saved before v4
+    existed keep their meaning); ``-v4`` is v4. Raises ``ValueError`` listing the valid names
+    for anything else.
     """
     text = str(name).strip()
-    key = text.lower().removesuffix("-v5")
-    for valid in ENV_NAMES:
-        if valid.lower() == key:
-            return valid
+    match = re.fullmatch(r"(?P<task>.+?)(?:-v(?P<version>\d+))?", text.lower())
+    if match is not None:
+        version = int(match["version"] or VERSIONS[0])
+        for valid in ENV_NAMES:
+            if valid.lower() == match["task"] and version in VERSIONS:
+                return valid if version == VERSIONS[0] else f"{valid}-v{version}"
     raise ValueError(
         f"unknown environment {text!r}; valid names are {', '.join(ENV_NAMES)} "
-        "(case-insensitive, an optional '-v5' suffix is accepted)"
+        "(case-insensitive; an optional '-v5' suffix is accepted, '-v4' selects Gymnasium v4)"
     )
 
 
