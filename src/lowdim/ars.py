@@ -47,7 +47,18 @@ class ARSConfig:
     transient: int = TRANSIENT_STEPS  # Tr for the mesh post-processors
 
     def validate(self) -> ARSConfig:
-        """Raise ``ValueError`` naming the first hyper-parameter that cannot work."""
+        """Raise ``ValueError`` naming the first hyper-parameter that cannot work (wrong type,
+        e.g. from a hand-edited config.json, or out of range)."""
+        for name in ("step_size", "noise"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ValueError(f"ARS {name} must be a number, got {value!r}")
+        for name in ("directions", "top", "rollout_steps", "transient"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ValueError(f"ARS {name} must be an integer, got {value!r}")
+        if not isinstance(self.bias, bool):
+            raise ValueError(f"ARS bias must be true or false, got {self.bias!r}")
         if not (math.isfinite(self.step_size) and self.step_size > 0):
             raise ValueError(f"step size must be a positive number, got {self.step_size}")
         if not (math.isfinite(self.noise) and self.noise > 0):
@@ -70,7 +81,16 @@ class ARSConfig:
 
 
 class TrainingDiverged(RuntimeError):
-    """An epoch produced NaN or infinite returns or weights."""
+    """An epoch produced NaN or infinite returns, weights or statistics, or absurd weights."""
+
+
+WEIGHT_GROWTH_LIMIT = 1e6
+"""An update that takes a weight beyond this many times the epoch's starting scale is divergence,
+not learning. The scale is the largest weight, and at least 1: observations are normalised and
+actions clipped to [-1, 1], so 1 is a weight's natural size, and a healthy ARS step (``alpha /
+sigma_R`` times return differences of order ``sigma_R``) moves weights by about alpha (0.02).
+Finite weights of 1e301 (``--step-size 1e300``) otherwise pass every NaN check and train on as a
+bang-bang controller."""
 
 
 def epoch_rng(seed: int, epoch: int) -> np.random.Generator:
@@ -143,13 +163,34 @@ def ars_epoch(
     sigma_r = float(np.concatenate([r_plus[kept], r_minus[kept]]).std())
     direction = np.tensordot(r_plus[kept] - r_minus[kept], deltas[kept], axes=1)
     # Equal kept returns carry no signal (sigma_R = 0): skip the step rather than divide by 0.
-    step = config.step_size / (n_top * sigma_r) * direction if sigma_r > 0 else 0 * direction
-    new_theta = theta + step
+    # An absurd step overflows here; the checks below report that as divergence, so numpy's
+    # overflow warnings would only add noise on stderr (errstate does not change any value).
+    with np.errstate(over="ignore", invalid="ignore"):
+        step = config.step_size / (n_top * sigma_r) * direction if sigma_r > 0 else 0 * direction
+        new_theta = theta + step
     if not np.all(np.isfinite(new_theta)):
         raise TrainingDiverged("the weight update is NaN or infinite")
+    scale = max(float(np.max(np.abs(theta), initial=0.0)), 1.0)
+    largest = float(np.max(np.abs(new_theta), initial=0.0))
+    if largest > WEIGHT_GROWTH_LIMIT * scale:
+        raise TrainingDiverged(
+            f"the update made a weight of {largest:.3g}, more than {WEIGHT_GROWTH_LIMIT:.0e} "
+            f"times the epoch's starting scale {scale:.3g}"
+        )
+    with np.errstate(over="ignore"):  # an overflowing norm is reported just below
+        step_norm = float(np.linalg.norm(step))
+    if not math.isfinite(step_norm):  # finite entries whose norm overflows (near 1e308)
+        raise TrainingDiverged("the weight update is too large to measure (its norm is infinite)")
 
     stats = policy.stats.copy()
-    stats.update(states)
+    with np.errstate(over="ignore", invalid="ignore"):  # states near 1e308: checked just below
+        stats.update(states)
+    if not (
+        math.isfinite(stats.count)
+        and np.all(np.isfinite(stats.mean))
+        and np.all(np.isfinite(stats.m2))
+    ):
+        raise TrainingDiverged("the state normaliser became NaN or infinite (states blew up)")
     new_policy = LinearPolicy(
         new_theta[:, :n_obs].copy(),
         new_theta[:, n_obs].copy() if config.bias else policy.b.copy(),
@@ -165,6 +206,6 @@ def ars_epoch(
         "dim_mean": float(processed.dims.mean()),
         "terminated_frac": float(np.mean(result.terminated)),
         "sigma_r": sigma_r,
-        "step_norm": float(np.linalg.norm(step)),
+        "step_norm": step_norm,
     }
     return new_policy, metrics

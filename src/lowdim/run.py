@@ -33,7 +33,14 @@ from typing import Any
 
 import numpy as np
 
-from lowdim._io import atomic_save_npz, atomic_write_csv, atomic_write_json
+from lowdim._io import (
+    atomic_save_npz,
+    atomic_write_csv,
+    atomic_write_json,
+    check_fits_in_memory,
+    check_writable_folder,
+    remove_stale_temporaries,
+)
 from lowdim.ars import (
     ARSConfig,
     RolloutFn,
@@ -93,11 +100,60 @@ class TrainConfig:
         out["ars"] = self.ars.to_dict()
         return out
 
+    def validate(self, *, env_names: bool = True) -> TrainConfig:
+        """Raise ``ValueError`` naming the first field of the wrong type or out of range.
+
+        ``env_names``: also require a known environment and post-processor name (off for the
+        test doubles that train on toy environments).
+        """
+        if not isinstance(self.env, str) or not self.env:
+            raise ValueError(f"env must be an environment name, got {self.env!r}")
+        if not isinstance(self.post, str):
+            raise ValueError(f"post must be a post-processor name, got {self.post!r}")
+        for name, low in (("epochs", 0), ("seed", 0), ("checkpoint_every", 1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ValueError(f"{name} must be an integer, got {value!r}")
+            if value < low:
+                why = " (numpy seeds are non-negative)" if name == "seed" else ""
+                raise ValueError(f"{name} must be >= {low}{why}, got {value}")
+        if self.init is not None and (not isinstance(self.init, str) or not self.init):
+            raise ValueError(f"init must be a policy file or run folder, got {self.init!r}")
+        if not isinstance(self.authors_variation, bool):
+            value = self.authors_variation
+            raise ValueError(f"authors_variation must be true or false, got {value!r}")
+        if not isinstance(self.ars, ARSConfig):
+            raise ValueError(f"ars must hold the ARS hyper-parameters, got {self.ars!r}")
+        self.ars.validate()
+        if env_names:
+            from lowdim.envs import canonical_env_name
+
+            canonical_env_name(self.env)
+            configured_postprocessor(self)
+        return self
+
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+    def from_dict(cls, data: Any) -> TrainConfig:
+        """The config a ``config.json`` holds; ``ValueError`` for anything but an object with
+        fields of the right types (the file is untrusted: hand-edited, damaged or crafted)."""
+        if not isinstance(data, dict):
+            raise ValueError(f"expected a JSON object, got {type(data).__name__}")
+        if "env" not in data:
+            raise ValueError("it has no env")
+        ars = data.get("ars", {})
+        if not isinstance(ars, dict):
+            raise ValueError(f"ars must be an object of hyper-parameters, got {ars!r}")
+        ars_names = {f.name for f in fields(ARSConfig)}
+        unknown = sorted(set(ars) - ars_names)
+        if unknown:
+            raise ValueError(f"unknown ARS hyper-parameters {unknown}")
+        ars = dict(ars)
+        for name in ("step_size", "noise"):  # JSON writes 1.0 as 1
+            if isinstance(ars.get(name), int) and not isinstance(ars.get(name), bool):
+                ars[name] = float(ars[name])
         known = {f.name for f in fields(cls)}
         kwargs = {k: v for k, v in data.items() if k in known and k != "ars"}
-        return cls(ars=ARSConfig(**data.get("ars", {})), **kwargs)
+        return cls(ars=ARSConfig(**ars), **kwargs).validate()
 
 
 @dataclass
@@ -129,17 +185,42 @@ class RunFolder:
         atomic_write_json(self.config_path, config.to_dict())
 
     def read_config(self) -> TrainConfig:
-        return TrainConfig.from_dict(json.loads(self.config_path.read_text()))
+        """The run's config; ``ValueError`` when config.json is unreadable, too large to be
+        one, or holds anything but a valid config."""
+        try:
+            size = self.config_path.stat().st_size
+            if size > CONFIG_MAX_BYTES:
+                raise ValueError(f"it has {size} bytes; a run's config has well under 1 kB")
+            return TrainConfig.from_dict(json.loads(self.config_path.read_text()))
+        except (OSError, UnicodeDecodeError, RecursionError) as exc:
+            raise ValueError(str(exc)) from None
 
     def write_metrics(self, rows: list[dict[str, Any]]) -> None:
         atomic_write_csv(self.metrics_path, METRIC_FIELDS, rows)
 
     def read_metrics(self) -> list[dict[str, Any]]:
+        """The metric rows; ``ValueError`` when the file is not this module's table."""
         if not self.metrics_path.is_file():
             return []
-        with self.metrics_path.open(newline="") as f:
-            rows = list(csv.DictReader(f))
-        return [{k: _number(v) for k, v in row.items()} for row in rows]
+        damaged = f"{self.metrics_path} is damaged"
+        try:
+            with self.metrics_path.open(newline="") as f:
+                reader = csv.DictReader(f)
+                rows = list(reader)
+                header = reader.fieldnames or []
+        except (OSError, UnicodeDecodeError, csv.Error) as exc:
+            raise ValueError(f"{damaged} ({exc})") from None
+        if rows and list(header) != METRIC_FIELDS:
+            raise ValueError(f"{damaged}: its columns are {header}, expected {METRIC_FIELDS}")
+        parsed = []
+        for i, row in enumerate(rows, start=1):
+            if None in row or None in row.values():  # too many or too few values
+                raise ValueError(f"{damaged}: row {i} does not have {len(METRIC_FIELDS)} values")
+            values = {k: _number(v) for k, v in row.items()}
+            if values["epoch"] != i:
+                raise ValueError(f"{damaged}: row {i} is epoch {values['epoch']!r}")
+            parsed.append(values)
+        return parsed
 
     def save_checkpoint(self, state: TrainState) -> None:
         # Metrics first: a crash before the checkpoint is replaced leaves rows past the old
@@ -161,15 +242,43 @@ class RunFolder:
         )
         p.save(self.policy_path)
 
-    def load_checkpoint(self) -> TrainState:
-        with np.load(self.checkpoint_path) as data:
-            W = data["W"]
-            stats = RunningStats(
-                W.shape[1], float(data["std_floor"]), float(data["count"]), data["mean"], data["m2"]
+    def load_checkpoint(
+        self, *, env: str | None = None, shape: tuple[int, int] | None = None
+    ) -> TrainState:
+        """The checkpoint, every field type-, shape- and range-checked; ``env`` and ``shape``
+        (n_act, n_obs), when given, must match. ``ValueError`` says what is wrong."""
+        data = _read_checkpoint(self.checkpoint_path)
+        W = data["W"]
+        n_act, n_obs = W.shape
+        where = str(self.checkpoint_path)
+        for key, want in (("b", (n_act,)), ("mean", (n_obs,)), ("m2", (n_obs,))):
+            if data[key].shape != want:
+                raise ValueError(
+                    f"{where}: {key} has shape {data[key].shape} but W {W.shape} needs {want}"
+                )
+        if np.any(data["m2"] < 0) or data["count"] < 0 or data["wall_s"] < 0:
+            raise ValueError(f"{where}: m2, count and wall_s must be >= 0")
+        if not data["std_floor"] > 0:
+            raise ValueError(f"{where}: std_floor must be positive, got {data['std_floor']}")
+        if data["epoch"] < 0 or data["timesteps"] < 0:
+            raise ValueError(f"{where}: epoch and timesteps must be >= 0")
+        saved_env = str(data["env"])
+        if env is not None and not _same_env(saved_env, env):
+            raise ValueError(
+                f"{where} is a policy for {saved_env!r} but config.json says {env!r}; "
+                "the run folder is damaged"
             )
-            policy = LinearPolicy(W, data["b"], stats, str(data["env"]))
-            epoch = int(data["epoch"])
-            state = TrainState(policy, epoch, int(data["timesteps"]), float(data["wall_s"]))
+        if shape is not None and W.shape != tuple(shape):
+            raise ValueError(
+                f"{where}: W has shape {W.shape} but {env or 'the environment'} needs "
+                f"{tuple(shape)} (n_act, n_obs); the run folder is damaged"
+            )
+        stats = RunningStats(
+            n_obs, float(data["std_floor"]), float(data["count"]), data["mean"], data["m2"]
+        )
+        policy = LinearPolicy(W, data["b"], stats, saved_env)
+        epoch = int(data["epoch"])
+        state = TrainState(policy, epoch, int(data["timesteps"]), float(data["wall_s"]))
         state.metrics = self.read_metrics()[:epoch]
         if len(state.metrics) != epoch:
             raise ValueError(
@@ -177,6 +286,84 @@ class RunFolder:
                 f"epoch {epoch}; the run folder is damaged"
             )
         return state
+
+
+CONFIG_MAX_BYTES = 1 << 20
+"""A config.json larger than this is not one of ours (ours are about 500 bytes)."""
+
+RUN_FILES = ("config.json", "metrics.csv", "policy.npz", "checkpoint.npz")
+"""The files a run folder holds; only their temporaries are ever removed from it."""
+
+CHECKPOINT_MAX_NUMBERS = 1 << 20
+"""Most numbers one checkpoint array may declare (a policy has a few hundred): checked in the
+header, before numpy allocates what a crafted header asks for."""
+
+# key -> (rank, dtype kinds accepted: f float, i/u integers, U text)
+_CHECKPOINT_FIELDS: dict[str, tuple[int, str]] = {
+    "W": (2, "fiu"),
+    "b": (1, "fiu"),
+    "mean": (1, "fiu"),
+    "m2": (1, "fiu"),
+    "env": (0, "U"),
+    "count": (0, "fiu"),
+    "std_floor": (0, "fiu"),
+    "epoch": (0, "iu"),
+    "timesteps": (0, "iu"),
+    "wall_s": (0, "fiu"),
+}
+
+
+def _read_checkpoint(path: Path) -> dict[str, np.ndarray]:
+    """The checkpoint's arrays, each checked for rank, dtype, size (in its header, before it is
+    read) and finiteness; never unpickles. ``ValueError`` names the first bad field."""
+    import zipfile
+
+    where = str(path)
+    try:
+        with zipfile.ZipFile(path) as archive:
+            members = set(archive.namelist())
+            missing = sorted(k for k in _CHECKPOINT_FIELDS if f"{k}.npy" not in members)
+            if missing:
+                raise ValueError(f"{where} lacks {', '.join(missing)}; the run folder is damaged")
+            for key in _CHECKPOINT_FIELDS:
+                with archive.open(f"{key}.npy") as f:
+                    version = np.lib.format.read_magic(f)
+                    if version == (1, 0):
+                        shape, _, dtype = np.lib.format.read_array_header_1_0(f)
+                    elif version == (2, 0):
+                        shape, _, dtype = np.lib.format.read_array_header_2_0(f)
+                    else:
+                        raise ValueError(f"{key} has .npy format {version}, not 1.0 or 2.0")
+                rank, kinds = _CHECKPOINT_FIELDS[key]
+                if dtype.hasobject or dtype.kind not in kinds or len(shape) != rank:
+                    raise ValueError(
+                        f"{where}: {key} is a {len(shape)}-D array of {dtype}, expected a "
+                        f"{rank}-D array of {'text' if kinds == 'U' else 'numbers'}"
+                    )
+                if math.prod(shape) > CHECKPOINT_MAX_NUMBERS or dtype.itemsize > 4096:
+                    raise ValueError(f"{where}: {key} declares shape {shape}, far beyond a policy")
+        with np.load(path, allow_pickle=False) as npz:
+            data = {key: npz[key] for key in _CHECKPOINT_FIELDS}
+    except ValueError as exc:
+        text = str(exc)
+        raise ValueError(text if where in text else f"{where} is damaged ({text})") from None
+    except (OSError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+        raise ValueError(f"{where} is not a readable checkpoint ({exc})") from None
+    for key, array in data.items():
+        if array.dtype.kind != "U":
+            data[key] = array.astype(np.float64) if array.dtype.kind == "f" else array
+            if not np.all(np.isfinite(array)):
+                raise ValueError(f"{where}: {key} holds NaN or infinity; the run folder is damaged")
+    return data
+
+
+def _same_env(a: str, b: str) -> bool:
+    from lowdim.envs import canonical_env_name
+
+    try:
+        return canonical_env_name(a) == canonical_env_name(b)
+    except ValueError:
+        return a == b
 
 
 def _number(text: str) -> int | float | str:
@@ -202,10 +389,19 @@ def initial_policy(config: TrainConfig, n_obs: int, n_act: int) -> LinearPolicy:
     """The zero policy, or the ``--init`` policy (its normaliser continues too)."""
     if config.init is None:
         return LinearPolicy.zeros(n_obs, n_act, config.env)
-    policy = load_policy(resolve_policy_path(config.init), env=None, shape=(n_act, n_obs))
-    if policy.env and policy.env != config.env:
+    path = resolve_policy_path(config.init)
+    # Read it without an environment first, so a policy of another environment is reported as
+    # that (naming both), not as a shape that "the environment" needs.
+    policy = load_policy(path)
+    if policy.env and not _same_env(policy.env, config.env):
         raise ValueError(
-            f"--init policy {config.init!r} was trained on {policy.env}, not {config.env}"
+            f"--init policy {config.init!r} was trained on {policy.env}, not {config.env}; "
+            f"pass --env {policy.env} or an --init policy trained on {config.env}"
+        )
+    if policy.W.shape != (n_act, n_obs):
+        raise ValueError(
+            f"--init policy {config.init!r} has W of shape {policy.W.shape} (n_act, n_obs) but "
+            f"{config.env} needs {(n_act, n_obs)}; pass a policy trained on {config.env}"
         )
     policy.env = config.env
     return policy
@@ -285,13 +481,24 @@ def train(
     unless given. Raises :class:`TrainingDiverged` (after checkpointing the last good epoch) and
     :class:`TrainingInterrupted` (after checkpointing on SIGINT/SIGTERM).
     """
-    config.ars.validate()
-    if config.epochs < 0:
-        raise ValueError(f"epochs must be >= 0, got {config.epochs}")
-    if config.checkpoint_every < 1:
-        raise ValueError(f"checkpoint_every must be >= 1, got {config.checkpoint_every}")
+    # Everything that can be refused is checked before anything is forked, built or written,
+    # so a refused start leaves no folder behind and the corrected command just works.
+    default_env = env is None and env_factory is _default_env_factory
+    config.validate(env_names=default_env)
     post = prepare_postprocessor(configured_postprocessor(config), config.ars)
     folder = RunFolder(out) if out is not None else None
+    if folder is not None:
+        check_writable_folder(folder.path, "the run folder")
+    if default_env:
+        from lowdim.envs import env_spec
+
+        n_sims, n_obs = 2 * config.ars.directions, env_spec(config.env).obs_dim
+        # The epoch's states (recorded, normalised, merged): about three copies of float64.
+        check_fits_in_memory(
+            3 * 8 * n_sims * (config.ars.rollout_steps + 1) * n_obs,
+            f"an epoch of {n_sims} rollouts of {config.ars.rollout_steps} steps",
+            "use fewer directions or rollout steps",
+        )
     from lowdim.envs.batch_env import available_cores
 
     post_threads = threads if threads is not None else available_cores()
@@ -302,8 +509,10 @@ def train(
         env = env_factory(config.env, 2 * config.ars.directions, threads)
     n_obs, n_act = env_dims(env)
 
+    if resume and folder is not None:
+        remove_stale_temporaries(folder.path, RUN_FILES)  # of writes killed with SIGKILL
     if resume and folder is not None and folder.checkpoint_path.is_file():
-        state = folder.load_checkpoint()
+        state = folder.load_checkpoint(env=config.env, shape=(n_act, n_obs))
     else:
         state = TrainState(initial_policy(config, n_obs, n_act))
     if folder is not None:

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping
+import signal
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from typing import Any, NoReturn
 
 import typer
@@ -73,6 +75,43 @@ def fail(message: str, code: int = 2) -> NoReturn:
     one_line = " ".join(str(message).split())
     typer.echo(f"lowdim: error: {one_line}", err=True)
     raise typer.Exit(code=code)
+
+
+class Signalled(Exception):
+    """SIGTERM turned into an exception (SIGINT already is one: KeyboardInterrupt)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _raise_signalled(signum: int, frame: Any) -> None:
+    raise Signalled(signum)
+
+
+@contextmanager
+def exit_on_signals(note: str) -> Iterator[None]:
+    """End the command on SIGINT/SIGTERM with one line ``lowdim: SIGNAME received: note`` and
+    status 128 + signal (130, 143), instead of a traceback (SIGINT) or a silent death (SIGTERM).
+
+    Work in flight is abandoned where it stands; lowdim's writes are atomic, so nothing is
+    half-written. Outside the main thread (signals cannot be set there) this does nothing.
+    """
+    try:
+        previous = signal.signal(signal.SIGTERM, _raise_signalled)
+    except ValueError:
+        previous = None
+    try:
+        yield
+    except KeyboardInterrupt:
+        typer.echo(f"lowdim: SIGINT received: {note}", err=True)
+        raise typer.Exit(code=128 + signal.SIGINT) from None
+    except Signalled as exc:
+        typer.echo(f"lowdim: {exc} received: {note}", err=True)
+        raise typer.Exit(code=128 + exc.signum) from None
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 def _jsonable(value: Any) -> Any:

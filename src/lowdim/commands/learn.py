@@ -10,13 +10,12 @@ from __future__ import annotations
 import math
 import statistics
 import time
-import zipfile
 from pathlib import Path
 from typing import Any
 
 import typer
 
-from lowdim.commands._common import app, bench_app, emit, fail, stderr
+from lowdim.commands._common import app, bench_app, emit, exit_on_signals, fail, stderr
 
 
 def _env_name(env: str) -> str:
@@ -112,13 +111,16 @@ def train(
     """Train a linear policy with ARS V2-t and a dimension post-processor (paper Section 3)."""
     from dataclasses import replace
 
+    from lowdim._io import check_writable_folder
     from lowdim.ars import ARSConfig, TrainingDiverged
     from lowdim.run import RunFolder, TrainConfig, TrainingInterrupted
     from lowdim.run import train as run_training
 
     folder = RunFolder(out)
-    if out.exists() and not out.is_dir():
-        fail(f"--out {str(out)!r} is a file; pass a folder for the run")
+    try:
+        check_writable_folder(out, "--out")
+    except ValueError as exc:
+        fail(str(exc))
     ars_given = {
         "step_size": step_size,
         "noise": noise,
@@ -136,8 +138,11 @@ def train(
             )
         try:
             config = folder.read_config()
-        except (ValueError, TypeError) as exc:  # bad JSON, unknown hyper-parameter names
-            fail(f"--resume: {folder.config_path} is damaged ({exc})")
+        except (ValueError, TypeError) as exc:  # bad JSON, wrong types, unknown names
+            fail(
+                f"--resume: {folder.config_path} is damaged ({exc}); "
+                "start a new run in another --out"
+            )
         given = {"env": env and _env_name(env), "post": post and _check_post(post), "seed": seed}
         given["init"] = init  # the checkpoint, not --init, is where a resumed run continues
         given["authors_variation"] = authors_variation or None
@@ -177,23 +182,22 @@ def train(
         fail(f"--epochs must be >= 0, got {config.epochs}")
     if config.checkpoint_every < 1:
         fail(f"--checkpoint-every must be >= 1, got {config.checkpoint_every}")
+    if config.seed < 0:
+        fail(f"--seed must be >= 0 (numpy seeds are non-negative), got {config.seed}")
     if threads is not None and threads < 1:
         fail(f"--threads must be >= 1, got {threads}")
-    done = 0
-    if resume and folder.checkpoint_path.is_file():
-        try:
-            done = folder.load_checkpoint().epoch
-        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
-            fail(f"--resume: cannot continue the run in {str(out)!r}: {exc}")
+    done = _check_start(config, folder, resume)
     if done > config.epochs:
         fail(
             f"--resume --epochs {config.epochs}: the run in {str(out)!r} already has {done} "
             "epochs; give at least that many (a finished run cannot be shortened)"
         )
     try:
-        with _EpochProgress(config.epochs, done, progress) as bar:
+        with exit_on_signals("stopped"), _EpochProgress(config.epochs, done, progress) as bar:
             state = run_training(config, out, resume=resume, threads=threads, on_epoch=bar)
-    except ValueError as exc:  # bad --init file, short rollouts for a mesh post, ...
+    except ValueError as exc:  # found only once the simulation exists (rare)
+        fail(str(exc))
+    except OSError as exc:  # lowdim._io.WriteError: disk full, permissions, ...
         fail(str(exc))
     except TrainingDiverged as exc:
         fail(str(exc), code=1)
@@ -216,6 +220,27 @@ def train(
         as_json,
         title="lowdim train",
     )
+
+
+def _check_start(config: Any, folder: Any, resume: bool) -> int:
+    """Check, before any work, everything ``lowdim train`` will read: the config's fields, the
+    checkpoint of a resumed run (against config.json's environment) or the ``--init`` policy
+    of a new one. Returns the epochs already done; exits 2 with one line on any problem."""
+    from lowdim.envs import env_spec
+    from lowdim.run import initial_policy
+
+    try:
+        config.validate()
+        spec = env_spec(config.env)
+        shape = (spec.act_dim, spec.obs_dim)
+        if resume and folder.checkpoint_path.is_file():
+            return folder.load_checkpoint(env=config.env, shape=shape).epoch
+        if not resume:
+            initial_policy(config, spec.obs_dim, spec.act_dim)
+    except ValueError as exc:
+        where = "--resume: cannot continue the run: " if resume else ""
+        fail(f"{where}{exc}")
+    return 0
 
 
 def _load_for_eval(policy_path: Path, env: str | None):
