@@ -9,6 +9,21 @@ actions of all of them are one vectorised expression per control step,
 computed with ``np.einsum`` into a preallocated buffer. The loop below is the whole inner loop of
 training: every array it touches is allocated before it starts (recorded states included), and
 simulations that terminate stop stepping unless ``continue_after_termination``.
+
+Three switches reproduce what the paper's authors' released code did where it differs from the
+expression above (issue 8, items 3 to 5); each defaults to lowdim's behaviour:
+
+- ``clip_actions=False`` (item 3): step with the unclipped ``W z + b``. MuJoCo still clamps the
+  control to ``[-1, 1]`` (the actuators are ``ctrllimited``), so the motion is the same, but the
+  reward's control cost is charged on the unclipped action, as Gymnasium charges what it is
+  given. The authors trained so.
+- ``action_noise_before_clip=True`` (item 4): add the action noise to ``W z + b``, then clip
+  (lowdim: clip, then add, and the noisy action may leave ``[-1, 1]``).
+- ``record_noisy_obs=True`` (item 5): the recorded states (what dimensions are measured on) are
+  the noisy observations the policy saw, not the true ones.
+
+Held pushes (item 6) are ``Push(..., hold=True)``, see :mod:`lowdim.envs.disturbances`.
+None of the switches changes which random numbers are drawn, nor when.
 """
 
 from __future__ import annotations
@@ -29,7 +44,8 @@ class Rollout:
     returns: np.ndarray  # (P,) rewards summed until first termination or return_steps
     lengths: np.ndarray  # (P,) int: control steps until first termination (inclusive), else steps
     terminated: np.ndarray  # (P,) bool: became unhealthy at some step
-    states: np.ndarray | None  # (P, steps, obs_dim): true observation acted on at each step
+    states: np.ndarray | None  # (P, steps, obs_dim): observation acted on at each step (true
+    # one by default, the noisy one the policy saw with record_noisy_obs)
     final_x: np.ndarray  # (P,) torso x position at the end
     steps_taken: int  # env-steps simulated, summed over simulations
 
@@ -51,6 +67,9 @@ def rollout(
     return_steps: int | None = None,
     init_qpos: np.ndarray | None = None,
     init_qvel: np.ndarray | None = None,
+    clip_actions: bool = True,
+    action_noise_before_clip: bool = False,
+    record_noisy_obs: bool = False,
 ) -> Rollout:
     """Run policy ``p`` on simulation ``p`` of ``env`` for ``steps`` control steps.
 
@@ -60,10 +79,17 @@ def rollout(
     disturbances in the order documented in :mod:`lowdim.envs.disturbances`. A return is
     Gymnasium's episode return: rewards up to the first termination (its step included) within
     the first ``return_steps`` (default ``steps``) steps. ``states[:, t]`` is the noise-free
-    observation the policy acted on at step ``t``; rows after termination are NaN unless
-    ``continue_after_termination``, with which terminated simulations keep stepping (the
-    authors' long rollouts did). Action noise is added after the clip; MuJoCo clamps the noisy
-    action to the control range and the control cost is charged on it, as Gymnasium would.
+    observation the policy acted on at step ``t`` (with ``record_noisy_obs``: that observation
+    plus its noise, as the policy saw it; the authors' code, issue 8 item 5); rows after
+    termination are NaN unless ``continue_after_termination``, with which terminated
+    simulations keep stepping (the authors' long rollouts did).
+
+    The action is ``W z + b`` clipped to ``[-1, 1]``, then action noise is added; MuJoCo clamps
+    the noisy action to the control range and the control cost is charged on it, as Gymnasium
+    would. ``action_noise_before_clip`` adds the noise first, then clips (the authors' code,
+    item 4). ``clip_actions=False`` does not clip at all: the env gets the (noisy) ``W z + b``,
+    MuJoCo clamps it, and the control cost is charged on the unclipped value (the authors'
+    training, item 3).
     """
     P, n_act, n_obs = env.nsim, env.act_dim, env.obs_dim
     W = _policy_part(W, (P, n_act, n_obs), "W")
@@ -87,21 +113,27 @@ def rollout(
     seen, obs_noise = np.zeros((P, n_obs)), np.zeros((P, n_obs))
     z, actions, action_noise = np.zeros((P, n_obs)), np.zeros((P, n_act)), np.zeros((P, n_act))
     states = np.full((P, steps, n_obs), np.nan) if record_states else None
+    recorded = seen if record_noisy_obs and obs_std else obs  # the buffer states copies from
     returns, lengths = np.zeros(P), np.full(P, steps, dtype=np.int64)
     alive, newly_terminated = np.ones(P, dtype=bool), np.zeros(P, dtype=bool)
     pusher = None if push is None else Pusher(push, env.xfrc_applied, env.torso_id)
     stop = not continue_after_termination
+    noise_first = bool(action_std) and action_noise_before_clip  # noise on W z + b (authors)
+    noise_last = bool(action_std) and not action_noise_before_clip  # noise on the clipped action
 
     for t in range(steps):
-        if states is not None:
-            states[:, t] = obs
         observed = add_gaussian(obs, obs_std, rng, obs_noise, out=seen) if obs_std else obs
+        if states is not None:
+            states[:, t] = recorded
         np.subtract(observed, mean, out=z)
         np.divide(z, std, out=z)
         np.einsum("pao,po->pa", W, z, out=actions)
         actions += b
-        np.clip(actions, -1.0, 1.0, out=actions)
-        if action_std:
+        if noise_first:
+            add_gaussian(actions, action_std, rng, action_noise, out=actions)
+        if clip_actions:
+            np.clip(actions, -1.0, 1.0, out=actions)
+        if noise_last:
             add_gaussian(actions, action_std, rng, action_noise, out=actions)
         if pusher is not None:
             pusher.draw(rng)
