@@ -189,18 +189,93 @@ def _stats_from_mean_std(mean: np.ndarray, std: np.ndarray, count: float) -> Run
         raise ValueError("the policy's std must be finite and positive")
     floor = min(DEFAULT_STD_FLOOR, float(std.min()))
     count = max(float(count), 1.0)
-    return RunningStats(mean.size, floor, count, mean, std**2 * count)
+    with np.errstate(over="ignore"):
+        m2 = std**2 * count
+    if not np.isfinite(m2).all():
+        raise ValueError(
+            "the policy's std is too large to continue its normaliser (std**2 overflows)"
+        )
+    return RunningStats(mean.size, floor, count, mean, m2)
 
 
 def _weights(value: object, path: Path) -> np.ndarray:
     """The policy matrix ``W`` of a file, or an error saying why it cannot be one."""
-    try:
-        W = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"policy {str(path)!r}: W is not a numeric array") from None
+    W = _numeric(value, path, "W", "a matrix (n_act, n_obs) of numbers")
     if W.ndim != 2:
         raise ValueError(f"policy {str(path)!r}: W must be a matrix (n_act, n_obs), got {W.shape}")
+    if 0 in W.shape:
+        raise ValueError(f"policy {str(path)!r}: W of shape {W.shape} has no weights")
     return W
+
+
+def _numeric(value: object, path: Path, name: str, expected: str) -> np.ndarray:
+    """``value`` as float64 when it is an int/float array (never bool, strings, objects)."""
+    kind = getattr(getattr(value, "dtype", None), "kind", None)
+    if kind not in ("i", "u", "f"):
+        what = f"dtype {value.dtype}" if kind is not None else type(value).__name__  # type: ignore[attr-defined]
+        raise ValueError(
+            f"policy {str(path)!r}: {name} is not a numeric array ({what}); expected {expected}"
+        )
+    return np.asarray(value, dtype=np.float64)
+
+
+def _vector(data: dict[str, np.ndarray], name: str, n: int, path: Path) -> np.ndarray:
+    """Member ``name`` as a finite float vector of length ``n``."""
+    v = _numeric(data[name], path, name, f"a vector of {n} numbers")
+    if v.shape != (n,):
+        raise ValueError(f"policy {str(path)!r}: {name} has shape {v.shape} but W needs ({n},)")
+    if not np.isfinite(v).all():
+        raise ValueError(f"policy {str(path)!r} holds NaN or infinite values in {name}")
+    return v
+
+
+def _scalar(data: dict[str, np.ndarray], name: str, path: Path, *, positive: bool) -> float:
+    """Member ``name`` as a finite number, ``> 0`` (``positive``) or ``>= 0``."""
+    need = "a positive number" if positive else "a number >= 0"
+    v = _numeric(data[name], path, name, need)
+    if v.shape not in ((), (1,)):
+        raise ValueError(
+            f"policy {str(path)!r}: {name} has shape {v.shape}; expected a single number ({need})"
+        )
+    x = float(v.reshape(()))
+    if not (np.isfinite(x) and (x > 0 if positive else x >= 0)):
+        raise ValueError(f"policy {str(path)!r}: {name} is {x!r}; expected {need}")
+    return x
+
+
+_MAX_ENV_NAME = 64
+
+
+def _env_name(data: dict[str, np.ndarray], path: Path) -> str:
+    """The saved environment name: one short printable string (it ends up in messages)."""
+    value = data["env"]
+    if value.dtype.kind != "U" or value.shape not in ((), (1,)):
+        raise ValueError(
+            f"policy {str(path)!r}: env must be one string (an environment name), got "
+            f"{value.dtype} of shape {value.shape}"
+        )
+    name = str(value.reshape(()))
+    if len(name) > _MAX_ENV_NAME or not name.isprintable():
+        raise ValueError(
+            f"policy {str(path)!r}: env is not an environment name ({name[:_MAX_ENV_NAME]!r})"
+        )
+    return name
+
+
+def _read_members(path: Path) -> dict[str, np.ndarray]:
+    """The arrays of a policy file, read without unpickling (lowdim._npz)."""
+    from lowdim._npz import read_npz
+
+    if not path.is_file():
+        raise ValueError(f"policy file {str(path)!r} does not exist")
+    try:
+        # Only the reference ARS layout (one member arr_0) may hold an object array, and then
+        # only plain numeric arrays inside it.
+        return read_npz(path, object_members=("arr_0",))
+    except ValueError as exc:
+        raise ValueError(
+            f"{exc}; a policy is an .npz written by lowdim or the reference ARS code"
+        ) from None
 
 
 def load_policy(
@@ -215,27 +290,37 @@ def load_policy(
     ``shape``: the expected ``(n_act, n_obs)`` (default: the environment's); a mismatch is an
     error naming both shapes.
     A ``lin_policy_plus.npz`` carries no environment name; it takes ``env``.
+
+    The file is untrusted: it is read by :func:`lowdim._npz.read_npz` (no unpickling, sizes
+    checked before allocating), and every field is checked for type, shape and range, so any
+    defect is a ``ValueError`` that names the field and what it should be.
     """
     path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"policy file {str(path)!r} does not exist")
-    try:
-        data = np.load(path, allow_pickle=False)
-        keys = set(data.files)
-    except Exception as exc:
-        raise ValueError(f"{str(path)!r} is not a readable .npz policy file ({exc})") from exc
+    data = _read_members(path)
+    keys = set(data)
     if {"W", "mean", "std"} <= keys:
         W = _weights(data["W"], path)
-        b = np.asarray(data["b"], dtype=np.float64) if "b" in keys else np.zeros(W.shape[0])
-        saved_env = str(data["env"]) if "env" in keys else ""
+        n_act, n_obs = W.shape
+        b = _vector(data, "b", n_act, path) if "b" in keys else np.zeros(n_act)
+        saved_env = _env_name(data, path) if "env" in keys else ""
+        mean = _vector(data, "mean", n_obs, path)
         if "m2" in keys and "count" in keys:
-            floor = float(data["std_floor"]) if "std_floor" in keys else DEFAULT_STD_FLOOR
-            stats = RunningStats(W.shape[1], floor, float(data["count"]), data["mean"], data["m2"])
+            floor = (
+                _scalar(data, "std_floor", path, positive=True)
+                if "std_floor" in keys
+                else DEFAULT_STD_FLOOR
+            )
+            count = _scalar(data, "count", path, positive=False)
+            m2 = _vector(data, "m2", n_obs, path)
+            if (m2 < 0).any():
+                raise ValueError(f"policy {str(path)!r}: m2 (sums of squares) must be >= 0")
+            stats = RunningStats(n_obs, floor, count, mean, m2)
         else:
-            stats = _stats_from_mean_std(data["mean"], data["std"], IMPORTED_STATE_COUNT)
+            std = _vector(data, "std", n_obs, path)
+            stats = _stats_from_mean_std(mean, std, IMPORTED_STATE_COUNT)
     elif keys == {"arr_0"}:
-        # Reference ARS: np.savez(path, np.asarray([M, mean, std], dtype=object)).
-        data = np.load(path, allow_pickle=True)
+        # Reference ARS: np.savez(path, np.asarray([M, mean, std], dtype=object)), read by the
+        # restricted interpreter of lowdim._npz (never by pickle).
         packed = data["arr_0"]
         if packed.dtype != object or packed.shape != (3,):
             raise ValueError(
@@ -243,8 +328,14 @@ def load_policy(
                 "holds an object array [M, mean, std]"
             )
         W = _weights(packed[0], path)
-        b = np.zeros(W.shape[0])
-        stats = _stats_from_mean_std(packed[1], packed[2], IMPORTED_STATE_COUNT)
+        n_act, n_obs = W.shape
+        parts = {"mean": packed[1].ravel(), "std": packed[2].ravel()}
+        stats = _stats_from_mean_std(
+            _vector(parts, "mean", n_obs, path),
+            _vector(parts, "std", n_obs, path),
+            IMPORTED_STATE_COUNT,
+        )
+        b = np.zeros(n_act)
         saved_env = ""
     else:
         raise ValueError(
@@ -264,12 +355,10 @@ def load_policy(
                 f"pass --env {saved_env} or a policy trained on {wanted}"
             )
         saved_env = wanted
-    if stats.dim != W.shape[1]:
-        raise ValueError(
-            f"policy {str(path)!r}: W has shape {W.shape} but mean/std have {stats.dim} entries"
-        )
-    if not (np.isfinite(W).all() and np.isfinite(b).all() and np.isfinite(stats.mean).all()):
+    if not np.isfinite(W).all():
         raise ValueError(f"policy {str(path)!r} holds NaN or infinite weights or mean")
+    if not np.isfinite(stats.std).all():
+        raise ValueError(f"policy {str(path)!r}: its normaliser's std is not finite")
     if shape is not None and tuple(W.shape) != tuple(shape):
         raise ValueError(
             f"policy {str(path)!r} has W of shape {W.shape} (n_act, n_obs) but the environment "
