@@ -87,6 +87,60 @@ def _nanmean(values: np.ndarray) -> float:
     return float(finite.mean()) if finite.size else float("nan")
 
 
+def check_evaluation_options(
+    *,
+    episodes: int,
+    steps: int,
+    return_steps: int,
+    seed: int = 0,
+    action_std: float = 0.0,
+    obs_std: float = 0.0,
+    push_magnitude: float | None = None,
+    push_rate: float | None = None,
+    threads: int | None = None,
+    transient: int = TRANSIENT_STEPS,
+    n_obs: int | None = None,
+) -> None:
+    """Raise ``ValueError`` naming the first option that cannot work, before any simulation:
+    counts must be positive integers, noise and push finite and non-negative, the push rate a
+    probability, and the recorded states (``episodes x steps x n_obs``) must fit in memory."""
+    import math
+
+    from lowdim._io import check_fits_in_memory
+
+    for name, value, low in (
+        ("episodes (--episodes)", episodes, 1),
+        ("steps (--steps)", steps, 1),
+        ("return steps (--return-steps)", return_steps, 1),
+        ("seed (--seed)", seed, 0),
+        ("transient", transient, 0),
+    ):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    if threads is not None and (not isinstance(threads, int) or threads < 1):
+        raise ValueError(f"threads (--threads) must be an integer >= 1, got {threads!r}")
+    for name, value in (
+        ("action noise std (--action-std)", action_std),
+        ("observation noise std (--obs-std)", obs_std),
+        ("push magnitude (--push-magnitude)", push_magnitude),
+    ):
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"{name} must be a finite number >= 0, got {value}")
+    if push_rate is not None and not (math.isfinite(push_rate) and 0 <= push_rate <= 1):
+        raise ValueError(
+            f"push rate (--push-rate) is a probability per step, in [0, 1]; got {push_rate}"
+        )
+    if (push_magnitude is None) != (push_rate is None):
+        raise ValueError("a push needs both a magnitude and a rate")
+    if n_obs is not None:
+        # Recorded states, their normalised copy and the reference run's: about 3 copies.
+        check_fits_in_memory(
+            3 * 8 * episodes * (steps + 1) * n_obs,
+            f"{episodes} episodes of {steps} steps",
+            "use fewer episodes or steps",
+        )
+
+
 def trajectory_dimensions(
     states: np.ndarray, *, authors_variation: bool = False
 ) -> tuple[float, float, float, float]:
@@ -129,12 +183,19 @@ def evaluate_policy(
     from lowdim.envs.batch_env import available_cores
 
     name = canonical_env_name(env)
-    if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}")
-    if steps < 1 or return_steps < 1:
-        raise ValueError(f"steps and return steps must be >= 1, got {steps} and {return_steps}")
-    if action_std < 0 or obs_std < 0:
-        raise ValueError(f"noise std must be >= 0, got action {action_std}, obs {obs_std}")
+    check_evaluation_options(
+        episodes=episodes,
+        steps=steps,
+        return_steps=return_steps,
+        seed=seed,
+        action_std=action_std,
+        obs_std=obs_std,
+        push_magnitude=None if push is None else push.magnitude,
+        push_rate=None if push is None else push.rate,
+        threads=threads,
+        transient=transient,
+        n_obs=policy.W.shape[1],
+    )
     batch = BatchEnv(name, episodes, nthread=threads)
     if (batch.act_dim, batch.obs_dim) != policy.W.shape:
         raise ValueError(

@@ -19,14 +19,15 @@ the real thing.
 
 from __future__ import annotations
 
-import shutil
+import json
+import signal
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import typer
 
-from lowdim.commands._common import app, emit, fail, stderr
+from lowdim.commands._common import app, emit, exit_on_signals, fail, stderr
 
 DEMO: dict[str, Any] = {
     "env": "HalfCheetah",
@@ -39,6 +40,60 @@ DEMO: dict[str, Any] = {
     "eval_steps": 5000,
 }
 """The embedded default experiment (about a minute on two cores)."""
+
+
+MARKER = ".lowdim-demo.json"
+"""Written first into ``--out``: the only proof that a folder is the demo's own. The demo writes
+into an empty (or new) folder or one holding this marker, and never removes anything."""
+
+DEMO_FILES = (
+    "runs/lower-mesh/config.json",
+    "runs/lower-mesh/metrics.csv",
+    "runs/lower-mesh/policy.npz",
+    "runs/lower-mesh/checkpoint.npz",
+    "mesh_sizes.png",
+    "training.png",
+    "report.md",
+    "report.json",
+)
+"""Every file the demo writes (besides :data:`MARKER`); a rerun replaces these and nothing else."""
+
+
+def _is_demo_folder(out: Path) -> bool:
+    marker = out / MARKER
+    if marker.is_symlink() or not marker.is_file() or marker.stat().st_size > 65536:
+        return False
+    try:
+        content = json.loads(marker.read_text())
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
+        return False
+    return isinstance(content, dict) and content.get("written_by") == "lowdim demo"
+
+
+def claim_output_folder(out: Path) -> None:
+    """Make ``out`` the demo's own, or raise ``ValueError`` (before anything is written).
+
+    A new or empty folder is claimed by writing :data:`MARKER`; a non-empty one must already
+    hold the marker. The folders the demo writes into must be real folders, not links that
+    would send its files elsewhere.
+    """
+    from lowdim._io import atomic_write_json, check_writable_folder
+
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {str(out)!r} is a file, not a folder")
+    if out.is_dir() and any(out.iterdir()) and not _is_demo_folder(out):
+        raise ValueError(
+            f"--out {str(out)!r} is not empty and was not made by lowdim demo (it has no valid "
+            f"{MARKER}); the demo writes only into a new or empty folder, or one it made: "
+            "pick another --out"
+        )
+    for sub in (out / "runs", out / "runs" / "lower-mesh"):
+        if sub.is_symlink() or (sub.exists() and not sub.is_dir()):
+            raise ValueError(f"--out {str(out)!r}: {str(sub)!r} is not a plain folder")
+    check_writable_folder(out, "--out")
+    atomic_write_json(
+        out / MARKER, {"written_by": "lowdim demo", "files": list(DEMO_FILES), "settings": DEMO}
+    )
 
 
 def embedded_policy_path() -> Path:
@@ -61,8 +116,7 @@ def _train_lower_mesh(init: Path, out: Path) -> Any:
         init=str(init),
         ars=ARSConfig(directions=DEMO["directions"], top=DEMO["top"]),
     )
-    if out.exists():  # a previous demo's run: the demo always starts over
-        shutil.rmtree(out)
+    # A previous demo's run is replaced file by file (train starts over, it does not resume).
     stderr.print(
         f"training: {config.epochs} epochs of ARS (N={DEMO['directions']}) with the "
         "lower-mesh post-processor, from the embedded identity policy"
@@ -171,23 +225,13 @@ def _report_markdown(rows: list[dict[str, Any]], seconds: float) -> str:
     return "\n".join(lines)
 
 
-@app.command()
-def demo(
-    out: Path = typer.Option(Path("demo-output"), "--out", help="Folder for the demo's files."),
-    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
-) -> None:
-    """Run a short end-to-end experiment on the embedded default and write a report.
-
-    Continues the embedded HalfCheetah identity policy with the lower-mesh-dimension
-    post-processor, evaluates both and writes report.md, report.json and two figures into --out.
-    """
+def _run(out: Path) -> tuple[list[dict[str, Any]], float]:
+    """Train, evaluate, plot and write the report into ``out`` (already claimed)."""
     import time
 
     from lowdim._io import atomic_write_json, atomic_write_text
     from lowdim.dims import mesh_dimension
 
-    if out.exists() and not out.is_dir():
-        fail(f"--out {str(out)!r} is a file, not a folder")
     started = time.perf_counter()
     identity_policy = embedded_policy_path()
     mesh_run = out / "runs" / "lower-mesh"
@@ -204,6 +248,40 @@ def demo(
     _plot_training(mesh.metrics, out / "training.png")
     atomic_write_text(out / "report.md", _report_markdown(rows, seconds))
     atomic_write_json(out / "report.json", {"settings": DEMO, "policies": rows})
+    return rows, seconds
+
+
+@app.command()
+def demo(
+    out: Path = typer.Option(Path("demo-output"), "--out", help="Folder for the demo's files."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+) -> None:
+    """Run a short end-to-end experiment on the embedded default and write a report.
+
+    Continues the embedded HalfCheetah identity policy with the lower-mesh-dimension
+    post-processor, evaluates both and writes report.md, report.json and two figures into --out.
+    --out must be new, empty, or an earlier demo's folder (it holds .lowdim-demo.json); the
+    demo replaces only its own files there and removes nothing.
+    """
+    from lowdim.ars import TrainingDiverged
+    from lowdim.run import TrainingInterrupted
+
+    try:
+        claim_output_folder(out)
+    except (ValueError, OSError) as exc:
+        fail(str(exc))
+    again = f"run lowdim demo --out {str(out)!r} again to start over"
+    try:
+        with exit_on_signals(f"demo stopped; {again}"):
+            rows, seconds = _run(out)
+    except TrainingInterrupted as exc:
+        name = signal.Signals(exc.signum).name
+        typer.echo(f"lowdim: {name} received: demo stopped during training; {again}", err=True)
+        raise typer.Exit(code=128 + exc.signum) from None
+    except TrainingDiverged as exc:
+        fail(str(exc), code=1)
+    except (ValueError, OSError) as exc:  # lowdim._io.WriteError: disk full, permissions, ...
+        fail(str(exc))
     summary: dict[str, Any] = {"report": str(out / "report.md"), "wall_s": round(seconds, 1)}
     for r in rows:
         for key in ("return_mean", "lower_mean", "upper_mean"):

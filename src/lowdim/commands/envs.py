@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from lowdim.commands._common import bench_app, emit, fail
+from lowdim.commands._common import bench_app, emit, exit_on_signals, fail
 
 
 @bench_app.command("rollout")
@@ -39,5 +39,6 @@ def bench_rollout(
         fail(f"--threads must be >= 1, got {threads}")
     if gym_policies < 1:
         fail(f"--gym-policies must be >= 1, got {gym_policies}")
-    result = run(name, policies, steps, threads, min(gym_policies, policies), repeats)
+    with exit_on_signals("benchmark stopped"):
+        result = run(name, policies, steps, threads, min(gym_policies, policies), repeats)
     emit(result, as_json, title=f"lowdim bench rollout: {name}")

@@ -282,42 +282,51 @@ def evaluate(
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
     """Returns, mesh and variation dimensions, and failures of a policy (paper Section 3.4)."""
-    from lowdim.evaluate import evaluate_policy
+    from lowdim.evaluate import check_evaluation_options, evaluate_policy
 
-    loaded, name = _load_for_eval(policy, env)
-    if episodes < 1:
-        fail(f"--episodes must be >= 1, got {episodes}")
-    if steps < 1 or return_steps < 1:
-        fail(f"--steps and --return-steps must be >= 1, got {steps} and {return_steps}")
-    if action_std < 0 or obs_std < 0:
-        fail(f"noise std must be >= 0, got --action-std {action_std} --obs-std {obs_std}")
-    push = None
     if (push_magnitude is None) != (push_rate is None):
         fail("--push-magnitude and --push-rate go together; give both or neither")
+    options = dict(
+        episodes=episodes,
+        steps=steps,
+        return_steps=return_steps,
+        seed=seed,
+        action_std=action_std,
+        obs_std=obs_std,
+        push_magnitude=push_magnitude,
+        push_rate=push_rate,
+        threads=threads,
+    )
+    try:
+        check_evaluation_options(**options)
+    except ValueError as exc:
+        fail(str(exc))
+    loaded, name = _load_for_eval(policy, env)
+    try:
+        check_evaluation_options(**options, n_obs=loaded.n_obs)
+    except ValueError as exc:
+        fail(str(exc))
+    push = None
     if push_magnitude is not None and push_rate is not None:
-        if push_magnitude < 0 or not 0 <= push_rate <= 1:
-            fail(
-                f"need --push-magnitude >= 0 and 0 <= --push-rate <= 1, got {push_magnitude}, "
-                f"{push_rate}"
-            )
         from lowdim.envs import Push
 
         push = Push(magnitude=push_magnitude, rate=push_rate)
     try:
-        result = evaluate_policy(
-            loaded,
-            name,
-            episodes=episodes,
-            steps=steps,
-            return_steps=return_steps,
-            seed=seed,
-            action_std=action_std,
-            obs_std=obs_std,
-            push=push,
-            continue_after_termination=keep_stepping,
-            authors_variation=authors_variation,
-            threads=threads,
-        )
+        with exit_on_signals("evaluation stopped, nothing was written"):
+            result = evaluate_policy(
+                loaded,
+                name,
+                episodes=episodes,
+                steps=steps,
+                return_steps=return_steps,
+                seed=seed,
+                action_std=action_std,
+                obs_std=obs_std,
+                push=push,
+                continue_after_termination=keep_stepping,
+                authors_variation=authors_variation,
+                threads=threads,
+            )
     except ValueError as exc:
         fail(str(exc))
     emit(result.summary(), as_json, title=f"lowdim evaluate {policy}")
@@ -337,7 +346,8 @@ def bench_learn(
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
     """Learning quality (final returns, paper hyper-parameters) and lower-mesh epoch cost."""
-    from lowdim.ars import ARSConfig, ars_epoch, epoch_rng, prepare_postprocessor
+    from lowdim._io import check_writable_folder
+    from lowdim.ars import ARSConfig, TrainingDiverged, ars_epoch, epoch_rng, prepare_postprocessor
     from lowdim.envs import BatchEnv
     from lowdim.envs.batch_env import available_cores
     from lowdim.evaluate import mean_return
@@ -345,15 +355,24 @@ def bench_learn(
     from lowdim.run import TrainConfig, TrainingInterrupted
     from lowdim.run import train as run_training
 
+    # Everything is checked before the first epoch: a bad option must not cost the training.
     name = _env_name(env)
-    try:
-        ars = ARSConfig(directions=directions, top=top, rollout_steps=rollout_steps).validate()
-    except ValueError as exc:
-        fail(str(exc))
     if epochs < 1 or seeds < 1 or timing_epochs < 1:
         fail("--epochs, --seeds and --timing-epochs must be >= 1")
-    if save is not None and save.exists() and not save.is_dir():
-        fail(f"--save {str(save)!r} is a file; pass a folder for the policies")
+    if threads is not None and threads < 1:
+        fail(f"--threads must be >= 1, got {threads}")
+    try:
+        ars = ARSConfig(directions=directions, top=top, rollout_steps=rollout_steps).validate()
+        if save is not None:
+            check_writable_folder(save, "--save")
+    except ValueError as exc:
+        fail(str(exc))
+    try:  # the timing epochs after training run lower-mesh: its rollouts must be long enough
+        posts = {
+            p: prepare_postprocessor(make_postprocessor(p), ars) for p in ("identity", "lower-mesh")
+        }
+    except ValueError as exc:
+        fail(f"bench learn also times lower-mesh epochs: {exc}")
     # Fork the dimension workers before MuJoCo's threads; no more than rollouts per epoch.
     start_workers(min(threads or available_cores(), 2 * directions))
     batch = BatchEnv(name, 2 * directions, nthread=threads)
@@ -362,15 +381,21 @@ def bench_learn(
     for seed in range(seeds):
         config = TrainConfig(env=name, post="identity", epochs=epochs, seed=seed, ars=ars)
         try:
-            state = run_training(config, None, env=batch, threads=threads)
+            with exit_on_signals("benchmark stopped"):
+                state = run_training(config, None, env=batch, threads=threads)
+                ret = mean_return(state.policy, name, episodes=5, steps=1000, seed=10_000 + seed)
         except TrainingInterrupted as exc:
             typer.echo(f"lowdim: {exc}", err=True)
             raise typer.Exit(code=128 + exc.signum) from None
-        ret = mean_return(state.policy, name, episodes=5, steps=1000, seed=10_000 + seed)
+        except TrainingDiverged as exc:
+            fail(str(exc), code=1)
         finals.append(ret)
         policies.append(state.policy)
         if save is not None:
-            state.policy.save(save / f"seed{seed}.npz")
+            try:
+                state.policy.save(save / f"seed{seed}.npz")
+            except OSError as exc:  # lowdim._io.WriteError: disk full, permissions, ...
+                fail(str(exc))
         last = state.metrics[-1]["return_mean"]
         stderr.print(
             f"seed {seed}: final return {ret:.1f} (last epoch's mean {last:.1f}, "
@@ -378,16 +403,14 @@ def bench_learn(
         )
     train_s = time.perf_counter() - started
     # Epoch cost: same policy, same epoch rng, so both post-processors run identical rollouts.
-    posts = {
-        p: prepare_postprocessor(make_postprocessor(p), ars) for p in ("identity", "lower-mesh")
-    }
     times: dict[str, list[float]] = {p: [] for p in posts}
     post_threads = threads or available_cores()
-    for k in range(timing_epochs):
-        for p, post in posts.items():
-            t0 = time.perf_counter()
-            ars_epoch(policies[0], batch, post, ars, epoch_rng(0, k), threads=post_threads)
-            times[p].append(time.perf_counter() - t0)
+    with exit_on_signals("benchmark stopped"):
+        for k in range(timing_epochs):
+            for p, post in posts.items():
+                t0 = time.perf_counter()
+                ars_epoch(policies[0], batch, post, ars, epoch_rng(0, k), threads=post_threads)
+                times[p].append(time.perf_counter() - t0)
     identity_s = statistics.median(times["identity"])
     mesh_s = statistics.median(times["lower-mesh"])
     emit(
