@@ -23,7 +23,8 @@ import os
 import re
 import tempfile
 import threading
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -213,3 +214,39 @@ def check_fits_in_memory(nbytes: float, what: str, remedy: str) -> None:
             f"{what} would take {nbytes / 2**30:.3g} GiB but {available / 2**30:.3g} GiB of "
             f"memory are available; {remedy}"
         )
+
+
+class SimulationWarnings:
+    """What :func:`simulation_warnings_counted` caught: how many, and the first message."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.first: str | None = None
+
+    def __call__(self, message: str) -> None:
+        # Called by MuJoCo, possibly from its simulation threads: keep it to two assignments.
+        self.count += 1
+        if self.first is None:
+            self.first = message
+
+
+@contextmanager
+def simulation_warnings_counted() -> Iterator[SimulationWarnings]:
+    """Count, instead of printing, what a simulation warns about while the block runs.
+
+    MuJoCo prints ``WARNING: Nan, Inf or huge value in QACC ...`` (and resets that simulation)
+    for every unstable simulation, and numpy warns with two lines per overflow when a disturbance
+    or a policy drives the states towards infinity. Those lines are noise on stderr where lowdim
+    promises one-line errors; the caller reports the count (and checks its results are finite)
+    instead. numpy's error state changes no value, only whether a warning is printed.
+    """
+    import mujoco
+
+    caught = SimulationWarnings()
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(caught)
+    try:
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            yield caught
+    finally:
+        mujoco.set_mju_user_warning(previous)

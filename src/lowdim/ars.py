@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from lowdim._io import simulation_warnings_counted
 from lowdim.policy import LinearPolicy
 from lowdim.postprocess import TRANSIENT_STEPS, MeshDimension, PostProcessor
 
@@ -145,9 +146,12 @@ def ars_epoch(
     biases = perturbed[:, :, n_obs] if config.bias else np.zeros((2 * n_dirs, n_act))
     mean, std = policy.mean.copy(), policy.std.copy()  # the snapshot every rollout acts with
 
-    result = rollout_fn(
-        env, weights, biases, mean, std, steps=config.rollout_steps, rng=rng, record_states=True
-    )
+    # MuJoCo would print a line per unstable simulation (and numpy per overflow) onto the
+    # progress bar; absurd updates are caught below as divergence instead.
+    with simulation_warnings_counted():
+        result = rollout_fn(
+            env, weights, biases, mean, std, steps=config.rollout_steps, rng=rng, record_states=True
+        )
     returns = np.asarray(result.returns, dtype=np.float64)
     if not np.all(np.isfinite(returns)):
         bad = int(np.sum(~np.isfinite(returns)))

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from lowdim._io import SimulationWarnings, simulation_warnings_counted
 from lowdim.policy import LinearPolicy
 from lowdim.postprocess import TRANSIENT_STEPS, _variant
 
@@ -49,6 +50,7 @@ class Evaluation:
     failed_authors: np.ndarray | None = None
     reference_final_x: float | None = None
     states: np.ndarray | None = None
+    unstable_warnings: int = 0
 
     @property
     def episodes(self) -> int:
@@ -78,6 +80,9 @@ class Evaluation:
             "final_x_mean": float(np.mean(self.final_x)),
             "reference_final_x_mean": self.reference_final_x,
             "returns": [float(r) for r in self.returns],
+            # MuJoCo's "simulation is unstable" warnings (it resets such a simulation): > 0
+            # means the disturbance or policy is beyond what the model can integrate.
+            "unstable_warnings": self.unstable_warnings,
         }
         return out
 
@@ -210,16 +215,19 @@ def evaluate_policy(
         init_qvel=init_qvel,
     )
     args = (policy.W, policy.b, policy.mean, policy.std)
-    result = rollout(
-        batch,
-        *args,
-        rng=np.random.default_rng(seed),
-        record_states=True,
-        action_std=action_std,
-        obs_std=obs_std,
-        push=push,
-        **common,
-    )
+    with simulation_warnings_counted() as warned:
+        result = rollout(
+            batch,
+            *args,
+            rng=np.random.default_rng(seed),
+            record_states=True,
+            action_std=action_std,
+            obs_std=obs_std,
+            push=push,
+            **common,
+        )
+    disturbed = action_std > 0 or obs_std > 0 or push is not None
+    _check_finite_returns(result.returns, warned, "disturbed " if disturbed else "")
     normalized = policy.normalize(result.states)
     trajectories = [normalized[i, transient : int(_valid(result, i))] for i in range(episodes)]
     workers = max(1, min(episodes, threads or available_cores()))
@@ -232,10 +240,11 @@ def evaluate_policy(
                 )
             )
         )
-    disturbed = action_std > 0 or obs_std > 0 or push is not None
     failed_authors = reference_x = None
     if disturbed:
-        reference = rollout(batch, *args, rng=np.random.default_rng(seed), **common)
+        with simulation_warnings_counted() as reference_warned:
+            reference = rollout(batch, *args, rng=np.random.default_rng(seed), **common)
+        _check_finite_returns(reference.returns, reference_warned, "undisturbed ")
         reference_x = float(np.mean(reference.final_x))
         failed_authors = np.asarray(result.final_x) < AUTHORS_FAILURE_FRACTION * reference_x
     return Evaluation(
@@ -253,7 +262,21 @@ def evaluate_policy(
         failed_authors=failed_authors,
         reference_final_x=reference_x,
         states=np.asarray(result.states) if keep_states else None,
+        unstable_warnings=warned.count,
     )
+
+
+def _check_finite_returns(returns: Any, warned: SimulationWarnings, which: str) -> None:
+    """A NaN or infinite return is a simulation that blew up, not a result to report."""
+    returns = np.asarray(returns, dtype=np.float64)
+    bad = int(np.sum(~np.isfinite(returns)))
+    if bad:
+        mujoco = f" (MuJoCo: {warned.first})" if warned.first else ""
+        raise ValueError(
+            f"{bad} of {len(returns)} {which}episodes returned NaN or infinity: the simulation "
+            f"blew up{mujoco}; use a smaller --action-std, --obs-std or --push-magnitude, or "
+            "check the policy"
+        )
 
 
 def _valid(result: Any, i: int) -> int:

@@ -329,6 +329,13 @@ def evaluate(
             )
     except ValueError as exc:
         fail(str(exc))
+    if result.unstable_warnings:  # one line, instead of MuJoCo's line per warning
+        typer.echo(
+            f"lowdim: note: MuJoCo warned {result.unstable_warnings} times that a simulation "
+            "was unstable and reset it; the results describe a disturbance or policy beyond "
+            "what the model can integrate",
+            err=True,
+        )
     emit(result.summary(), as_json, title=f"lowdim evaluate {policy}")
 
 
