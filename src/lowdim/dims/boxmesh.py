@@ -17,7 +17,10 @@ Counting distinct keys fast, without a Python loop over states (:func:`mesh_size
 2. Shift each column to start at 0 and pack columns *mixed-radix* into codes: column ``j`` gets
    the stride ``prod(span of the columns before it in its chunk)``. A chunk holds columns until
    the product of their spans would pass 2**53, so every code is an integer below 2**53 and the
-   packing (one small matrix product) is exact in float64 and collision-free by construction.
+   packing is exact in float64 and collision-free by construction. Few chunks (the usual
+   case) are packed by one small matrix product; wide data (thousands of columns, thousands
+   of chunks) sums each chunk's weighted columns with ``np.add.reduceat`` instead, so no
+   (chunks x columns) matrix is ever built.
 3. One chunk: the codes are the keys; sort and count. Several chunks: combine the chunk codes
    with a multiplicative hash, keep its high bits and put the state's index in the low bits,
    sort these uint64 words and count distinct hashes. Distinct hashes imply distinct keys, so
@@ -26,7 +29,8 @@ Counting distinct keys fast, without a Python loop over states (:func:`mesh_size
    collision (never seen in practice) falls back to ``np.unique(..., axis=0)`` on the codes.
    The count is therefore always exact.
 
-Extra memory is a few arrays of the data's size, whatever the box size.
+Extra memory is a few arrays of the data's size, whatever the box size and however wide the
+data (a 5 x 200,000 trajectory: tens of MB, not the square of its 200,000 columns).
 
 Short trajectories (the training loop's 800 x 17 states) spend most of that time in NumPy's
 per-call overhead, so :func:`lowdim.dims.mesh_dimension` counts them a block of box sizes at a
@@ -170,9 +174,9 @@ class _MeshSizeCounter:
         np.rint(keys, out=keys)
         np.subtract(keys, lo[:, None], out=keys)  # each column now runs over 0 .. span - 1
 
-        strides = self._chunk_strides(span, varying)
-        codes = strides @ keys  # (n_chunks, n_states), exact integers below 2**53
+        codes = _pack(keys, span, varying)  # (n_chunks, n_states), exact integers below 2**53
         int_codes = codes.astype(np.int64)
+        del codes
         if int_codes.shape[0] == 1:
             return _count_distinct(int_codes[0])
 
@@ -181,33 +185,96 @@ class _MeshSizeCounter:
         if same.size == 0:
             return n_states  # distinct hashes imply distinct keys
         first, second = state[same], state[same + 1]
-        if all(np.array_equal(chunk[first], chunk[second]) for chunk in int_codes):
+        if _rows_equal(int_codes, first, second):
             return n_states - int(same.size)
         # A genuine collision of the truncated hash: count the exact codes instead.
         return int(np.unique(int_codes.T, axis=0).shape[0])
-
-    @staticmethod
-    def _chunk_strides(span: np.ndarray, varying: np.ndarray) -> np.ndarray:
-        """Mixed-radix strides, one row per chunk; constant columns get stride 0."""
-        rows: list[np.ndarray] = []
-        row = np.zeros(span.shape[0])
-        stride = 1
-        for j in varying:
-            width = int(span[j])
-            if stride * width > _EXACT_FLOAT_INT:
-                rows.append(row)
-                row = np.zeros(span.shape[0])
-                stride = 1
-            row[j] = stride
-            stride *= width
-        rows.append(row)
-        return np.array(rows)
 
     def _count_huge_keys(self, d: float) -> int:
         # Keys beyond 2**53 cannot be packed exactly; compare the float keys row by row.
         # Adding 0.0 turns -0.0 into 0.0 so both spellings of zero are one key.
         keys = np.rint(self.states / d) + 0.0
         return int(np.unique(keys, axis=0).shape[0])
+
+
+# Up to this many varying columns the chunks are cut greedily in Python (the tightest packing:
+# one chunk whenever the codes fit one); beyond it, from a vectorised bit budget (see _chunks).
+_GREEDY_CHUNK_COLUMNS = 64
+
+# A dense (chunks x columns) stride matrix is used while it has at most this many entries; wider
+# data sums each chunk's columns with np.add.reduceat, in memory linear in the data.
+_DENSE_STRIDE_ENTRIES = 2**16
+
+
+def _chunks(width: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mixed-radix strides and chunk starts for columns of integer ``width`` (each >= 2).
+
+    Returns ``(stride, starts)``: column ``j`` of the varying columns gets ``stride[j]``, and
+    chunk ``c`` is the run of columns ``starts[c] .. starts[c + 1] - 1``. Every chunk's product
+    of widths is at most 2**53, so its codes (and the partial sums that make them) are exact
+    integers in float64 and distinct keys give distinct codes. Few columns are cut greedily;
+    many are cut by a bit budget: with ``bits_j = ceil(log2 width_j)`` (exact, from frexp),
+    chunk ``c`` takes the columns whose preceding bit total lies in ``[c B, (c + 1) B)``,
+    ``B = 54 - max bits``, so a chunk's bits sum below ``B + max bits`` and its product to at
+    most 2**53.
+    """
+    n = width.shape[0]
+    if n <= _GREEDY_CHUNK_COLUMNS:
+        stride = np.empty(n)
+        starts = [0]
+        current = 1
+        for j, w in enumerate(width.tolist()):
+            w = int(w)
+            if current * w > _EXACT_FLOAT_INT:
+                starts.append(j)
+                current = 1
+            stride[j] = current
+            current *= w
+        return stride, np.array(starts, dtype=np.intp)
+    mantissa, exponent = np.frexp(width)
+    bits = exponent - (mantissa == 0.5)  # width <= 2**bits, exactly
+    budget = 54 - int(bits.max())  # >= 1: every width is below 2**53
+    before = np.cumsum(bits) - bits  # bits of the columns before each one
+    chunk = before // budget
+    starts = np.flatnonzero(np.r_[True, chunk[1:] != chunk[:-1]])
+    # Strides: the running product of the widths before each column within its chunk. A chunk
+    # holds at most 53 columns (each width >= 2), so this takes at most 53 vector steps, and
+    # every partial product is an integer of at most 2**53 (exact).
+    position = np.arange(n) - np.repeat(starts, np.diff(np.r_[starts, n]))
+    stride = np.ones(n)
+    for p in range(1, int(position.max()) + 1):
+        at = np.flatnonzero(position == p)
+        stride[at] = stride[at - 1] * width[at - 1]
+    return stride, starts
+
+
+def _pack(keys: np.ndarray, span: np.ndarray, varying: np.ndarray) -> np.ndarray:
+    """Chunk codes ``(n_chunks, n_states)`` of shifted keys ``keys`` (dims x states).
+
+    ``keys[j]`` runs over ``0 .. span[j] - 1``; constant columns (span 1) are left out. Memory
+    is linear in the data whatever the number of chunks.
+    """
+    stride, starts = _chunks(span[varying])
+    n_chunks = starts.shape[0]
+    if n_chunks * keys.shape[0] <= _DENSE_STRIDE_ENTRIES:
+        # Few chunks (the usual case): one matrix product over all columns.
+        dense = np.zeros((n_chunks, keys.shape[0]))
+        chunk_of = np.repeat(np.arange(n_chunks), np.diff(np.r_[starts, varying.shape[0]]))
+        dense[chunk_of, varying] = stride
+        return dense @ keys
+    weighted = keys[varying]
+    weighted *= stride[:, None]
+    return np.add.reduceat(weighted, starts, axis=0)
+
+
+def _rows_equal(int_codes: np.ndarray, first: np.ndarray, second: np.ndarray) -> bool:
+    """Do states ``first[i]`` and ``second[i]`` have equal codes in every chunk, for all i?"""
+    step = max(1, _DENSE_STRIDE_ENTRIES // max(1, int_codes.shape[0]))
+    for start in range(0, first.shape[0], step):  # bounded temporaries
+        a, b = first[start : start + step], second[start : start + step]
+        if not np.array_equal(int_codes[:, a], int_codes[:, b]):
+            return False
+    return True
 
 
 # Short trajectories (the training loop's 800 x 17) are dominated by NumPy's per-call overhead
@@ -217,6 +284,10 @@ _BLOCK_ELEMENTS = 2**19
 
 # Blocks pay off only when several box sizes fit in one; larger data is counted per box size.
 _MIN_BLOCK_SIZES = 4
+
+# The block packing keeps a dense (chunks x dims) stride matrix and one product per chunk over
+# all dims, so its cost grows with the square of the dims: wide data is counted per box size.
+_BLOCK_MAX_DIMS = 64
 
 
 class _BlockMeshSizeCounter:
@@ -251,6 +322,7 @@ class _BlockMeshSizeCounter:
         return (
             n_states * n_dims * _MIN_BLOCK_SIZES <= _BLOCK_ELEMENTS
             and n_states <= _TAGGED_SORT_MAX_STATES
+            and n_dims <= _BLOCK_MAX_DIMS
         )
 
     def counts(self, box_sizes: list[float]) -> list[int | None]:
@@ -381,12 +453,30 @@ def _combine(int_codes: np.ndarray) -> np.ndarray:
     """One uint64 hash per state from several chunk codes (wrapping multiply-add)."""
     codes = int_codes.view(np.uint64)
     n_chunks = codes.shape[0]
+    if n_chunks > _HASH_MULTIPLIERS.shape[0]:
+        return _combine_many(codes)
     multipliers = np.resize(_HASH_MULTIPLIERS, n_chunks)
     hashes = codes[0] * multipliers[0]
     for i in range(1, n_chunks):
         hashes += codes[i] * multipliers[i]
         hashes ^= hashes >> np.uint64(29)  # mix high bits down so chunks do not cancel
     return hashes
+
+
+def _combine_many(codes: np.ndarray) -> np.ndarray:
+    """The hash for wide data (thousands of chunks): each chunk code is mixed with its own
+    multiplier and the results are summed (wrapping), all in a few whole-array operations
+    instead of a Python loop over chunks. Equal sums of different codes are caught by the
+    exact verification, like any other collision."""
+    n_chunks = codes.shape[0]
+    with np.errstate(over="ignore"):
+        index = np.arange(n_chunks, dtype=np.uint64)[:, None]
+        multipliers = (index * _HASH_MULTIPLIERS[0] + _HASH_MULTIPLIERS[3]) | np.uint64(1)
+        mixed = codes * multipliers
+        mixed ^= mixed >> np.uint64(29)
+        mixed *= _HASH_MULTIPLIERS[4]
+        mixed ^= mixed >> np.uint64(32)
+        return mixed.sum(axis=0, dtype=np.uint64)
 
 
 def _sort_hashes(hashes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
