@@ -162,7 +162,8 @@ class _MeshSizeCounter:
             hi = np.rint(self.col_max / d)
         if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
             raise _overflow_error(d, float(np.abs(self.states).max()))
-        span = hi - lo + 1.0
+        with np.errstate(over="ignore"):
+            span = hi - lo + 1.0  # inf for keys near the float64 limit: the huge-key path
         varying = np.flatnonzero(span > 1.0)
         if varying.size == 0:
             return 1  # every state in one box
@@ -347,8 +348,8 @@ class _BlockMeshSizeCounter:
         one_box = (lo == hi).all(axis=1)
         for row in np.flatnonzero(regular & one_box).tolist():
             result[row] = 1  # every state in one box
-        width = 2.0 * radius + 1.0  # keys lie in -radius .. radius
         with np.errstate(over="ignore", invalid="ignore"):
+            width = 2.0 * radius + 1.0  # keys lie in -radius .. radius
             code_range = width.prod(axis=1)  # exact below 2**53 (all partial products are)
         todo = regular & ~one_box
         # Two groups: box sizes whose codes fit one chunk, and the rest. Widths only shrink as

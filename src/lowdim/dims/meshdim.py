@@ -76,6 +76,8 @@ def _box_size_search(
     last_m = smaller_m[0]
     while last_m > 1:
         d *= scale
+        if not np.isfinite(d):
+            raise _too_large_error(counter)
         last_m = counter.count(d)
         larger_d.append(d)
         larger_m.append(last_m)
@@ -140,6 +142,15 @@ def _block_box_size_search(
     return box_sizes, sizes
 
 
+def _too_large_error(counter: _MeshSizeCounter) -> ValueError:
+    x_abs_max = float(max(np.abs(counter.col_min).max(), np.abs(counter.col_max).max()))
+    return ValueError(
+        f"states of magnitude up to {x_abs_max:g} are too spread out for a box mesh: the box "
+        f"size that holds them all in one box overflows float64; rescale the states first "
+        f"(lowdim dim --normalize, or divide by their scale)"
+    )
+
+
 def _one_box_sizes(counter: _MeshSizeCounter, box_sizes: list[float]) -> np.ndarray:
     """For each box size: is the mesh one box? (Every state shares the extremes' keys.)"""
     d = np.array(box_sizes)[:, None]
@@ -161,6 +172,8 @@ def _larger_box_sizes(counter: _MeshSizeCounter, d0: float, scale: float) -> lis
         one_box = np.flatnonzero(_one_box_sizes(counter, sizes[-33:]))
         if one_box.size:
             end = len(sizes) - 33 + int(one_box[0])  # index of the first one-box mesh
+            if not np.isfinite(sizes[end]):  # x / inf is 0: "one box" only past float64
+                raise _too_large_error(counter)
             return sizes[1 : end + 1] if end > 0 else []
 
 
@@ -204,6 +217,10 @@ def mesh_dimension(
         raise ValueError(f"scale must be a finite number > 1, got {scale!r}")
     d0 = _check_box_size(d0)
     d_min = _check_box_size(d_min)
+    if d_min < np.finfo(np.float64).tiny:
+        # Subnormal box sizes repeat under division (d / scale rounds back to d), which would
+        # put two points at the same log d.
+        raise ValueError(f"d_min must be at least {np.finfo(np.float64).tiny:g}, got {d_min!r}")
     upper_ratio = float(upper_ratio)
     if not 0 < upper_ratio <= 1:
         raise ValueError(f"upper_ratio must lie in (0, 1], got {upper_ratio!r}")
@@ -212,6 +229,11 @@ def mesh_dimension(
     mesh_size_upper = max(2, round(upper_ratio * n_states))
     counter = _MeshSizeCounter(states)
     box_sizes, sizes = _box_size_search(counter, scale, d0, mesh_size_upper, d_min)
+
+    if len(sizes) < 2:
+        # Only d0 was tried (d0 <= d_min) and it held everything in one box: nothing grows,
+        # as for a trajectory standing still.
+        return MeshDimension(0.0, 0.0, box_sizes, sizes, 0, 0.0, None, n_states)
 
     # The last point is the one-box mesh (1 < mesh_size_upper), so the region is never empty.
     fit_start = int(np.flatnonzero(sizes < mesh_size_upper)[0])

@@ -28,6 +28,16 @@ default). Two details differ from the paper and the authors' code:
 Edge cases, without warnings: a series that stands still (every increment zero) is a smooth
 curve and gets 1.0; a series whose lag-2 increments all vanish while lag-1 ones do not (a
 period-2 oscillation) gets ``inf``.
+
+Extreme magnitudes. The estimate depends only on the ratio of the two power variations, so it
+does not change when the states are scaled. The direct sums overflow for finite states near
+the float64 limit (``1e300 - (-1e300)`` is ``inf``, and squares overflow far earlier) and
+underflow for tiny ones (``(1e-200)**2`` is 0, which would read as standing still). So when
+either sum is not a normal positive float, both are recomputed in logarithms
+(:func:`_log_power_variation`): each state is halved before differencing (no overflow), each
+increment's norm is taken after dividing by its largest component (no overflow or underflow
+in the squares), and the sum of ``|d|**p`` is a log-sum-exp. Ordinary data never takes that
+path, so its results are unchanged bit for bit.
 """
 
 from __future__ import annotations
@@ -64,6 +74,46 @@ def _power_variation(states: np.ndarray, lag: int, order: float, norm: str) -> f
     return float(powered.sum() / (2 * (n_states - lag)))
 
 
+def _log_power_variation(states: np.ndarray, lag: int, order: float, norm: str) -> float:
+    """``log(P_p(states, lag) ** (1 / p))``-free form: ``log`` of the power variation divided
+    by ``order``, computed without overflow or underflow for any finite states (``-inf`` when
+    every increment is zero). Dividing by the order keeps ``p * log|d|`` from overflowing
+    for huge orders; the estimator only needs differences of these values."""
+    n_states = states.shape[0]
+    half = states * 0.5  # halved first: a difference of two finite halves is finite
+    diffs = half[lag:] - half[:-lag]
+    largest = np.abs(diffs).max(axis=1)  # per increment
+    moving = largest > 0
+    if not moving.any():
+        return -math.inf
+    diffs, largest = diffs[moving], largest[moving]
+    scaled = diffs / largest[:, None]  # components in [-1, 1], the largest is +-1
+    if norm == "authors":
+        # log(sum |d|) / p with sum |d| = sum_i largest_i * sum_j |scaled_ij| (L1, unpowered).
+        log_terms = np.log(largest) + np.log(np.abs(scaled).sum(axis=1)) + math.log(2.0)
+        return (_log_sum_exp(log_terms) - math.log(2 * n_states - lag)) / order
+    log_norms = np.log(largest) + 0.5 * np.log(np.einsum("ij,ij->i", scaled, scaled))
+    log_norms += math.log(2.0)  # undo the halving
+    # log(sum |d|**p) / p = max + log(sum exp(p (log|d| - max))) / p
+    top = float(log_norms.max())
+    with np.errstate(under="ignore"):
+        tail = float(np.exp(order * (log_norms - top)).sum())
+    return top + (math.log(tail) - math.log(2 * (n_states - lag))) / order
+
+
+def _log_sum_exp(values: np.ndarray) -> float:
+    top = float(values.max())
+    with np.errstate(under="ignore"):
+        return top + math.log(float(np.exp(values - top).sum()))
+
+
+def _is_normal(value: float) -> bool:
+    return math.isfinite(value) and value >= _TINY
+
+
+_TINY = float(np.finfo(np.float64).tiny)
+
+
 def power_variation(x: Any, lag: int, order: float = 1.0, *, norm: Norm = "euclidean") -> float:
     """Power variation of order ``order`` of trajectory ``x`` at ``lag`` (Appendix A.1).
 
@@ -89,13 +139,28 @@ def variation_dimension(x: Any, order: float = 1.0, *, norm: Norm = "euclidean")
     """
     order = _check(order, norm)
     states = as_trajectory(x, min_states=3)
-    lag1 = _power_variation(states, 1, order, norm)
-    lag2 = _power_variation(states, 2, order, norm)
+    with np.errstate(over="ignore", under="ignore", invalid="ignore"):
+        lag1 = _power_variation(states, 1, order, norm)
+        lag2 = _power_variation(states, 2, order, norm)
+    if not (_is_normal(lag1) and _is_normal(lag2)) and (lag1 != 0.0 or _moves(states)):
+        # Overflow or underflow in the sums (module docstring): the same estimate in logs.
+        log1 = _log_power_variation(states, 1, order, norm)
+        log2 = _log_power_variation(states, 2, order, norm)
+        if log1 == -math.inf:
+            return 1.0
+        if log2 == -math.inf:
+            return math.inf
+        return 2.0 - (log2 - log1) / math.log(2.0)
     if lag1 == 0.0:
         return 1.0  # stands still: a constant series is a smooth curve
     if lag2 == 0.0:
         return math.inf  # period 2: lag-2 increments vanish, as rough as it gets
     return 2.0 - (math.log(lag2) - math.log(lag1)) / (order * math.log(2.0))
+
+
+def _moves(states: np.ndarray) -> bool:
+    """Does any state differ from the one before it?"""
+    return bool((states[1:] != states[:-1]).any())
 
 
 def madogram(x: Any, *, norm: Norm = "euclidean") -> float:
