@@ -25,11 +25,37 @@ from lowdim.commands._common import app, bench_app, emit, fail
 _VARIATION_NORMS = ("euclidean", "authors")
 
 
+# Measuring a trajectory holds its states as float64 several times over (the checked copy, the
+# mesh search's transposed columns, keys and chunk codes, the increments of the variation
+# estimators): a peak of 1.5 to 4 extra copies was measured, so 5 copies are budgeted.
+_WORKING_COPIES = 5
+
+
+def _check_memory(path: Path, n_values: int, read_bytes: int) -> None:
+    """Refuse, before reading, a file whose measurement would not fit in memory."""
+    from lowdim._npz import available_memory, format_bytes
+
+    need = read_bytes + n_values * 8 * _WORKING_COPIES
+    available = available_memory()
+    if available is not None and need > available:
+        raise ValueError(
+            f"{path} holds {n_values:,} values; measuring them takes about "
+            f"{format_bytes(need)} of memory but only {format_bytes(available)} is available; "
+            "pass a shorter part of the trajectory"
+        )
+
+
 def load_trajectory(path: Path) -> np.ndarray:
     """Read a ``.npy`` or ``.csv`` trajectory (a CSV may start with one header line).
 
-    Raises ``ValueError`` with a one-line reason when the file is missing or unreadable.
+    The file is untrusted: a ``.npy`` header is checked before anything is allocated (numeric
+    dtype, at most 2 dimensions, exactly the declared bytes present, and the memory the
+    measurement would take available), a CSV's values are counted before it is parsed, and
+    nothing is ever unpickled. Raises ``ValueError`` with a one-line reason when the file is
+    missing, unreadable, or would not fit.
     """
+    from lowdim._npz import npy_header, read_npy
+
     if not path.exists():
         raise ValueError(f"no such file: {path}")
     if not path.is_file():
@@ -37,35 +63,96 @@ def load_trajectory(path: Path) -> np.ndarray:
     suffix = path.suffix.lower()
     try:
         if suffix == ".npy":
-            with path.open("rb") as f:
-                if f.read(6) != b"\x93NUMPY":
-                    raise ValueError("not a NumPy .npy file (no .npy header)")
-            return np.load(path, allow_pickle=False)
+            header = npy_header(path)
+            if header.dtype.hasobject:
+                raise ValueError(
+                    "it holds Python objects (dtype object), not numbers; lowdim never "
+                    "unpickles a file: save the states as a float array"
+                )
+            if len(header.shape) > 2:
+                raise ValueError(
+                    f"it holds a {len(header.shape)}-D array of shape {header.shape}; a "
+                    "trajectory is 2-D (n_states, n_dims)"
+                )
+            _check_memory(path, header.size, header.nbytes)
+            return read_npy(path, kinds="biuf", max_ndim=2)
         if suffix == ".csv":
             return _load_csv(path)
     except (OSError, ValueError, EOFError, UnicodeDecodeError) as err:
-        raise ValueError(f"cannot read {path}: {err}") from None
+        reason = str(err).removeprefix(f"{path} ")
+        raise ValueError(f"cannot read {path}: {reason}") from None
+    if suffix == ".npz":
+        raise ValueError(
+            f"{path} is an .npz archive; save the trajectory alone with "
+            "numpy.save('states.npy', states) or as a .csv"
+        )
     raise ValueError(f"unsupported file type {suffix or '(none)'!r} for {path}; use .npy or .csv")
 
 
+def _count_cells(path: Path) -> int:
+    """An upper bound on the values of a CSV: every value ends with ',' a newline or the end."""
+    cells = 1
+    with path.open("rb") as f:
+        while chunk := f.read(2**22):
+            cells += chunk.count(b",") + chunk.count(b"\n")
+    return cells
+
+
 def _load_csv(path: Path) -> np.ndarray:
-    lines = path.read_text(encoding="utf-8").splitlines()
-    lines = [line for line in lines if line.strip()]
-    if not lines:
-        raise ValueError("the file is empty")
+    _check_memory(path, _count_cells(path), 2 * path.stat().st_size)
+    # The first non-blank line is a header when some cell is not a number.
+    data_start = 0
+    with path.open(encoding="utf-8") as f:
+        for line in f:
+            if line.strip():
+                break
+            data_start += 1
+        else:
+            raise ValueError("the file is empty")
     try:
-        [float(cell) for cell in lines[0].split(",")]
+        [float(cell) for cell in line.split(",")]
     except ValueError:
-        lines = lines[1:]  # a header line
-    if not lines:
+        data_start += 1  # a header line
+    if not any(line.strip() for line in _lines_after(path, data_start)):
         return np.empty((0, 0))
-    return np.loadtxt(io.StringIO("\n".join(lines)), delimiter=",", ndmin=2)
+    return np.loadtxt(path, delimiter=",", ndmin=2, skiprows=data_start, encoding="utf-8")
+
+
+def _lines_after(path: Path, skip: int):
+    """Lines of ``path`` after the first ``skip`` (lazily: the file may be large)."""
+    with path.open(encoding="utf-8") as f:
+        for i, line in enumerate(f):
+            if i >= skip:
+                yield line
 
 
 def zscore(states: np.ndarray) -> np.ndarray:
-    """Each column minus its mean over its std (constant columns are only centred)."""
-    std = states.std(axis=0)
-    return (states - states.mean(axis=0)) / np.where(std > 0, std, 1.0)
+    """Each column minus its mean over its std (constant columns are only centred).
+
+    Z-scores do not change when a column is scaled, so a column whose mean or std overflows
+    (values near 1e300) or whose std underflows to 0 while it moves (values near 1e-200) is
+    divided by its largest magnitude first; other columns are computed directly, as before.
+    """
+    with np.errstate(over="ignore", under="ignore", invalid="ignore"):
+        mean = states.mean(axis=0)
+        std = states.std(axis=0)
+    moving = (states != states[:1]).any(axis=0)
+    extreme = ~np.isfinite(mean) | ~np.isfinite(std) | (moving & ~(std >= _TINY))
+    if extreme.any():
+        columns = states[:, extreme]
+        scale = np.abs(columns).max(axis=0)
+        scaled = columns / np.where(scale > 0, scale, 1.0)
+        mean = mean.copy()
+        std = std.copy()
+        mean[extreme] = scaled.mean(axis=0)
+        std[extreme] = scaled.std(axis=0)
+        states = states.copy()
+        states[:, extreme] = scaled
+    std = np.where(moving & (std > 0), std, 1.0)
+    return (states - mean) / std
+
+
+_TINY = float(np.finfo(np.float64).tiny)
 
 
 @app.command("dim")
