@@ -93,6 +93,7 @@ def test_a_refused_start_creates_no_folder_and_the_retry_works(tmp_path):
         (["--threads", "0"], ["--threads"]),
         (["--checkpoint-every", "0"], ["--checkpoint-every"]),
         (["--post", "lower-mesh", "--transient", "100"], ["fewer than 2"]),
+        (["--directions", "1000000000", "--top", "1"], ["GiB", "fewer directions"]),
     ],
 )
 def test_bad_train_options_are_refused_before_anything_is_written(tmp_path, args, fragments):
@@ -359,6 +360,7 @@ def test_an_unstable_simulation_is_one_note_not_a_warning_per_step(tmp_path):
     [
         (["--threads", "0"], "--threads"),
         (["--rollout-steps", "10"], "lower-mesh"),  # failed after all the training
+        (["--directions", "1000000000"], "GiB"),  # was std::bad_alloc
         (["--save", "file/policies"], "under the file"),
         (["--save", "/sys/lowdim-test"], "cannot write"),
     ],

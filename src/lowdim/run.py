@@ -463,6 +463,20 @@ def configured_postprocessor(config: TrainConfig) -> PostProcessor:
     return post
 
 
+def check_epoch_fits_in_memory(env: str, ars: ARSConfig) -> None:
+    """``ValueError`` before anything is built when one epoch's states cannot fit in memory
+    (``--directions`` or ``--rollout-steps`` typed with a few zeros too many)."""
+    from lowdim.envs import env_spec
+
+    n_sims, n_obs = 2 * ars.directions, env_spec(env).obs_dim
+    # The epoch's states (recorded, normalised, merged): about three float64 copies.
+    check_fits_in_memory(
+        3 * 8 * n_sims * (ars.rollout_steps + 1) * n_obs,
+        f"an epoch of {n_sims} rollouts of {ars.rollout_steps} steps",
+        "use fewer directions or rollout steps",
+    )
+
+
 def train(
     config: TrainConfig,
     out: str | Path | None = None,
@@ -490,15 +504,7 @@ def train(
     if folder is not None:
         check_writable_folder(folder.path, "the run folder")
     if default_env:
-        from lowdim.envs import env_spec
-
-        n_sims, n_obs = 2 * config.ars.directions, env_spec(config.env).obs_dim
-        # The epoch's states (recorded, normalised, merged): about three copies of float64.
-        check_fits_in_memory(
-            3 * 8 * n_sims * (config.ars.rollout_steps + 1) * n_obs,
-            f"an epoch of {n_sims} rollouts of {config.ars.rollout_steps} steps",
-            "use fewer directions or rollout steps",
-        )
+        check_epoch_fits_in_memory(config.env, config.ars)
     from lowdim.envs.batch_env import available_cores
 
     post_threads = threads if threads is not None else available_cores()

@@ -359,7 +359,7 @@ def bench_learn(
     from lowdim.envs.batch_env import available_cores
     from lowdim.evaluate import mean_return
     from lowdim.postprocess import make_postprocessor, start_workers
-    from lowdim.run import TrainConfig, TrainingInterrupted
+    from lowdim.run import TrainConfig, TrainingInterrupted, check_epoch_fits_in_memory
     from lowdim.run import train as run_training
 
     # Everything is checked before the first epoch: a bad option must not cost the training.
@@ -370,6 +370,7 @@ def bench_learn(
         fail(f"--threads must be >= 1, got {threads}")
     try:
         ars = ARSConfig(directions=directions, top=top, rollout_steps=rollout_steps).validate()
+        check_epoch_fits_in_memory(name, ars)
         if save is not None:
             check_writable_folder(save, "--save")
     except ValueError as exc:
