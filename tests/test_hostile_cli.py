@@ -239,7 +239,7 @@ def _damage(run: Path, how: str, marker: Path) -> None:
     ("how", "fragment"),
     [
         ("not a zip", "not a readable checkpoint"),
-        ("huge W header", "far beyond a policy"),
+        ("huge W header", "not a readable checkpoint"),
         ("W 1-D", "W is a 1-D array"),
         ("W text", "expected a 2-D array of numbers"),
         ("W NaN", "NaN or infinity"),
@@ -251,8 +251,8 @@ def _damage(run: Path, how: str, marker: Path) -> None:
         ("count array", "count is a 1-D array"),
         ("env number", "env is a 0-D array of int64"),
         ("env Hopper", "policy for 'Hopper' but config.json says 'HalfCheetah'"),
-        ("W pickle", "W is a 1-D array of object"),
-        ("env pickle", "env is a 1-D array of object"),
+        ("W pickle", "not a readable checkpoint"),
+        ("env pickle", "not a readable checkpoint"),
         ("missing b", "lacks b"),
     ],
 )
@@ -350,6 +350,7 @@ def test_an_unstable_simulation_is_one_note_not_a_warning_per_step(tmp_path):
     assert r.returncode == 0, r.stderr
     assert len(r.stderr.splitlines()) == 1 and r.stderr.startswith("lowdim: note: MuJoCo")
     assert json.loads(r.stdout)["unstable_warnings"] > 0
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()  # MuJoCo's own handler appends there
 
 
 # --- bench learn: refused before the training, not after it ---------------------------------

@@ -294,10 +294,6 @@ CONFIG_MAX_BYTES = 1 << 20
 RUN_FILES = ("config.json", "metrics.csv", "policy.npz", "checkpoint.npz")
 """The files a run folder holds; only their temporaries are ever removed from it."""
 
-CHECKPOINT_MAX_NUMBERS = 1 << 20
-"""Most numbers one checkpoint array may declare (a policy has a few hundred): checked in the
-header, before numpy allocates what a crafted header asks for."""
-
 # key -> (rank, dtype kinds accepted: f float, i/u integers, U text)
 _CHECKPOINT_FIELDS: dict[str, tuple[int, str]] = {
     "W": (2, "fiu"),
@@ -314,47 +310,31 @@ _CHECKPOINT_FIELDS: dict[str, tuple[int, str]] = {
 
 
 def _read_checkpoint(path: Path) -> dict[str, np.ndarray]:
-    """The checkpoint's arrays, each checked for rank, dtype, size (in its header, before it is
-    read) and finiteness; never unpickles. ``ValueError`` names the first bad field."""
-    import zipfile
+    """The checkpoint's arrays, each checked for rank, dtype and finiteness. The file is read
+    with :func:`lowdim._npz.read_npz`: never unpickled, each header checked against policy-sized
+    limits before anything is allocated. ``ValueError`` names the first bad field."""
+    from lowdim._npz import read_npz
 
     where = str(path)
     try:
-        with zipfile.ZipFile(path) as archive:
-            members = set(archive.namelist())
-            missing = sorted(k for k in _CHECKPOINT_FIELDS if f"{k}.npy" not in members)
-            if missing:
-                raise ValueError(f"{where} lacks {', '.join(missing)}; the run folder is damaged")
-            for key in _CHECKPOINT_FIELDS:
-                with archive.open(f"{key}.npy") as f:
-                    version = np.lib.format.read_magic(f)
-                    if version == (1, 0):
-                        shape, _, dtype = np.lib.format.read_array_header_1_0(f)
-                    elif version == (2, 0):
-                        shape, _, dtype = np.lib.format.read_array_header_2_0(f)
-                    else:
-                        raise ValueError(f"{key} has .npy format {version}, not 1.0 or 2.0")
-                rank, kinds = _CHECKPOINT_FIELDS[key]
-                if dtype.hasobject or dtype.kind not in kinds or len(shape) != rank:
-                    raise ValueError(
-                        f"{where}: {key} is a {len(shape)}-D array of {dtype}, expected a "
-                        f"{rank}-D array of {'text' if kinds == 'U' else 'numbers'}"
-                    )
-                if math.prod(shape) > CHECKPOINT_MAX_NUMBERS or dtype.itemsize > 4096:
-                    raise ValueError(f"{where}: {key} declares shape {shape}, far beyond a policy")
-        with np.load(path, allow_pickle=False) as npz:
-            data = {key: npz[key] for key in _CHECKPOINT_FIELDS}
+        data = read_npz(path)
     except ValueError as exc:
-        text = str(exc)
-        raise ValueError(text if where in text else f"{where} is damaged ({text})") from None
-    except (OSError, EOFError, zipfile.BadZipFile, KeyError) as exc:
         raise ValueError(f"{where} is not a readable checkpoint ({exc})") from None
-    for key, array in data.items():
-        if array.dtype.kind != "U":
-            data[key] = array.astype(np.float64) if array.dtype.kind == "f" else array
-            if not np.all(np.isfinite(array)):
-                raise ValueError(f"{where}: {key} holds NaN or infinity; the run folder is damaged")
-    return data
+    missing = sorted(k for k in _CHECKPOINT_FIELDS if k not in data)
+    if missing:
+        raise ValueError(f"{where} lacks {', '.join(missing)}; the run folder is damaged")
+    checked = {}
+    for key, (rank, kinds) in _CHECKPOINT_FIELDS.items():
+        array = data[key]
+        if array.dtype.kind not in kinds or array.ndim != rank:
+            raise ValueError(
+                f"{where}: {key} is a {array.ndim}-D array of {array.dtype}, expected a "
+                f"{rank}-D array of {'text' if kinds == 'U' else 'numbers'}"
+            )
+        if kinds != "U" and not np.all(np.isfinite(array)):
+            raise ValueError(f"{where}: {key} holds NaN or infinity; the run folder is damaged")
+        checked[key] = array
+    return checked
 
 
 def _same_env(a: str, b: str) -> bool:
