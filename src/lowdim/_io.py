@@ -210,6 +210,7 @@ def check_fits_in_memory(nbytes: float, what: str, remedy: str) -> None:
     available (MemoryError tracebacks, or the OOM killer, are what the user would get)."""
     available = memory_bytes_available()
     if available is not None and nbytes > available:
+        nbytes = min(nbytes, 1e300)  # a count typed as 10**400 is an int no float can hold
         raise ValueError(
             f"{what} would take {nbytes / 2**30:.3g} GiB but {available / 2**30:.3g} GiB of "
             f"memory are available; {remedy}"
