@@ -75,12 +75,16 @@ def _power_variation(states: np.ndarray, lag: int, order: float, norm: str) -> f
 
 
 def _log_power_variation(states: np.ndarray, lag: int, order: float, norm: str) -> float:
-    """``log(P_p(states, lag) ** (1 / p))``-free form: ``log`` of the power variation divided
-    by ``order``, computed without overflow or underflow for any finite states (``-inf`` when
-    every increment is zero). Dividing by the order keeps ``p * log|d|`` from overflowing
-    for huge orders; the estimator only needs differences of these values."""
+    """``log`` of the power variation, divided by ``order``, for any finite states.
+
+    No overflow or underflow (``-inf`` when every increment is zero). Dividing by the order
+    keeps ``p * log|d|`` finite for huge orders; the estimator only needs differences of
+    these values."""
     n_states = states.shape[0]
-    half = states * 0.5  # halved first: a difference of two finite halves is finite
+    # Halved first where a difference could overflow (two finite halves differ by a finite
+    # amount); small states are left whole, so their differences stay exact.
+    halve = float(np.abs(states).max()) > _HALVE_ABOVE
+    half = states * 0.5 if halve else states
     diffs = half[lag:] - half[:-lag]
     largest = np.abs(diffs).max(axis=1)  # per increment
     moving = largest > 0
@@ -90,10 +94,12 @@ def _log_power_variation(states: np.ndarray, lag: int, order: float, norm: str) 
     scaled = diffs / largest[:, None]  # components in [-1, 1], the largest is +-1
     if norm == "authors":
         # log(sum |d|) / p with sum |d| = sum_i largest_i * sum_j |scaled_ij| (L1, unpowered).
-        log_terms = np.log(largest) + np.log(np.abs(scaled).sum(axis=1)) + math.log(2.0)
+        log_terms = np.log(largest) + np.log(np.abs(scaled).sum(axis=1))
+        log_terms += math.log(2.0) if halve else 0.0
         return (_log_sum_exp(log_terms) - math.log(2 * n_states - lag)) / order
     log_norms = np.log(largest) + 0.5 * np.log(np.einsum("ij,ij->i", scaled, scaled))
-    log_norms += math.log(2.0)  # undo the halving
+    if halve:
+        log_norms += math.log(2.0)  # undo the halving
     # log(sum |d|**p) / p = max + log(sum exp(p (log|d| - max))) / p
     top = float(log_norms.max())
     with np.errstate(under="ignore"):
@@ -112,6 +118,7 @@ def _is_normal(value: float) -> bool:
 
 
 _TINY = float(np.finfo(np.float64).tiny)
+_HALVE_ABOVE = float(np.finfo(np.float64).max) / 4
 
 
 def power_variation(x: Any, lag: int, order: float = 1.0, *, norm: Norm = "euclidean") -> float:
