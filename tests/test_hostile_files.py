@@ -266,11 +266,20 @@ def test_whitelisted_globals_used_other_ways_are_refused(tmp_path):
         "truncated": b"\x80\x02cnumpy\nndarray\n",
         # a memo index that was never stored.
         "memo": b"\x80\x02h\x05.",
+        # a shape nested 15,000 tuples deep (describing it must not exhaust the recursion).
+        "deep": b"\x80\x02cnumpy.core.multiarray\n_reconstruct\ncnumpy\nndarray\n)C\x01b\x87R"
+        + b"(K\x01K\x00"
+        + b"\x85" * 15000
+        + b"cnumpy\ndtype\nX\x02\x00\x00\x00f8\x89\x88\x87R"
+        + b"(K\x03X\x01\x00\x00\x00<NNNJ\xff\xff\xff\xffJ\xff\xff\xff\xffK\x00tb\x89C\x00tb.",
+        # a global whose name carries terminal escape sequences and a newline.
+        "escape": b"\x80\x02c\x1b[2J\x1b[31mevil\nrun\n.",
     }
     for name, raw in crafted.items():
         path = write_zip(tmp_path / f"{name}.npz", {"arr_0.npy": npy_bytes(header, raw)})
-        with pytest.raises(ValueError, match="Python objects other than numeric arrays"):
+        with pytest.raises(ValueError, match="Python objects other than numeric arrays") as err:
             read_npz(path, object_members=("arr_0",))
+        assert "\x1b" not in str(err.value) and "\n" not in str(err.value), name
 
 
 def test_object_array_data_that_lies_about_its_size_is_refused(tmp_path):
@@ -368,6 +377,15 @@ def test_declared_sizes_are_checked_before_allocating(tmp_path):
     np.savez(tmp_path / "big.npz", **policy_arrays(W=big))
     with pytest.raises(ValueError, match=r"1,001,000 values .* at most 1,000,000"):
         load_policy(tmp_path / "big.npz")
+    # Header first: 40 MB of (compressible) data behind a header that declares 5 million values
+    # is refused without reading the data.
+    zeros = io.BytesIO()
+    np.lib.format.write_array(zeros, np.zeros(5_000_000))
+    with zipfile.ZipFile(tmp_path / "bomb.npz", "w", zipfile.ZIP_DEFLATED) as archive:
+        archive.writestr("W.npy", zeros.getvalue())
+    assert (tmp_path / "bomb.npz").stat().st_size < 1_000_000
+    with pytest.raises(ValueError, match="declares 5,000,000 values"):
+        load_policy(tmp_path / "bomb.npz")
     np.savez(tmp_path / "few.npz", x=np.zeros(200))
     with pytest.raises(ValueError, match="declares 200 values"):
         read_npz(tmp_path / "few.npz", NpzLimits(max_elements=100))

@@ -32,6 +32,10 @@ API (all errors are ``ValueError`` with a one-line message naming the file and t
     npy_header(path) -> NpyHeader           the checked header of a .npy file
     read_npy(path, *, kinds="biuf", max_ndim=2, max_bytes=None) -> np.ndarray
     available_memory() -> int | None        bytes this process may still allocate
+    format_bytes(n) -> str                  "1.5 GiB", for messages
+
+A run folder's checkpoint reads the same way as a policy: ``read_npz(path)`` with the default
+limits returns its plain numeric/string members (``epoch``, ``W``, ...) or raises.
 
 The caller then checks what each member means (shape, finiteness, range): see
 :func:`lowdim.policy.load_policy`.
@@ -39,11 +43,11 @@ The caller then checks what each member means (shape, finiteness, range): see
 
 from __future__ import annotations
 
-import io
 import math
 import os
 import pickletools
 import re
+import reprlib
 import zipfile
 from collections.abc import Collection
 from dataclasses import dataclass
@@ -56,6 +60,7 @@ __all__ = [
     "NpyHeader",
     "NpzLimits",
     "available_memory",
+    "format_bytes",
     "npy_header",
     "read_npy",
     "read_npz",
@@ -375,27 +380,27 @@ def _read_member(
             "expected"
         )
     with archive.open(info) as f:
-        raw = f.read(info.file_size + 1)
-    if len(raw) != info.file_size:
-        raise ValueError(f"{where} is damaged (size differs from the zip directory's)")
-    stream = io.BytesIO(raw)
-    shape, dtype, fortran = _parse_header(stream, where)
-    data = memoryview(raw)[stream.tell() :]
-    header = NpyHeader(shape, dtype, fortran, stream.tell())
-    if dtype.hasobject and dtype.kind == "O" and allow_objects:
-        return _read_object_array(bytes(data), header, where, limits)
-    if dtype.hasobject:
-        raise ValueError(
-            f"{where} holds pickled Python objects; lowdim never unpickles a file (a policy "
-            "holds only numeric arrays)"
-        )
-    _check_kind(dtype, limits.kinds, where)
-    _check_size(header.size, header.nbytes, where, limits)
-    if header.nbytes != len(data):
-        raise ValueError(
-            f"{where} declares shape {shape} of {dtype} ({_bytes(header.nbytes)}) but holds "
-            f"{_bytes(len(data))}; the file is damaged"
-        )
+        # The header first: a member that declares too much is refused before its data is read.
+        shape, dtype, fortran = _parse_header(f, where)
+        header = NpyHeader(shape, dtype, fortran, f.tell())
+        stored = info.file_size - header.data_offset
+        if dtype.hasobject and dtype.kind == "O" and allow_objects:
+            return _read_object_array(f.read(stored), header, where, limits)
+        if dtype.hasobject:
+            raise ValueError(
+                f"{where} holds pickled Python objects; lowdim never unpickles a file (a policy "
+                "holds only numeric arrays)"
+            )
+        _check_kind(dtype, limits.kinds, where)
+        _check_size(header.size, header.nbytes, where, limits)
+        if header.nbytes != stored:
+            raise ValueError(
+                f"{where} declares shape {shape} of {dtype} ({_bytes(header.nbytes)}) but holds "
+                f"{_bytes(stored)}; the file is damaged"
+            )
+        data = f.read(stored + 1)
+    if len(data) != header.nbytes:
+        raise ValueError(f"{where} is damaged (its data ends early)")
     flat = np.frombuffer(data, dtype=dtype, count=header.size)
     return flat.reshape(shape, order="F" if fortran else "C").copy()
 
@@ -410,6 +415,12 @@ def _check_size(size: int, nbytes: int, where: str, limits: NpzLimits) -> None:
 
 # --------------------------------------------------------------------------------------------
 # The restricted pickle interpreter (object arrays of numeric arrays only)
+
+
+def _short(value: Any) -> str:
+    """A bounded, escaped description of a value from the file (reprlib limits depth and
+    length, so a deeply nested tuple cannot exhaust the recursion limit)."""
+    return ascii(reprlib.repr(value))[:60]
 
 
 class _Refused(ValueError):
@@ -581,7 +592,8 @@ class _Interpreter:
                     raise _Refused("a malformed pickle")
             role = _GLOBALS.get((module, attr))
             if role is None:
-                raise _Refused(f"it names {module}.{attr}"[:160])
+                # ascii(): the names come from the file; no control characters reach a terminal.
+                raise _Refused(f"it names {ascii(f'{module}.{attr}')[:160]}")
             stack.append(_Global(role))
         elif name == "REDUCE":
             args = stack.pop()
@@ -617,7 +629,7 @@ class _Interpreter:
             return _Pending("array")
         if role == "dtype":
             if not (len(args) == 3 and isinstance(args[0], str) and _DTYPE_CODE.fullmatch(args[0])):
-                raise _Refused(f"the dtype {str(args[:1])[:40]}")
+                raise _Refused(f"the dtype {_short(args[:1])}")
             return _Pending("dtype", np.dtype(args[0]))
         if role == "frombuffer":
             # Protocol 5: _frombuffer(buffer, dtype, shape, order).
@@ -668,7 +680,7 @@ class _Interpreter:
             and len(shape) <= 32
             and all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape)
         ):
-            raise _Refused(f"the shape {str(shape)[:40]}")
+            raise _Refused(f"the shape {_short(shape)}")
         return shape
 
     def _numeric(self, buffer: Any, dtype: Any, shape: Any, fortran: bool) -> np.ndarray:

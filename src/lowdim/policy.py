@@ -266,8 +266,10 @@ def _read_members(path: Path) -> dict[str, np.ndarray]:
     """The arrays of a policy file, read without unpickling (lowdim._npz)."""
     from lowdim._npz import read_npz
 
-    if not path.is_file():
+    if not path.exists():
         raise ValueError(f"policy file {str(path)!r} does not exist")
+    if not path.is_file():  # a folder, a FIFO (reading would block), a device
+        raise ValueError(f"policy {str(path)!r} is not a regular file")
     try:
         # Only the reference ARS layout (one member arr_0) may hold an object array, and then
         # only plain numeric arrays inside it.
