@@ -224,8 +224,8 @@ def train(
 
 def _check_start(config: Any, folder: Any, resume: bool) -> int:
     """Check, before any work, everything ``lowdim train`` will read: the config's fields, the
-    checkpoint of a resumed run (against config.json's environment) or the ``--init`` policy
-    of a new one. Returns the epochs already done; exits 2 with one line on any problem."""
+    checkpoint of a resumed run (against config.json's environment) or else the ``--init``
+    policy it starts from. Returns the epochs already done; exits 2 with one line on any problem."""
     from lowdim.envs import env_spec
     from lowdim.run import initial_policy
 
@@ -235,8 +235,8 @@ def _check_start(config: Any, folder: Any, resume: bool) -> int:
         shape = (spec.act_dim, spec.obs_dim)
         if resume and folder.checkpoint_path.is_file():
             return folder.load_checkpoint(env=config.env, shape=shape).epoch
-        if not resume:
-            initial_policy(config, spec.obs_dim, spec.act_dim)
+        # A new run, or a resumed one killed before its first checkpoint: it starts from --init.
+        initial_policy(config, spec.obs_dim, spec.act_dim)
     except ValueError as exc:
         where = "--resume: cannot continue the run: " if resume else ""
         fail(f"{where}{exc}")
