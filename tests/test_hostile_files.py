@@ -199,15 +199,9 @@ def test_lowdim_train_resume_refuses_a_config_pointing_at_a_payload(hostile, tmp
     files, marker = hostile
     for name in ("payload_as_mean", "payload_as_member_b"):
         result = resume(resume_folder(tmp_path / name, files[name]))
-        assert_refused(result, marker, one_line=False)
+        assert_refused(result, marker)
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="run.py/commands/learn.py (CLI engineer): --resume prints the progress line "
-    "'epoch 0/2 ...' on stderr before it loads config.json's init, so the refusal is not "
-    "the only line",
-)
 def test_lowdim_train_resume_refusal_is_the_only_line(hostile, tmp_path):
     files, marker = hostile
     assert_refused(resume(resume_folder(tmp_path, files["payload_as_W"])), marker)
