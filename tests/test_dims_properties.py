@@ -154,11 +154,12 @@ def test_reduceat_packing_and_bit_budget_chunks_are_exact(x, ds):
 
 def test_chunks_respect_the_exact_float_bound():
     rng = np.random.default_rng(0)
-    for _ in range(50):
-        width = np.floor(2.0 ** rng.uniform(1, 52, size=rng.integers(65, 400)))
+    for size in [*range(1, 80, 7), *rng.integers(65, 400, size=40)]:  # greedy and budget cuts
+        width = np.floor(2.0 ** rng.uniform(1, 52, size=size))
         width = np.maximum(width, 2.0)
-        stride, starts = boxmesh._chunks(width)
+        stride, starts, chunk = boxmesh._chunks(width)
         bounds = np.r_[starts, len(width)]
+        assert chunk.tolist() == np.repeat(np.arange(len(starts)), np.diff(bounds)).tolist()
         for a, b in itertools.pairwise(bounds):
             product = math.prod(int(w) for w in width[a:b])
             assert product <= 2**53

@@ -157,13 +157,12 @@ class _MeshSizeCounter:
 
     def count(self, d: float) -> int:
         n_states = self.n_states
-        with np.errstate(over="ignore"):
+        with np.errstate(over="ignore", invalid="ignore"):  # inf - inf: raised just below
             lo = np.rint(self.col_min / d)
             hi = np.rint(self.col_max / d)
+            span = hi - lo + 1.0  # inf for keys near the float64 limit: the huge-key path
         if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
             raise _overflow_error(d, float(np.abs(self.states).max()))
-        with np.errstate(over="ignore"):
-            span = hi - lo + 1.0  # inf for keys near the float64 limit: the huge-key path
         varying = np.flatnonzero(span > 1.0)
         if varying.size == 0:
             return 1  # every state in one box
@@ -207,11 +206,12 @@ _GREEDY_CHUNK_COLUMNS = 64
 _DENSE_STRIDE_ENTRIES = 2**16
 
 
-def _chunks(width: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _chunks(width: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mixed-radix strides and chunk starts for columns of integer ``width`` (each >= 2).
 
-    Returns ``(stride, starts)``: column ``j`` of the varying columns gets ``stride[j]``, and
-    chunk ``c`` is the run of columns ``starts[c] .. starts[c + 1] - 1``. Every chunk's product
+    Returns ``(stride, starts, chunk)``: column ``j`` of the varying columns gets ``stride[j]``
+    and belongs to chunk ``chunk[j]``; chunk ``c`` is the run of columns
+    ``starts[c] .. starts[c + 1] - 1``. Every chunk's product
     of widths is at most 2**53, so its codes (and the partial sums that make them) are exact
     integers in float64 and distinct keys give distinct codes. Few columns are cut greedily;
     many are cut by a bit budget: with ``bits_j = ceil(log2 width_j)`` (exact, from frexp),
@@ -221,7 +221,8 @@ def _chunks(width: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
     n = width.shape[0]
     if n <= _GREEDY_CHUNK_COLUMNS:
-        stride = np.empty(n)
+        strides: list[float] = []
+        chunk_of: list[int] = []
         starts = [0]
         current = 1
         for j, w in enumerate(width.tolist()):
@@ -229,9 +230,10 @@ def _chunks(width: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             if current * w > _EXACT_FLOAT_INT:
                 starts.append(j)
                 current = 1
-            stride[j] = current
+            strides.append(float(current))
+            chunk_of.append(len(starts) - 1)
             current *= w
-        return stride, np.array(starts, dtype=np.intp)
+        return np.array(strides), np.array(starts, dtype=np.intp), np.array(chunk_of)
     mantissa, exponent = np.frexp(width)
     bits = exponent - (mantissa == 0.5)  # width <= 2**bits, exactly
     budget = 54 - int(bits.max())  # >= 1: every width is below 2**53
@@ -246,7 +248,7 @@ def _chunks(width: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     for p in range(1, int(position.max()) + 1):
         at = np.flatnonzero(position == p)
         stride[at] = stride[at - 1] * width[at - 1]
-    return stride, starts
+    return stride, starts, np.searchsorted(starts, np.arange(n), side="right") - 1
 
 
 def _pack(keys: np.ndarray, span: np.ndarray, varying: np.ndarray) -> np.ndarray:
@@ -255,12 +257,15 @@ def _pack(keys: np.ndarray, span: np.ndarray, varying: np.ndarray) -> np.ndarray
     ``keys[j]`` runs over ``0 .. span[j] - 1``; constant columns (span 1) are left out. Memory
     is linear in the data whatever the number of chunks.
     """
-    stride, starts = _chunks(span[varying])
+    stride, starts, chunk_of = _chunks(span[varying])
     n_chunks = starts.shape[0]
+    if n_chunks == 1:  # the usual case, kept lean: one vector-matrix product
+        row = np.zeros((1, keys.shape[0]))
+        row[0, varying] = stride
+        return row @ keys
     if n_chunks * keys.shape[0] <= _DENSE_STRIDE_ENTRIES:
         # Few chunks (the usual case): one matrix product over all columns.
         dense = np.zeros((n_chunks, keys.shape[0]))
-        chunk_of = np.repeat(np.arange(n_chunks), np.diff(np.r_[starts, varying.shape[0]]))
         dense[chunk_of, varying] = stride
         return dense @ keys
     weighted = keys[varying]
