@@ -32,6 +32,7 @@ def test_env_id_follows_the_env_version():
     assert Profile("paper").env_id("Walker2d") == "Walker2d"
     assert Profile("authors").env_id("Hopper") == "Hopper-v4"
     assert Profile("authors").env_id("Hopper-v5") == "Hopper-v4"
+    assert Profile("paper").env_id("hopper-v4") == "Hopper-v4"
 
 
 @pytest.mark.parametrize(

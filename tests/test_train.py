@@ -18,6 +18,7 @@ from typer.testing import CliRunner
 from lowdim.ars import ARSConfig, TrainingDiverged
 from lowdim.cli import app
 from lowdim.policy import LinearPolicy, load_policy
+from lowdim.profile import Profile
 from lowdim.run import TIMING_FIELDS, RunFolder, TrainConfig, train
 from test_ars_fakes import LinearQuadratic, lq_rollout
 
@@ -266,16 +267,17 @@ def test_a_crash_between_any_two_writes_still_resumes_exactly(tmp_path, monkeypa
     )
 
 
-def test_authors_variation_option_trains_with_the_authors_variogram(tmp_path):
+def test_profile_authors_trains_madogram_variogram_in_the_authors_norm(tmp_path):
     paper, authors = tmp_path / "paper", tmp_path / "authors"
     assert run_cli(*train_args(paper, epochs=1, post="variogram")).exit_code == 0
-    r = run_cli(*train_args(authors, "--authors-variation", epochs=1, post="variogram"))
+    r = run_cli(*train_args(authors, "--profile", "authors", epochs=1, post="variogram"))
     assert r.exit_code == 0, r.output
-    assert RunFolder(authors).read_config().authors_variation is True
+    config = RunFolder(authors).read_config()
+    assert config.profile.name == "authors" and config.profile.variation_norm == "authors"
+    assert RunFolder(paper).read_config().profile == Profile("paper")
     paper_dim = float(read_rows(paper)[0]["dim_mean"])
     authors_dim = float(read_rows(authors)[0]["dim_mean"])
-    # Same rollouts; the authors' order-2 estimate 2 - H/2 sits above the paper's 2 - H.
+    # The authors' order-2 estimate 2 - H/2 sits above the paper's 2 - H.
     assert authors_dim > paper_dim
-    mesh = run_cli(*train_args(tmp_path / "mesh", "--authors-variation", epochs=1))
-    assert mesh.exit_code == 2 and "madogram and variogram" in mesh.output
-    assert not (tmp_path / "mesh" / "config.json").exists()
+    # --directions given explicitly wins over the profile's N (60).
+    assert config.ars.directions == 3

@@ -10,6 +10,10 @@ One epoch, in one screen (:func:`ars_epoch`)::
     theta <- theta + alpha / (b * sigma_R) * sum_kept (R+_k - R-_k) delta_k
     merge every state of the 2N rollouts into the running mean/std
 
+``Profile("authors")`` (lowdim.profile) swaps in what the authors' released code did: the step
+``alpha / (N * sigma_R + 1e-6)`` with the sample std of the kept returns (:func:`ars_step`), their
+normaliser merge (:meth:`lowdim.policy.RunningStats.update`) and unclipped actions in training.
+
 "V2" is the state normalisation: all 2N rollouts act with the statistics from *before* the
 epoch, and the states they visit update the statistics afterwards (the reference implementation
 lets each worker drift within an epoch; a fixed snapshot is what makes a batched epoch exactly
@@ -33,6 +37,7 @@ import numpy as np
 from lowdim._io import simulation_warnings_counted
 from lowdim.policy import LinearPolicy
 from lowdim.postprocess import TRANSIENT_STEPS, MeshDimension, PostProcessor
+from lowdim.profile import Profile, get_profile
 
 
 @dataclass(frozen=True)
@@ -131,12 +136,18 @@ def ars_epoch(
     *,
     rollout_fn: RolloutFn = _default_rollout,
     threads: int = 1,
+    profile: Profile | str | None = None,
+    first_epoch: bool = False,
 ) -> tuple[LinearPolicy, dict[str, float]]:
     """One ARS V2-t epoch; returns the updated policy (a new object) and the epoch's metrics.
 
     ``env`` must simulate ``2 * config.directions`` rollouts at once (a ``lowdim.envs.BatchEnv``);
     sims ``0..N-1`` run ``theta + sigma*delta``, sims ``N..2N-1`` run ``theta - sigma*delta``.
+    ``profile`` (default paper) picks the step rule, the normaliser merge and whether training
+    actions are clipped; ``first_epoch`` says this is a run's epoch 0 (the authors' normaliser
+    then ignores the statistics the policy starts with).
     """
+    profile = get_profile(profile)
     n_dirs, n_top = config.directions, config.top
     n_act, n_obs = policy.W.shape
     theta = np.concatenate([policy.W, policy.b[:, None]], axis=1) if config.bias else policy.W
@@ -149,8 +160,17 @@ def ars_epoch(
     # MuJoCo would print a line per unstable simulation (and numpy per overflow) onto the
     # progress bar; absurd updates are caught below as divergence instead.
     with simulation_warnings_counted():
+        clip = {} if profile.train_clip_actions else {"clip_actions": False}
         result = rollout_fn(
-            env, weights, biases, mean, std, steps=config.rollout_steps, rng=rng, record_states=True
+            env,
+            weights,
+            biases,
+            mean,
+            std,
+            steps=config.rollout_steps,
+            rng=rng,
+            record_states=True,
+            **clip,
         )
     returns = np.asarray(result.returns, dtype=np.float64)
     if not np.all(np.isfinite(returns)):
@@ -163,14 +183,12 @@ def ars_epoch(
         raise TrainingDiverged(f"the {post.name} post-processor gave NaN or infinite returns")
 
     r_plus, r_minus = processed.returns[:n_dirs], processed.returns[n_dirs:]
-    kept = np.argsort(-np.maximum(r_plus, r_minus), kind="stable")[:n_top]
-    sigma_r = float(np.concatenate([r_plus[kept], r_minus[kept]]).std())
-    direction = np.tensordot(r_plus[kept] - r_minus[kept], deltas[kept], axes=1)
-    # Equal kept returns carry no signal (sigma_R = 0): skip the step rather than divide by 0.
     # An absurd step overflows here; the checks below report that as divergence, so numpy's
     # overflow warnings would only add noise on stderr (errstate does not change any value).
     with np.errstate(over="ignore", invalid="ignore"):
-        step = config.step_size / (n_top * sigma_r) * direction if sigma_r > 0 else 0 * direction
+        step, sigma_r, kept = ars_step(
+            r_plus, r_minus, deltas, top=n_top, step_size=config.step_size, rule=profile.ars_step
+        )
         new_theta = theta + step
     if not np.all(np.isfinite(new_theta)):
         raise TrainingDiverged("the weight update is NaN or infinite")
@@ -188,7 +206,12 @@ def ars_epoch(
 
     stats = policy.stats.copy()
     with np.errstate(over="ignore", invalid="ignore"):  # states near 1e308: checked just below
-        stats.update(states)
+        if profile.normalizer == "authors":
+            # Their count starts at 0 in every run, so the first epoch replaces the statistics a
+            # policy was loaded with (--init); afterwards the old ones weigh their state count.
+            stats.update(states, rule="authors", old_weight=0.0 if first_epoch else None)
+        else:
+            stats.update(states)
     if not (
         math.isfinite(stats.count)
         and np.all(np.isfinite(stats.mean))
@@ -207,9 +230,43 @@ def ars_epoch(
         "return_max": float(returns.max()),
         "return_std": float(returns.std()),
         "post_return_mean": float(processed.returns.mean()),
+        # the authors' training curve: the mean of the 2b kept post-processed returns
+        "post_return_top_mean": float(np.concatenate([r_plus[kept], r_minus[kept]]).mean()),
         "dim_mean": float(processed.dims.mean()),
         "terminated_frac": float(np.mean(result.terminated)),
         "sigma_r": sigma_r,
         "step_norm": step_norm,
     }
     return new_policy, metrics
+
+
+def ars_step(
+    r_plus: np.ndarray,
+    r_minus: np.ndarray,
+    deltas: np.ndarray,
+    *,
+    top: int,
+    step_size: float,
+    rule: str = "paper",
+) -> tuple[np.ndarray, float, np.ndarray]:
+    """ARS V2-t's update of the weights: ``(step, sigma_R, kept)`` (paper Section 3.3).
+
+    The top ``top`` directions by ``max(r+, r-)`` are ``kept`` (ties in index order).
+    ``rule="paper"`` (Mania et al.): ``step = alpha / (b * sigma_R) * sum_kept (r+ - r-) delta``
+    with ``sigma_R`` the population std of the 2b kept returns; equal kept returns carry no
+    signal (sigma_R = 0) and give a zero step rather than a division by zero.
+    ``rule="authors"`` (their released code): ``alpha / (N * sigma_R + 1e-6)`` with N the number
+    of directions and ``sigma_R`` the sample std (ddof 1), a step about 3x smaller at N 60, b 20.
+    """
+    if rule not in ("paper", "authors"):
+        raise ValueError(f"ARS step rule must be 'paper' or 'authors', got {rule!r}")
+    n_dirs = len(r_plus)
+    kept = np.argsort(-np.maximum(r_plus, r_minus), kind="stable")[:top]
+    kept_returns = np.concatenate([r_plus[kept], r_minus[kept]])
+    direction = np.tensordot(r_plus[kept] - r_minus[kept], deltas[kept], axes=1)
+    if rule == "authors":
+        sigma_r = float(kept_returns.std(ddof=1))
+        return step_size / (n_dirs * sigma_r + 1e-6) * direction, sigma_r, kept
+    sigma_r = float(kept_returns.std())
+    step = step_size / (top * sigma_r) * direction if sigma_r > 0 else 0 * direction
+    return step, sigma_r, kept

@@ -19,14 +19,15 @@ The paper's protocol (Section 3.4, DESIGN.md): every episode of an evaluation ru
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from lowdim._io import SimulationWarnings, simulation_warnings_counted
 from lowdim.policy import LinearPolicy
-from lowdim.postprocess import TRANSIENT_STEPS, _variant
+from lowdim.postprocess import TRANSIENT_STEPS
+from lowdim.profile import Profile, get_profile
 
 AUTHORS_FAILURE_FRACTION = 0.85
 """An episode fails (authors' criterion) when final x < 0.85 * mean undisturbed final x."""
@@ -51,6 +52,7 @@ class Evaluation:
     reference_final_x: float | None = None
     states: np.ndarray | None = None
     unstable_warnings: int = 0
+    profile: Profile = field(default_factory=Profile)
 
     @property
     def episodes(self) -> int:
@@ -58,6 +60,15 @@ class Evaluation:
 
     @property
     def failure_rate(self) -> float:
+        """The profile's failure (issue 8 item 7): early termination (paper), or under a
+        disturbance the authors' final-x rule (``failure_rate_authors``)."""
+        if self.profile.failure == "final-x" and self.failed_authors is not None:
+            return float(np.mean(self.failed_authors))
+        return self.termination_rate
+
+    @property
+    def termination_rate(self) -> float:
+        """The share of episodes that terminated early (the paper's failure)."""
         return float(np.mean(self.terminated))
 
     def summary(self) -> dict[str, Any]:
@@ -74,6 +85,7 @@ class Evaluation:
             "env": self.env,
             "steps": self.steps,
             "terminated": int(np.sum(self.terminated)),
+            "failure_rate_termination": self.termination_rate,
             "failure_rate_authors": (
                 float(np.mean(self.failed_authors)) if self.failed_authors is not None else None
             ),
@@ -83,6 +95,8 @@ class Evaluation:
             # MuJoCo's "simulation is unstable" warnings (it resets such a simulation): > 0
             # means the disturbance or policy is beyond what the model can integrate.
             "unstable_warnings": self.unstable_warnings,
+            "profile": self.profile.name,
+            "failure_rule": self.profile.failure,
         }
         return out
 
@@ -147,15 +161,18 @@ def check_evaluation_options(
 
 
 def trajectory_dimensions(
-    states: np.ndarray, *, authors_variation: bool = False
+    states: np.ndarray, *, d0: float = 1e-2, variation_norm: str = "euclidean"
 ) -> tuple[float, float, float, float]:
-    """(lower, upper, madogram, variogram) of one normalised trajectory; NaN if too short."""
+    """(lower, upper, madogram, variogram) of one normalised trajectory; NaN if too short.
+
+    ``d0`` starts Algorithm 2's box sizes (the authors' mesh tables used 1e-6);
+    ``variation_norm`` is ``"euclidean"`` (the paper) or ``"authors"`` (their code)."""
     from lowdim.dims import madogram, mesh_dimension, variogram
 
     if len(states) < 3 or not np.all(np.isfinite(states)):
         return (float("nan"),) * 4
-    mesh = mesh_dimension(states)
-    variant = _variant(authors_variation)
+    mesh = mesh_dimension(states, d0=d0)
+    variant = {"norm": variation_norm}
     return (
         float(mesh.lower),
         float(mesh.upper),
@@ -177,17 +194,30 @@ def evaluate_policy(
     push: Any = None,
     continue_after_termination: bool = True,
     transient: int = TRANSIENT_STEPS,
-    authors_variation: bool = False,
+    profile: Profile | str | None = None,
+    d0: float | None = None,
     threads: int | None = None,
     init_qpos: np.ndarray | None = None,
     init_qvel: np.ndarray | None = None,
     keep_states: bool = False,
 ) -> Evaluation:
-    """Run ``episodes`` rollouts of ``steps`` steps in one batch and measure them (see module)."""
-    from lowdim.envs import BatchEnv, canonical_env_name, rollout
+    """Run ``episodes`` rollouts of ``steps`` steps in one batch and measure them (see module).
+
+    ``profile`` (default paper, :mod:`lowdim.profile`) sets the environment version, the order of
+    noise and clipping, which states are recorded under observation noise, held pushes, the
+    failure rule, the mesh ``d0`` (``d0`` overrides it), returns past termination and the
+    variation norm.
+    """
+    from lowdim.envs import BatchEnv, Push, rollout
     from lowdim.envs.batch_env import available_cores
 
-    name = canonical_env_name(env)
+    profile = get_profile(profile)
+    name = profile.env_id(env)
+    d0 = profile.mesh_d0 if d0 is None else d0
+    if not (isinstance(d0, float | int) and 0 < d0 < float("inf")):
+        raise ValueError(f"d0 (--d0) must be a positive number, got {d0!r}")
+    if push is not None and profile.push_hold and not push.hold:
+        push = Push(push.magnitude, push.rate, hold=True)
     check_evaluation_options(
         episodes=episodes,
         steps=steps,
@@ -213,6 +243,8 @@ def evaluate_policy(
         return_steps=min(return_steps, steps),
         init_qpos=init_qpos,
         init_qvel=init_qvel,
+        returns_past_termination=profile.returns_past_termination and continue_after_termination,
+        action_noise_before_clip=profile.action_noise_before_clip,
     )
     args = (policy.W, policy.b, policy.mean, policy.std)
     with simulation_warnings_counted() as warned:
@@ -224,6 +256,7 @@ def evaluate_policy(
             action_std=action_std,
             obs_std=obs_std,
             push=push,
+            record_noisy_obs=profile.record_noisy_obs,
             **common,
         )
     disturbed = action_std > 0 or obs_std > 0 or push is not None
@@ -235,7 +268,9 @@ def evaluate_policy(
         dims = np.array(
             list(
                 pool.map(
-                    lambda s: trajectory_dimensions(s, authors_variation=authors_variation),
+                    lambda s: trajectory_dimensions(
+                        s, d0=float(d0), variation_norm=profile.variation_norm
+                    ),
                     trajectories,
                 )
             )
@@ -263,6 +298,7 @@ def evaluate_policy(
         reference_final_x=reference_x,
         states=np.asarray(result.states) if keep_states else None,
         unstable_warnings=warned.count,
+        profile=profile,
     )
 
 

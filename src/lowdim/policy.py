@@ -41,6 +41,10 @@ DEFAULT_STD_FLOOR = 1e-8
 """Smallest std the normaliser divides by (ARS adds 1e-8 to its std for the same reason)."""
 
 
+AUTHORS_MIN_BATCH_VARIANCE = 1e-6
+"""The authors' normaliser keeps a column's old variance when its batch variance is below this."""
+
+
 @dataclass
 class RunningStats:
     """Running mean and population std of vectors, merged with Chan et al.'s stable formula."""
@@ -83,15 +87,41 @@ class RunningStats:
         self.m2 = self.m2 + m2 + delta**2 * (self.count * count / total)
         self.count = total
 
-    def update(self, states: np.ndarray) -> None:
-        """Add the rows of ``states`` (n, dim); rows holding NaN (after termination) are skipped."""
+    def update(
+        self, states: np.ndarray, *, rule: str = "chan", old_weight: float | None = None
+    ) -> None:
+        """Add the rows of ``states`` (n, dim); rows holding NaN (after termination) are skipped.
+
+        ``rule="chan"``: the exact merge (module docstring). ``rule="authors"``: the authors'
+        released code (``--profile authors``), with N the old statistics' weight (``old_weight``,
+        default their count) and n the batch's::
+
+            mean = (n m_batch + N m_old) / (n + N),  var = (n v_batch + N v_old) / (n + N)
+
+        which leaves out the term for the means moving apart; a column whose batch variance is
+        below 1e-6 keeps its old variance. They start every run at N = 0, so the first epoch
+        replaces the statistics a policy was loaded with (``old_weight=0``).
+        """
+        if rule not in ("chan", "authors"):
+            raise ValueError(f"normaliser rule must be 'chan' or 'authors', got {rule!r}")
         states = np.asarray(states, dtype=np.float64).reshape(-1, self.dim)
         states = states[np.isfinite(states).all(axis=1)]
         if len(states) == 0:
             return
         batch_mean = states.mean(axis=0)
         batch_m2 = ((states - batch_mean) ** 2).sum(axis=0)
-        self.merge(float(len(states)), batch_mean, batch_m2)
+        if rule == "chan":
+            self.merge(float(len(states)), batch_mean, batch_m2)
+            return
+        n = float(len(states))
+        old = self.count if old_weight is None else float(old_weight)
+        old_var = self.std**2  # ones before any data, as the policy acted with
+        batch_var = batch_m2 / n
+        var = (n * batch_var + old * old_var) / (n + old)
+        var = np.where(batch_var < AUTHORS_MIN_BATCH_VARIANCE, old_var, var)
+        self.mean = (n * batch_mean + old * self.mean) / (n + old)
+        self.count = n + old
+        self.m2 = var * self.count
 
     def copy(self) -> RunningStats:
         return RunningStats(self.dim, self.std_floor, self.count, self.mean.copy(), self.m2.copy())
@@ -351,7 +381,8 @@ def load_policy(
         if shape is None:
             spec = env_spec(wanted)
             shape = (spec.act_dim, spec.obs_dim)
-        if saved_env and canonical_env_name(saved_env) != wanted:
+        # The same task in another version (v4/v5: same shapes) is the same policy.
+        if saved_env and env_spec(saved_env).task != env_spec(wanted).task:
             raise ValueError(
                 f"policy {str(path)!r} was made for {saved_env} but is used on {wanted}; "
                 f"pass --env {saved_env} or a policy trained on {wanted}"

@@ -144,11 +144,19 @@ class Profile:
         return cls(**data)
 
     def env_id(self, env: str) -> str:
-        """The environment name this profile runs ``env`` as, e.g. ``"Walker2d-v4"``."""
+        """The environment this profile runs ``env`` as: ``"Walker2d"`` (v5) or
+        ``"Walker2d-v4"``. A name that says ``-v4`` is always v4, whatever the profile."""
         from lowdim.envs import canonical_env_name
 
-        base = canonical_env_name(env).split("-")[0]
-        return base if self.env_version == "v5" else f"{base}-{self.env_version}"
+        try:
+            name = canonical_env_name(env)
+        except ValueError:
+            if self.env_version == "v5":  # a caller's own environment (tests' toy systems)
+                return env
+            raise
+        if name.endswith("-v4") or self.env_version == "v5":
+            return name
+        return f"{name}-{self.env_version}"
 
 
 PRESETS: dict[str, dict[str, Any]] = {}

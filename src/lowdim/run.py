@@ -52,6 +52,7 @@ from lowdim.ars import (
 )
 from lowdim.policy import LinearPolicy, RunningStats, load_policy
 from lowdim.postprocess import PostProcessor, Variation, make_postprocessor, start_workers
+from lowdim.profile import Profile
 
 METRIC_FIELDS = [
     "epoch",
@@ -61,12 +62,15 @@ METRIC_FIELDS = [
     "return_max",
     "return_std",
     "post_return_mean",
+    "post_return_top_mean",
     "dim_mean",
     "terminated_frac",
     "sigma_r",
     "step_norm",
     "steps_per_s",
 ]
+LEGACY_METRIC_FIELDS = [f for f in METRIC_FIELDS if f != "post_return_top_mean"]
+"""The columns of runs written before ``post_return_top_mean`` (still read and resumed)."""
 TIMING_FIELDS = ("wall_s", "steps_per_s")
 """Metrics that measure the machine, not the run (everything else is reproducible)."""
 
@@ -92,13 +96,19 @@ class TrainConfig:
     init: str | None = None
     ars: ARSConfig = field(default_factory=ARSConfig)
     checkpoint_every: int = CHECKPOINT_EVERY
-    # madogram/variogram as the authors' released code computed them (L1, not raised to p)
-    authors_variation: bool = False
+    # paper or authors (lowdim.profile): step rule, normaliser, clipping, env version, norms
+    profile: Profile = field(default_factory=Profile)
 
     def to_dict(self) -> dict[str, Any]:
-        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "ars"}
+        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in NESTED}
         out["ars"] = self.ars.to_dict()
+        out["profile"] = self.profile.to_dict()
         return out
+
+    @property
+    def env_id(self) -> str:
+        """The environment the run steps, e.g. ``"Walker2d-v4"`` under the authors' profile."""
+        return self.profile.env_id(self.env)
 
     def validate(self, *, env_names: bool = True) -> TrainConfig:
         """Raise ``ValueError`` naming the first field of the wrong type or out of range.
@@ -119,9 +129,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= {low}{why}, got {value}")
         if self.init is not None and (not isinstance(self.init, str) or not self.init):
             raise ValueError(f"init must be a policy file or run folder, got {self.init!r}")
-        if not isinstance(self.authors_variation, bool):
-            value = self.authors_variation
-            raise ValueError(f"authors_variation must be true or false, got {value!r}")
+        if not isinstance(self.profile, Profile):
+            raise ValueError(f"profile must be a lowdim.profile.Profile, got {self.profile!r}")
         if not isinstance(self.ars, ARSConfig):
             raise ValueError(f"ars must hold the ARS hyper-parameters, got {self.ars!r}")
         self.ars.validate()
@@ -151,9 +160,15 @@ class TrainConfig:
         for name in ("step_size", "noise"):  # JSON writes 1.0 as 1
             if isinstance(ars.get(name), int) and not isinstance(ars.get(name), bool):
                 ars[name] = float(ars[name])
+        if data.get("authors_variation", False) is not False:
+            raise ValueError(
+                "it was written with --authors-variation, which is now one switch of "
+                "--profile authors (variation_norm); train it again with --profile"
+            )
+        profile = Profile.from_dict(data.get("profile", "paper"))
         known = {f.name for f in fields(cls)}
-        kwargs = {k: v for k, v in data.items() if k in known and k != "ars"}
-        return cls(ars=ARSConfig(**ars), **kwargs).validate()
+        kwargs = {k: v for k, v in data.items() if k in known and k not in NESTED}
+        return cls(ars=ARSConfig(**ars), profile=profile, **kwargs).validate()
 
 
 @dataclass
@@ -210,13 +225,14 @@ class RunFolder:
                 header = reader.fieldnames or []
         except (OSError, UnicodeDecodeError, csv.Error) as exc:
             raise ValueError(f"{damaged} ({exc})") from None
-        if rows and list(header) != METRIC_FIELDS:
+        if rows and list(header) not in (METRIC_FIELDS, LEGACY_METRIC_FIELDS):
             raise ValueError(f"{damaged}: its columns are {header}, expected {METRIC_FIELDS}")
         parsed = []
         for i, row in enumerate(rows, start=1):
             if None in row or None in row.values():  # too many or too few values
                 raise ValueError(f"{damaged}: row {i} does not have {len(METRIC_FIELDS)} values")
             values = {k: _number(v) for k, v in row.items()}
+            values.setdefault("post_return_top_mean", "")
             if values["epoch"] != i:
                 raise ValueError(f"{damaged}: row {i} is epoch {values['epoch']!r}")
             parsed.append(values)
@@ -288,6 +304,9 @@ class RunFolder:
         return state
 
 
+NESTED = ("ars", "profile")
+"""TrainConfig fields that are objects of their own in config.json."""
+
 CONFIG_MAX_BYTES = 1 << 20
 """A config.json larger than this is not one of ours (ours are about 500 bytes)."""
 
@@ -338,10 +357,11 @@ def _read_checkpoint(path: Path) -> dict[str, np.ndarray]:
 
 
 def _same_env(a: str, b: str) -> bool:
-    from lowdim.envs import canonical_env_name
+    """Whether two names are the same task (v4 and v5 share the shapes and the policy)."""
+    from lowdim.envs import env_spec
 
     try:
-        return canonical_env_name(a) == canonical_env_name(b)
+        return env_spec(a).task == env_spec(b).task
     except ValueError:
         return a == b
 
@@ -368,7 +388,7 @@ def resolve_policy_path(init: str | Path) -> Path:
 def initial_policy(config: TrainConfig, n_obs: int, n_act: int) -> LinearPolicy:
     """The zero policy, or the ``--init`` policy (its normaliser continues too)."""
     if config.init is None:
-        return LinearPolicy.zeros(n_obs, n_act, config.env)
+        return LinearPolicy.zeros(n_obs, n_act, config.env_id)
     path = resolve_policy_path(config.init)
     # Read it without an environment first, so a policy of another environment is reported as
     # that (naming both), not as a shape that "the environment" needs.
@@ -383,7 +403,7 @@ def initial_policy(config: TrainConfig, n_obs: int, n_act: int) -> LinearPolicy:
             f"--init policy {config.init!r} has W of shape {policy.W.shape} (n_act, n_obs) but "
             f"{config.env} needs {(n_act, n_obs)}; pass a policy trained on {config.env}"
         )
-    policy.env = config.env
+    policy.env = config.env_id
     return policy
 
 
@@ -431,14 +451,9 @@ def env_dims(env: Any) -> tuple[int, int]:
 
 
 def configured_postprocessor(config: TrainConfig) -> PostProcessor:
-    """The post-processor ``config`` names, with the authors' variation variant if asked."""
+    """The post-processor ``config`` names; madogram/variogram in the profile's norm."""
     post = make_postprocessor(config.post)
-    if config.authors_variation:
-        if not isinstance(post, Variation):
-            raise ValueError(
-                "the authors' variation variant applies to madogram and variogram, "
-                f"not {config.post}"
-            )
+    if isinstance(post, Variation) and config.profile.variation_norm == "authors":
         post = make_postprocessor(config.post, authors=True)
     return post
 
@@ -492,7 +507,7 @@ def train(
         # Fork the dimension workers before simulation threads; no more than rollouts per epoch.
         start_workers(min(post_threads, 2 * config.ars.directions))
     if env is None:
-        env = env_factory(config.env, 2 * config.ars.directions, threads)
+        env = env_factory(config.env_id, 2 * config.ars.directions, threads)
     n_obs, n_act = env_dims(env)
 
     if resume and folder is not None:
@@ -519,6 +534,8 @@ def train(
                     epoch_rng(config.seed, state.epoch),
                     rollout_fn=rollout_fn,
                     threads=post_threads,
+                    profile=config.profile,
+                    first_epoch=state.epoch == 0,
                 )
                 guard.abortable = False
             except guard.Abort:

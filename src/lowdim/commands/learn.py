@@ -27,6 +27,21 @@ def _env_name(env: str) -> str:
         fail(str(exc))
 
 
+PROFILE_HELP = (
+    "paper (the paper's equations, Gymnasium v5) or authors (their released code: step rule, "
+    "normaliser, noise order, held pushes, v4 models, ...) [paper]."
+)
+
+
+def _profile(name: str):
+    from lowdim.profile import Profile
+
+    try:
+        return Profile(name)
+    except ValueError as exc:
+        fail(str(exc))
+
+
 def _check_post(post: str) -> str:
     from lowdim.postprocess import make_postprocessor
 
@@ -95,16 +110,15 @@ def train(
     threads: int | None = typer.Option(None, help="Simulation threads [all cores]."),
     step_size: float | None = typer.Option(None, help="ARS step size alpha [0.02]."),
     noise: float | None = typer.Option(None, help="ARS exploration noise sigma [0.025]."),
-    directions: int | None = typer.Option(None, help="ARS directions N [50]."),
+    directions: int | None = typer.Option(
+        None, help="ARS directions N [50; 60 with --profile authors]."
+    ),
     top: int | None = typer.Option(None, help="ARS top directions b [20]."),
     rollout_steps: int | None = typer.Option(None, help="Steps per training rollout [1000]."),
     bias: bool | None = typer.Option(None, "--bias/--no-bias", help="Policy bias term [on]."),
     transient: int | None = typer.Option(None, help="Tr: states left out by mesh posts [200]."),
     checkpoint_every: int | None = typer.Option(None, help="Checkpoint every K epochs [10]."),
-    authors_variation: bool = typer.Option(
-        False,
-        help="madogram/variogram as the authors' code computed them (L1 norm, not raised to p).",
-    ),
+    profile: str | None = typer.Option(None, help=PROFILE_HELP),
     progress: bool = typer.Option(True, help="Show the progress bar on stderr."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
@@ -145,10 +159,12 @@ def train(
             )
         given = {"env": env and _env_name(env), "post": post and _check_post(post), "seed": seed}
         given["init"] = init  # the checkpoint, not --init, is where a resumed run continues
-        given["authors_variation"] = authors_variation or None
+        given["profile"] = profile and _profile(profile)
         given.update({f"ars.{k}": v for k, v in ars_given.items()})
         for key, value in given.items():
             saved = getattr(config.ars, key[4:]) if key.startswith("ars.") else getattr(config, key)
+            if key == "profile" and value is not None:
+                value, saved = value.name, saved.name
             if value is not None and value != saved:
                 fail(f"--resume: the run in {str(out)!r} has {key}={saved!r}, not {value!r}")
         if epochs is not None:
@@ -163,6 +179,8 @@ def train(
                 f"{str(out)!r} already holds a run; pass --resume to continue it "
                 "or pick a new --out"
             )
+        chosen = _profile(profile or "paper")
+        ars_given.setdefault("directions", chosen.directions)
         try:
             ars = ARSConfig(**ars_given).validate()
         except ValueError as exc:
@@ -174,7 +192,7 @@ def train(
             seed=0 if seed is None else seed,
             init=init,
             ars=ars,
-            authors_variation=authors_variation,
+            profile=chosen,
         )
         if checkpoint_every is not None:
             config = replace(config, checkpoint_every=checkpoint_every)
@@ -210,6 +228,7 @@ def train(
             "out": str(out),
             "env": config.env,
             "post": config.post,
+            "profile": config.profile.name,
             "epochs": state.epoch,
             "timesteps": state.timesteps,
             "wall_s": state.wall_s,
@@ -272,18 +291,32 @@ def evaluate(
     push_magnitude: float | None = typer.Option(None, help="Push force on the torso (N)."),
     push_rate: float | None = typer.Option(None, help="Probability of a push at each step."),
     seed: int = typer.Option(0, help="Seed of initial states and disturbances."),
+    push_hold: bool | None = typer.Option(
+        None,
+        "--push-hold/--no-push-hold",
+        help="Keep each push applied until the next one, as the authors' code did "
+        "[on with --profile authors].",
+    ),
     keep_stepping: bool = typer.Option(
         True, help="Keep stepping after termination, as the authors' long rollouts did."
     ),
-    authors_variation: bool = typer.Option(
-        False, help="Madogram/variogram as in the authors' code (reproduces their tables)."
+    profile: str = typer.Option("paper", help=PROFILE_HELP),
+    d0: float | None = typer.Option(
+        None, help="First box size of the mesh dimensions [1e-2; 1e-6 with --profile authors]."
     ),
     threads: int | None = typer.Option(None, help="Simulation threads [all cores]."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
     """Returns, mesh and variation dimensions, and failures of a policy (paper Section 3.4)."""
+    from dataclasses import replace
+
     from lowdim.evaluate import check_evaluation_options, evaluate_policy
 
+    chosen = _profile(profile)
+    if push_hold is not None:
+        chosen = replace(chosen, push_hold=push_hold)
+    if d0 is not None and not (math.isfinite(d0) and d0 > 0):
+        fail(f"--d0 must be a positive number, got {d0}")
     if (push_magnitude is None) != (push_rate is None):
         fail("--push-magnitude and --push-rate go together; give both or neither")
     options = dict(
@@ -310,7 +343,7 @@ def evaluate(
     if push_magnitude is not None and push_rate is not None:
         from lowdim.envs import Push
 
-        push = Push(magnitude=push_magnitude, rate=push_rate)
+        push = Push(magnitude=push_magnitude, rate=push_rate, hold=chosen.push_hold)
     try:
         with exit_on_signals("evaluation stopped, nothing was written"):
             result = evaluate_policy(
@@ -324,7 +357,8 @@ def evaluate(
                 obs_std=obs_std,
                 push=push,
                 continue_after_termination=keep_stepping,
-                authors_variation=authors_variation,
+                profile=chosen,
+                d0=d0,
                 threads=threads,
             )
     except ValueError as exc:

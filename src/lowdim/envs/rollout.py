@@ -21,6 +21,8 @@ expression above (issue 8, items 3 to 5); each defaults to lowdim's behaviour:
   (lowdim: clip, then add, and the noisy action may leave ``[-1, 1]``).
 - ``record_noisy_obs=True`` (item 5): the recorded states (what dimensions are measured on) are
   the noisy observations the policy saw, not the true ones.
+- ``returns_past_termination=True`` (item 9, with ``continue_after_termination``): a return sums
+  the rewards of all ``return_steps`` steps, as the authors' evaluation loops ignored ``done``.
 
 Held pushes (item 6) are ``Push(..., hold=True)``, see :mod:`lowdim.envs.disturbances`.
 None of the switches changes which random numbers are drawn, nor when.
@@ -70,6 +72,7 @@ def rollout(
     clip_actions: bool = True,
     action_noise_before_clip: bool = False,
     record_noisy_obs: bool = False,
+    returns_past_termination: bool = False,
 ) -> Rollout:
     """Run policy ``p`` on simulation ``p`` of ``env`` for ``steps`` control steps.
 
@@ -104,6 +107,8 @@ def rollout(
     rng = _generator(rng)
     if (init_qpos is None) != (init_qvel is None):
         raise ValueError("give both init_qpos and init_qvel, or neither (then: reset noise)")
+    if returns_past_termination and not continue_after_termination:
+        raise ValueError("returns_past_termination needs continue_after_termination")
     if init_qpos is None:
         env.reset(rng)
     else:
@@ -116,6 +121,7 @@ def rollout(
     recorded = seen if record_noisy_obs and obs_std else obs  # the buffer states copies from
     returns, lengths = np.zeros(P), np.full(P, steps, dtype=np.int64)
     alive, newly_terminated = np.ones(P, dtype=bool), np.zeros(P, dtype=bool)
+    paid = np.ones(P, dtype=bool) if returns_past_termination else alive  # who earns rewards
     pusher = None if push is None else Pusher(push, env.xfrc_applied, env.torso_id)
     stop = not continue_after_termination
     noise_first = bool(action_std) and action_noise_before_clip  # noise on W z + b (authors)
@@ -139,7 +145,7 @@ def rollout(
             pusher.draw(rng)
         env._advance(actions, stop_terminated=stop)
         if t < return_steps:  # return_steps > steps counts to the end
-            np.add(returns, reward, out=returns, where=alive)
+            np.add(returns, reward, out=returns, where=paid)
         np.logical_and(terminated, alive, out=newly_terminated)
         if newly_terminated.any():  # rare: at most once per simulation
             lengths[newly_terminated] = t + 1
