@@ -130,3 +130,27 @@ def test_bench_meshdim_json_keys():
     assert out["mesh_sizes_match"] is True
     assert out["ratio"] == pytest.approx(out["dict_ms"] / out["meshdim_ms"])
     assert out["n_states"] == 10_000 and out["n_dims"] == 17
+
+
+def test_dim_profile_authors_uses_their_d0_and_variation_norm(tmp_path, circle_states):
+    path = tmp_path / "traj.npy"
+    np.save(path, circle_states)
+    out = json.loads(run("dim", path, "--profile", "authors", "--json").stdout)
+    expected = mesh_dimension(circle_states, d0=1e-6)
+    assert out["d0"] == 1e-6 and out["profile"] == "authors"
+    assert out["lower"] == expected.lower and out["upper"] == expected.upper
+    assert out["variogram"] == variogram(circle_states, norm="authors")
+    assert out["lower"] != mesh_dimension(circle_states).lower  # d0 really changed the curve
+    # A switch given on its own overrides the profile's value.
+    own = json.loads(run("dim", path, "--profile", "authors", "--d0", 0.01, "--json").stdout)
+    assert own["lower"] == mesh_dimension(circle_states).lower
+    paper = json.loads(run("dim", path, "--variation-norm", "authors", "--json").stdout)
+    assert paper["d0"] == 0.01 and paper["variogram"] == out["variogram"]
+
+
+@pytest.mark.parametrize("args", [("--d0", 0), ("--d0", "nan"), ("--profile", "mine")])
+def test_dim_bad_profile_or_d0_is_one_line(tmp_path, circle_states, args):
+    path = tmp_path / "traj.npy"
+    np.save(path, circle_states)
+    result = run("dim", path, *args)
+    assert result.exit_code == 2 and "lowdim: error:" in result.output

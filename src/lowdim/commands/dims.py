@@ -160,10 +160,20 @@ def dim_command(
     file: Path = typer.Argument(..., help="Trajectory: .npy or .csv, one state per row."),
     skip: int = typer.Option(0, "--skip", help="Drop the first N states (a transient)."),
     normalize: bool = typer.Option(False, "--normalize", help="Z-score each column first."),
-    variation_norm: str = typer.Option(
-        "euclidean",
+    profile: str = typer.Option(
+        "paper",
+        "--profile",
+        help="paper (the paper's equations) or authors (their code: mesh d0 1e-6, L1 variation "
+        "norm) [paper].",
+    ),
+    d0: float | None = typer.Option(
+        None, "--d0", help="First box size of Algorithm 2 [1e-2; 1e-6 with --profile authors]."
+    ),
+    variation_norm: str | None = typer.Option(
+        None,
         "--variation-norm",
-        help="'euclidean' (the paper's equation) or 'authors' (their code: L1, not raised to p).",
+        help="'euclidean' (the paper's equation) or 'authors' (their code: L1, not raised to p) "
+        "[the profile's].",
     ),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
     plot: Path | None = typer.Option(
@@ -171,10 +181,21 @@ def dim_command(
     ),
 ) -> None:
     """Lower/upper mesh dimensions, madogram and variogram of a trajectory file."""
+    import math
+
     from lowdim.dims import as_trajectory, madogram, mesh_dimension, variogram
+    from lowdim.profile import Profile
 
     if skip < 0:
         fail(f"--skip must be >= 0, got {skip}")
+    try:
+        chosen = Profile(profile)
+    except ValueError as err:
+        fail(str(err))
+    d0 = chosen.mesh_d0 if d0 is None else d0
+    if not (math.isfinite(d0) and d0 > 0):
+        fail(f"--d0 must be a positive number, got {d0}")
+    variation_norm = chosen.variation_norm if variation_norm is None else variation_norm
     if variation_norm not in _VARIATION_NORMS:
         fail(f"--variation-norm must be 'euclidean' or 'authors', got {variation_norm!r}")
     try:
@@ -183,7 +204,7 @@ def dim_command(
             fail(f"{file} has {states.shape[0]} states after --skip {skip}; need at least 3")
         if normalize:
             states = zscore(states)
-        mesh = mesh_dimension(states)
+        mesh = mesh_dimension(states, d0=d0)
         result: dict[str, Any] = {
             "n_states": int(states.shape[0]),
             "n_dims": int(states.shape[1]),
@@ -194,6 +215,8 @@ def dim_command(
             "skip": skip,
             "normalized": normalize,
             "variation_norm": variation_norm,
+            "profile": chosen.name,
+            "d0": d0,
             "box_sizes": mesh.box_sizes.tolist(),
             "mesh_sizes": mesh.mesh_sizes.tolist(),
         }
