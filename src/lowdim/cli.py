@@ -10,6 +10,9 @@ from lowdim.commands import demo as _demo  # noqa: F401  (registers commands)
 from lowdim.commands import dims as _dims  # noqa: F401  (registers commands)
 from lowdim.commands import envs as _envs  # noqa: F401  (bench rollout)
 from lowdim.commands import learn as _learn  # noqa: F401  (train, evaluate, bench learn)
+from lowdim.commands import report as _report  # noqa: F401  (report)
+from lowdim.commands import reproduce as _reproduce  # noqa: F401  (reproduce)
+from lowdim.commands import robustness as _robustness  # noqa: F401  (robustness)
 from lowdim.commands._common import app
 
 

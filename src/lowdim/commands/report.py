@@ -1,0 +1,1 @@
+"""lowdim report (issue 9; being written)."""

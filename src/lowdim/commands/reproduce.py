@@ -1,0 +1,1 @@
+"""lowdim reproduce (issue 9; being written)."""

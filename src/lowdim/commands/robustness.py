@@ -1,0 +1,1 @@
+"""lowdim robustness (issue 9; being written)."""
