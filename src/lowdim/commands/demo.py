@@ -3,9 +3,11 @@
 The embedded default (:data:`DEMO`) is the paper's mesh protocol in miniature on HalfCheetah
 (Section 3.4: the mesh post-processors continue from a working identity policy):
 
-1. start from the embedded identity policy, ``data/halfcheetah-identity-seed0.npz``: exactly
-   what ``lowdim train --env HalfCheetah --post identity --epochs 100 --seed 0`` produces
-   (plain ARS with the paper's hyper-parameters; training is deterministic);
+1. start from the embedded identity policy, ``data/halfcheetah-identity-seed0.npz``, made by
+   ``lowdim train --env HalfCheetah --post identity --epochs 100 --seed 0`` (plain ARS with the
+   paper's hyper-parameters). Training is deterministic on one machine and library build; on
+   another CPU the same command gives another policy (floating point differs in the last bits
+   and the locomotion tasks amplify it), so the file is shipped rather than retrained;
 2. continue it for a few epochs with the lower-mesh-dimension post-processor (Section 3.1);
 3. evaluate both policies on long noiseless rollouts: return, lower/upper mesh dimension,
    madogram and variogram;
