@@ -11,13 +11,14 @@ Pure NumPy/SciPy; nothing else from :mod:`lowdim` is imported here.
 """
 
 from lowdim.dims.boxmesh import BoxMesh, as_trajectory, mesh_sizes
-from lowdim.dims.meshdim import MeshDimension, mesh_dimension
+from lowdim.dims.meshdim import MeshDimension, fit_mesh_curve, mesh_dimension
 from lowdim.dims.variation import madogram, power_variation, variation_dimension, variogram
 
 __all__ = [
     "BoxMesh",
     "MeshDimension",
     "as_trajectory",
+    "fit_mesh_curve",
     "madogram",
     "mesh_dimension",
     "mesh_sizes",

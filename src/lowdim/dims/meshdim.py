@@ -35,7 +35,7 @@ from lowdim.dims.boxmesh import (
     as_trajectory,
 )
 
-__all__ = ["MeshDimension", "mesh_dimension"]
+__all__ = ["MeshDimension", "fit_mesh_curve", "mesh_dimension"]
 
 
 @dataclass(frozen=True)
@@ -235,8 +235,43 @@ def mesh_dimension(
         # as for a trajectory standing still.
         return MeshDimension(0.0, 0.0, box_sizes, sizes, 0, 0.0, None, n_states)
 
+    return fit_mesh_curve(
+        box_sizes,
+        sizes,
+        n_states,
+        upper_ratio=upper_ratio,
+        exclude_last_segment=exclude_last_segment,
+    )
+
+
+def fit_mesh_curve(
+    box_sizes: Any,
+    mesh_sizes: Any,
+    n_states: int,
+    *,
+    upper_ratio: float = 0.8,
+    exclude_last_segment: bool = True,
+) -> MeshDimension:
+    """Steps 2-4 of Algorithm 2 on a mesh curve already counted: the fits of
+    :func:`mesh_dimension`, for curves that were saved (``lowdim report`` draws them).
+
+    ``box_sizes`` ascending and ``mesh_sizes`` as :func:`mesh_dimension` builds them: the last
+    point is the one-box mesh. ``n_states`` is the trajectory's length (the fit region is every
+    point with fewer than ``round(upper_ratio * n_states)`` boxes).
+    """
+    box_sizes = np.asarray(box_sizes, dtype=np.float64)
+    sizes = np.asarray(mesh_sizes, dtype=np.int64)
+    if box_sizes.ndim != 1 or box_sizes.shape != sizes.shape or len(sizes) < 2:
+        raise ValueError(
+            f"a mesh curve needs two 1-D arrays of the same length >= 2, got box sizes of shape "
+            f"{box_sizes.shape} and mesh sizes of shape {sizes.shape}"
+        )
+    if not (np.isfinite(box_sizes).all() and (box_sizes > 0).all() and (sizes >= 1).all()):
+        raise ValueError("box sizes must be finite and > 0, and mesh sizes >= 1")
+    mesh_size_upper = max(2, round(float(upper_ratio) * int(n_states)))
     # The last point is the one-box mesh (1 < mesh_size_upper), so the region is never empty.
-    fit_start = int(np.flatnonzero(sizes < mesh_size_upper)[0])
+    below = np.flatnonzero(sizes < mesh_size_upper)
+    fit_start = int(below[0]) if below.size else 0
     fit_start = min(fit_start, len(sizes) - 2)
     log_d = np.log(box_sizes[fit_start:])
     log_m = np.log(sizes[fit_start:].astype(np.float64))
@@ -260,7 +295,7 @@ def mesh_dimension(
         fit_start=fit_start,
         lower_intercept=float(intercept),
         upper_segment=upper_segment,
-        n_states=n_states,
+        n_states=int(n_states),
     )
 
 
