@@ -1,0 +1,474 @@
+"""The experiment of ``lowdim reproduce`` as a TOML file: what to train, evaluate and disturb.
+
+A config is read with the standard library's :mod:`tomllib` and checked completely before any
+work starts: every unknown key, wrong type, out-of-range number and missing dependency is a
+:class:`ConfigError` that names the key (``train.scratch_epochs must be an integer >= 0, got
+-1``), so a bad config writes nothing. Every key has a default (the paper's protocol at the
+paper's size), so a config names only what it changes. The schema::
+
+    envs = ["HalfCheetah", "Hopper", "Walker2d"]   # any of these (a -v5/-v4 suffix is accepted)
+    posts = ["identity", "madogram", "variogram", "lower-mesh", "upper-mesh"]
+    seeds = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]          # distinct integers >= 0
+
+    profile = "paper"              # or a table: name = "paper" | "authors" plus any switch of
+    # [profile]                    # lowdim.profile.Profile as an override, e.g.
+    # name = "paper"               #   failure = "final-x"  (HalfCheetah cannot fail by
+    # failure = "final-x"          #   termination)
+
+    [ars]                          # lowdim.ars.ARSConfig: step_size, noise, directions, top,
+    directions = 50                # rollout_steps, bias, transient; directions defaults to the
+    top = 20                       # profile's (paper 50, authors 60)
+
+    [train]
+    scratch_epochs = 750           # identity, madogram, variogram: trained from scratch
+    mesh_epochs = 250              # lower-mesh, upper-mesh: continue from MESH_INIT_POST[env]'s
+                                   # policy of the same seed (Hopper: madogram, else identity)
+    shipped_identity = false       # identity runs use the package's shipped policy
+                                   # data/<env>-identity-seed<k>.npz where one exists
+    checkpoint_every = 10
+
+    [evaluation]                   # every trained policy, undisturbed
+    episodes = 5                   # rollouts per policy, simulated as one batch
+    steps = 10000                  # dimensions over the whole rollout after `transient` states
+    return_steps = 1000            # returns over the first 1000 steps
+    transient = 200
+    seed = 0                       # evaluation seed = seed + the policy's training seed
+    table2 = true                  # also under the paper's Table 2 noise (1000-step rollouts)
+
+    [robustness]                   # per env: calibrate on MESH_INIT_POST[env]'s policies, then
+    disturbances = ["action", "obs", "push"]   # measure every post; [] skips the stage
+    target = 0.2                   # failure rate sought on the baseline group ...
+    tolerance = 0.05               # ... within this
+    episodes = 10
+    steps = 10000
+    push_rate = 0.2                # pushes: probability per step (the level is the magnitude)
+    seed = 0
+    paper_levels = true            # also measure at the paper's Table 4 levels
+
+Dependencies checked here: a mesh post needs its init post in ``posts`` for every env (Hopper's
+mesh runs need ``madogram``), the robustness stage needs each env's baseline post, and mesh
+posts need ``ars.rollout_steps >= ars.transient + 2``.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import asdict, dataclass, field, fields
+from importlib.resources import files
+from pathlib import Path
+from typing import Any
+
+from lowdim.ars import ARSConfig
+from lowdim.profile import MESH_INIT_POST, Profile
+
+PRESET_NAMES: tuple[str, ...] = ("smoke", "demo", "paper")
+ALL_POSTS: tuple[str, ...] = ("identity", "madogram", "variogram", "lower-mesh", "upper-mesh")
+MESH_POSTS: tuple[str, ...] = ("lower-mesh", "upper-mesh")
+ROBUSTNESS_DISTURBANCES: tuple[str, ...] = ("action", "obs", "push")
+CONFIG_MAX_BYTES = 1 << 20
+"""A config file larger than this is not a config (ours are well under 5 kB)."""
+
+
+class ConfigError(ValueError):
+    """A config that cannot run; the message names the key and says what to do."""
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    scratch_epochs: int = 750
+    mesh_epochs: int = 250
+    shipped_identity: bool = False
+    checkpoint_every: int = 10
+
+
+@dataclass(frozen=True)
+class EvaluationSettings:
+    episodes: int = 5
+    steps: int = 10_000
+    return_steps: int = 1000
+    transient: int = 200
+    seed: int = 0
+    table2: bool = True
+
+
+@dataclass(frozen=True)
+class RobustnessSettings:
+    disturbances: tuple[str, ...] = ROBUSTNESS_DISTURBANCES
+    target: float = 0.2
+    tolerance: float = 0.05
+    episodes: int = 10
+    steps: int = 10_000
+    push_rate: float = 0.2
+    seed: int = 0
+    paper_levels: bool = True
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """One experiment (see the module docstring); build it with :func:`load_config`,
+    :func:`parse_config` or :meth:`from_dict`, never by hand without :meth:`validate`."""
+
+    envs: tuple[str, ...] = ("HalfCheetah", "Hopper", "Walker2d")
+    posts: tuple[str, ...] = ALL_POSTS
+    seeds: tuple[int, ...] = tuple(range(10))
+    profile: Profile = field(default_factory=Profile)
+    ars: ARSConfig = field(default_factory=ARSConfig)
+    train: TrainSettings = field(default_factory=TrainSettings)
+    evaluation: EvaluationSettings = field(default_factory=EvaluationSettings)
+    robustness: RobustnessSettings = field(default_factory=RobustnessSettings)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data (lists, not tuples) that :meth:`from_dict` turns back into this config;
+        the profile and ARS tables list every switch and hyper-parameter."""
+        return {
+            "envs": list(self.envs),
+            "posts": list(self.posts),
+            "seeds": list(self.seeds),
+            "profile": self.profile.to_dict(),
+            "ars": self.ars.to_dict(),
+            "train": asdict(self.train),
+            "evaluation": asdict(self.evaluation),
+            "robustness": {
+                **asdict(self.robustness),
+                "disturbances": list(self.robustness.disturbances),
+            },
+        }
+
+    @classmethod
+    def from_dict(cls, data: Any) -> ExperimentConfig:
+        """The config ``data`` (a parsed TOML document) describes; :class:`ConfigError`
+        naming the first bad key."""
+        return _parse(data)
+
+    def to_toml(self) -> str:
+        """This config as TOML that parses back to it (every key spelled out)."""
+        data = self.to_dict()
+        lines = [f"{k} = {_toml_value(data[k])}" for k in ("envs", "posts", "seeds")]
+        for section in ("profile", "ars", "train", "evaluation", "robustness"):
+            lines += ["", f"[{section}]"]
+            lines += [f"{k} = {_toml_value(v)}" for k, v in data[section].items()]
+        return "\n".join(lines) + "\n"
+
+    def mesh_init_post(self, env: str) -> str:
+        """The post whose policy ``env``'s mesh runs continue from (paper Table 1 footnote)."""
+        return MESH_INIT_POST[_task(env)]
+
+
+def _task(env: str) -> str:
+    return env.split("-v")[0]
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if math.isnan(value):
+            return "nan"
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {value!r} as TOML")
+
+
+# ---------------------------------------------------------------------------------- parsing
+
+
+def _check_keys(table: Any, allowed: set[str], where: str) -> dict[str, Any]:
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where or 'the config'} must be a table, got {table!r}")
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        key = f"{where}.{unknown[0]}" if where else unknown[0]
+        raise ConfigError(
+            f"unknown config key {key!r}; the keys{' of [' + where + ']' if where else ''} are: "
+            f"{', '.join(sorted(allowed))}"
+        )
+    return table
+
+
+def _int(value: Any, key: str, low: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise ConfigError(f"{key} must be an integer >= {low}, got {value!r}")
+    return value
+
+
+def _float(value: Any, key: str, low: float, high: float = math.inf, *, open_low=False) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(f"{key} must be a number, got {value!r}")
+    value = float(value)
+    ok = math.isfinite(value) and (value > low if open_low else value >= low) and value <= high
+    if not ok:
+        bound = f"> {low}" if open_low else f">= {low}"
+        upper = f" and <= {high}" if high < math.inf else ""
+        raise ConfigError(f"{key} must be a finite number {bound}{upper}, got {value!r}")
+    return value
+
+
+def _bool(value: Any, key: str) -> bool:
+    if not isinstance(value, bool):
+        raise ConfigError(f"{key} must be true or false, got {value!r}")
+    return value
+
+
+def _list(value: Any, key: str) -> list[Any]:
+    if not isinstance(value, list):
+        raise ConfigError(f"{key} must be a list, got {value!r}")
+    return value
+
+
+def _unique(items: list[Any], key: str) -> None:
+    seen = set()
+    for item in items:
+        if item in seen:
+            raise ConfigError(f"{key} lists {item!r} twice")
+        seen.add(item)
+
+
+def _parse_envs(value: Any) -> tuple[str, ...]:
+    from lowdim.envs import ENV_NAMES, canonical_env_name
+
+    envs = []
+    for item in _list(value, "envs"):
+        if not isinstance(item, str):
+            raise ConfigError(f"envs must list environment names, got {item!r}")
+        try:
+            name = canonical_env_name(item)
+        except ValueError:
+            raise ConfigError(
+                f"envs: unknown environment {item!r}; choose from {', '.join(ENV_NAMES)}"
+            ) from None
+        envs.append(name)
+    if not envs:
+        raise ConfigError("envs is empty; name at least one environment")
+    _unique(envs, "envs")
+    return tuple(envs)
+
+
+def _parse_posts(value: Any) -> tuple[str, ...]:
+    posts = []
+    for item in _list(value, "posts"):
+        if item not in ALL_POSTS:
+            raise ConfigError(
+                f"posts: unknown post-processor {item!r}; choose from {', '.join(ALL_POSTS)}"
+            )
+        posts.append(item)
+    if not posts:
+        raise ConfigError("posts is empty; name at least one post-processor")
+    _unique(posts, "posts")
+    return tuple(posts)
+
+
+def _parse_seeds(value: Any) -> tuple[int, ...]:
+    seeds = [_int(s, "seeds (each)", 0) for s in _list(value, "seeds")]
+    if not seeds:
+        raise ConfigError("seeds is empty; give at least one seed")
+    _unique(seeds, "seeds")
+    return tuple(seeds)
+
+
+def _parse_profile(value: Any) -> Profile:
+    switches = {f.name for f in fields(Profile)}
+    if isinstance(value, str):
+        value = {"name": value}
+    table = _check_keys(value, switches, "profile")
+    table = dict(table)
+    table.setdefault("name", "paper")
+    if "mesh_d0" in table and isinstance(table["mesh_d0"], int) and table["mesh_d0"] is not True:
+        table["mesh_d0"] = float(table["mesh_d0"])
+    try:
+        return Profile(**table)
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"profile: {exc}") from None
+
+
+def _parse_ars(value: Any, profile: Profile) -> ARSConfig:
+    names = {f.name for f in fields(ARSConfig)}
+    table = dict(_check_keys(value, names, "ars"))
+    for name in ("step_size", "noise"):
+        if name in table:
+            table[name] = _float(table[name], f"ars.{name}", 0.0, open_low=True)
+    for name in ("directions", "top", "rollout_steps"):
+        if name in table:
+            table[name] = _int(table[name], f"ars.{name}", 1)
+    if "transient" in table:
+        table["transient"] = _int(table["transient"], "ars.transient", 0)
+    if "bias" in table:
+        _bool(table["bias"], "ars.bias")
+    table.setdefault("directions", profile.directions)
+    top = table.get("top", ARSConfig.top)
+    if top > table["directions"]:
+        raise ConfigError(f"ars.top ({top}) must be at most ars.directions ({table['directions']})")
+    try:
+        return ARSConfig(**table).validate()
+    except ValueError as exc:
+        raise ConfigError(f"ars: {exc}") from None
+
+
+def _parse_section(cls: type, value: Any, where: str, checks: dict[str, Any]) -> Any:
+    table = _check_keys(value, {f.name for f in fields(cls)}, where)
+    parsed = {}
+    for key, raw in table.items():
+        parsed[key] = checks[key](raw, f"{where}.{key}")
+    return cls(**parsed)
+
+
+def _parse_disturbances(value: Any, key: str) -> tuple[str, ...]:
+    items = _list(value, key)
+    for item in items:
+        if item not in ROBUSTNESS_DISTURBANCES:
+            raise ConfigError(
+                f"{key}: unknown disturbance {item!r}; choose from "
+                f"{', '.join(ROBUSTNESS_DISTURBANCES)} (or [] to skip the stage)"
+            )
+    _unique(items, key)
+    return tuple(items)
+
+
+def _parse(data: Any) -> ExperimentConfig:
+    top = {f.name for f in fields(ExperimentConfig)}
+    data = _check_keys(data, top, "")
+    defaults = ExperimentConfig()
+    profile = _parse_profile(data.get("profile", "paper"))
+    train = _parse_section(
+        TrainSettings,
+        data.get("train", {}),
+        "train",
+        {
+            "scratch_epochs": lambda v, k: _int(v, k, 0),
+            "mesh_epochs": lambda v, k: _int(v, k, 0),
+            "shipped_identity": _bool,
+            "checkpoint_every": lambda v, k: _int(v, k, 1),
+        },
+    )
+    evaluation = _parse_section(
+        EvaluationSettings,
+        data.get("evaluation", {}),
+        "evaluation",
+        {
+            "episodes": lambda v, k: _int(v, k, 1),
+            "steps": lambda v, k: _int(v, k, 1),
+            "return_steps": lambda v, k: _int(v, k, 1),
+            "transient": lambda v, k: _int(v, k, 0),
+            "seed": lambda v, k: _int(v, k, 0),
+            "table2": _bool,
+        },
+    )
+    robustness = _parse_section(
+        RobustnessSettings,
+        data.get("robustness", {}),
+        "robustness",
+        {
+            "disturbances": _parse_disturbances,
+            "target": lambda v, k: _float(v, k, 0.0, 1.0, open_low=True),
+            "tolerance": lambda v, k: _float(v, k, 0.0, 1.0, open_low=True),
+            "episodes": lambda v, k: _int(v, k, 1),
+            "steps": lambda v, k: _int(v, k, 1),
+            "push_rate": lambda v, k: _float(v, k, 0.0, 1.0, open_low=True),
+            "seed": lambda v, k: _int(v, k, 0),
+            "paper_levels": _bool,
+        },
+    )
+    config = ExperimentConfig(
+        envs=_parse_envs(data["envs"]) if "envs" in data else defaults.envs,
+        posts=_parse_posts(data["posts"]) if "posts" in data else defaults.posts,
+        seeds=_parse_seeds(data["seeds"]) if "seeds" in data else defaults.seeds,
+        profile=profile,
+        ars=_parse_ars(data.get("ars", {}), profile),
+        train=train,
+        evaluation=evaluation,
+        robustness=robustness,
+    )
+    return validate(config)
+
+
+def validate(config: ExperimentConfig) -> ExperimentConfig:
+    """Check what involves several keys at once; :class:`ConfigError` naming the key."""
+    for post in config.posts:
+        if post not in MESH_POSTS:
+            continue
+        for env in config.envs:
+            init = config.mesh_init_post(env)
+            if init not in config.posts:
+                raise ConfigError(
+                    f"posts: {post} on {env} continues from the seed's {init} policy (paper "
+                    f"Table 1 footnote), but posts does not list {init!r}; add it to posts"
+                )
+        if config.ars.rollout_steps < config.ars.transient + 2:
+            raise ConfigError(
+                f"ars.rollout_steps ({config.ars.rollout_steps}) must be at least ars.transient "
+                f"+ 2 ({config.ars.transient + 2}): {post} measures the states after the "
+                "transient"
+            )
+    ev = config.evaluation
+    if ev.steps < ev.transient + 3:
+        raise ConfigError(
+            f"evaluation.steps ({ev.steps}) must be at least evaluation.transient + 3 "
+            f"({ev.transient + 3}): dimensions are measured on the states after the transient"
+        )
+    if ev.table2 and ev.transient + 3 > 1000:
+        raise ConfigError(
+            f"evaluation.transient ({ev.transient}) leaves nothing of Table 2's 1000-step "
+            "rollouts; use a smaller transient or table2 = false"
+        )
+    rb = config.robustness
+    if rb.disturbances:
+        for env in config.envs:
+            base = config.mesh_init_post(env)
+            if base not in config.posts:
+                raise ConfigError(
+                    f"robustness.disturbances: {env}'s robustness baseline is its {base} "
+                    f"policies, but posts does not list {base!r}; add it or set "
+                    "robustness.disturbances = []"
+                )
+    return config
+
+
+# ---------------------------------------------------------------------------------- loading
+
+
+def preset_path(name: str) -> Path:
+    """The shipped TOML file of preset ``name``."""
+    if name not in PRESET_NAMES:
+        raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESET_NAMES)}")
+    return Path(str(files("lowdim.experiment") / "presets" / f"{name}.toml"))
+
+
+def preset_text(name: str) -> str:
+    return preset_path(name).read_text(encoding="utf-8")
+
+
+def parse_config(text: str, where: str = "the config") -> ExperimentConfig:
+    """Parse TOML ``text``; errors name ``where`` and the key."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{where} is not valid TOML ({exc})") from None
+    try:
+        return _parse(data)
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+def load_config(path: str | Path) -> ExperimentConfig:
+    """The config in TOML file ``path``."""
+    path = Path(path)
+    try:
+        if not path.is_file():
+            raise ConfigError(f"--config {str(path)!r} is not a file")
+        if path.stat().st_size > CONFIG_MAX_BYTES:
+            raise ConfigError(f"--config {str(path)!r} is too large to be a config")
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"--config {str(path)!r} cannot be read ({exc})") from None
+    return parse_config(text, f"--config {str(path)!r}")
+
+
+def load_preset(name: str) -> ExperimentConfig:
+    return parse_config(preset_text(name), f"preset {name!r}")
