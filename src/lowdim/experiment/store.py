@@ -15,7 +15,23 @@ anything. The layout (the names below are the contract between reproduce and rep
                                             box_sizes (n_sizes,), mesh_sizes (episodes, n_sizes)
                                             of the undisturbed evaluation, for the report's
                                             mesh-size figure
+    DIR/robustness/<env>/<disturbance>.json one robustness task's rows (metric ``failed`` of
+                                            every post, seed and episode at the calibrated level
+                                            and the paper's) and its ``calibration``
+    DIR/.lowdim-reproduce.json              the marker: this folder is reproduce's own store
     DIR/report/                             written by ``lowdim report`` only
+
+Each rows file (``evals/...json``, ``robustness/...json``) is a JSON object with ``columns``
+(= RESULT_COLUMNS), ``rows`` (lists in that order) and what the task measured about itself
+(``env_steps``, ``wall_s``; evaluations also ``terminated`` and ``unstable_warnings``). The
+evaluation files are named after their disturbance: ``none.json`` and ``table2.json``.
+``mesh_curves.npz`` also holds, per episode, ``lower``, ``upper``, ``lower_intercept`` (the lower
+fit is ``log m = -lower * log d + lower_intercept``), ``fit_min_box_size`` (the fit region is the
+box sizes from it up) and ``n_states``; mesh sizes are counted on one shared box-size axis, the
+union of every episode's Algorithm 2 search.
+
+A shipped run (``train.shipped_identity``) has ``config.json`` (with a ``shipped`` object: file,
+command) and ``policy.npz`` only: no metrics.csv, since it was not trained by this reproduce.
 
 ``disturbance`` is ``none``, ``action`` (action noise std = level), ``obs`` (observation noise
 std = level), ``push`` (push magnitude = level, at the config's push rate) or ``table2`` (the
@@ -62,3 +78,336 @@ def eval_dir(out, env: str, post: str, seed: int):
     from pathlib import Path
 
     return Path(out) / EVALS_DIR / env / post / f"seed{seed}"
+
+
+# ------------------------------------------------------------------------------------------
+# Writing and reading the store (lowdim reproduce). Every file is written atomically
+# (lowdim._io), so a reproduce killed at any moment leaves each file whole or absent.
+
+MARKER_NAME = ".lowdim-reproduce.json"
+"""Written first into ``--out``: the proof that a folder is reproduce's own store. Reproduce
+writes only into a new or empty folder or one holding this marker, and never deletes anything
+it did not write."""
+LOCK_NAME = ".lowdim-reproduce.lock"
+"""flock'ed while a reproduce writes the store (two at once would run the same tasks)."""
+ROBUSTNESS_DIR = "robustness"
+"""``DIR/robustness/<env>/<disturbance>.json``: one robustness task's rows (failed, per
+candidate post, seed, episode and level) and its calibration (also copied into the manifest)."""
+ROWS_MAX_BYTES = 256 << 20
+"""A rows file larger than this is not one of ours."""
+
+
+def robustness_path(out, env: str, disturbance: str):
+    """``DIR/robustness/<env>/<disturbance>.json``."""
+    from pathlib import Path
+
+    return Path(out) / ROBUSTNESS_DIR / env / f"{disturbance}.json"
+
+
+def is_store(out) -> bool:
+    """Whether ``out`` holds a valid :data:`MARKER_NAME` (a regular file, not a link)."""
+    return read_marker(out) is not None
+
+
+def read_marker(out) -> dict | None:
+    import json
+    from pathlib import Path
+
+    marker = Path(out) / MARKER_NAME
+    if marker.is_symlink() or not marker.is_file() or marker.stat().st_size > ROWS_MAX_BYTES:
+        return None
+    try:
+        content = json.loads(marker.read_text())
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
+        return None
+    if isinstance(content, dict) and content.get("written_by") == "lowdim reproduce":
+        return content
+    return None
+
+
+def claim_store(out, config: dict) -> bool:
+    """Make ``out`` reproduce's store for ``config`` (a config dict), or raise ``ValueError``
+    before writing anything. Returns True when it continues an existing store.
+
+    A new or empty folder is claimed by writing :data:`MARKER_NAME`; a non-empty one must hold
+    the marker (so nothing lowdim did not create is ever overwritten) and the same config."""
+    from pathlib import Path
+
+    from lowdim._io import atomic_write_json, check_writable_folder
+
+    out = Path(out)
+    if out.is_symlink() or (out.exists() and not out.is_dir()):
+        raise ValueError(f"--out {str(out)!r} is not a folder; pass a new or empty folder")
+    check_writable_folder(out, "--out")
+    existing = out.is_dir() and any(out.iterdir())
+    if existing:
+        marker = read_marker(out)
+        if marker is None:
+            raise ValueError(
+                f"--out {str(out)!r} is not empty and is not a lowdim reproduce store (it has no "
+                f"valid {MARKER_NAME}); reproduce writes only into a new or empty folder or one "
+                "it made: pick another --out"
+            )
+        if marker.get("config") != config:
+            saved, given = marker.get("config") or {}, config
+            keys = sorted(k for k in set(saved) | set(given) if saved.get(k) != given.get(k))
+            raise ValueError(
+                f"--out {str(out)!r} holds a reproduce of another config (it differs in "
+                f"{', '.join(keys) or 'its layout'}); continue it with the same config "
+                "(its manifest.json has it) or pick another --out"
+            )
+    for sub in (RUNS_DIR, EVALS_DIR, ROBUSTNESS_DIR):
+        path = out / sub
+        if path.is_symlink() or (path.exists() and not path.is_dir()):
+            raise ValueError(f"--out {str(out)!r}: {str(path)!r} is not a plain folder")
+    if not existing:
+        atomic_write_json(out / MARKER_NAME, {"written_by": "lowdim reproduce", "config": config})
+    return existing
+
+
+def lock_store(out):
+    """Hold an exclusive lock on the store; ``ValueError`` when another reproduce holds it.
+    Returns the open lock file (the lock lasts while it is open)."""
+    import fcntl
+    from pathlib import Path
+
+    handle = open(Path(out) / LOCK_NAME, "a")  # kept open: it is the lock
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        handle.close()
+        raise ValueError(
+            f"another lowdim reproduce is writing {str(out)!r}; wait for it to finish"
+        ) from None
+    return handle
+
+
+def write_rows_file(path, rows: list, extra: dict) -> None:
+    """One finished task's result rows (lists in RESULT_COLUMNS order) plus ``extra`` keys."""
+    from lowdim._io import atomic_write_json
+
+    atomic_write_json(path, {**extra, "columns": list(RESULT_COLUMNS), "rows": rows})
+
+
+def read_rows_file(path) -> dict | None:
+    """The rows file at ``path``, or None when it is missing or not a whole rows file (a task
+    whose file is damaged is simply done again)."""
+    import json
+    from pathlib import Path
+
+    path = Path(path)
+    if path.is_symlink() or not path.is_file() or path.stat().st_size > ROWS_MAX_BYTES:
+        return None
+    try:
+        content = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
+        return None
+    if not isinstance(content, dict) or content.get("columns") != list(RESULT_COLUMNS):
+        return None
+    rows = content.get("rows")
+    if not isinstance(rows, list) or not all(
+        isinstance(r, list) and len(r) == len(RESULT_COLUMNS) for r in rows
+    ):
+        return None
+    return content
+
+
+def write_mesh_curves(path, curves: dict) -> None:
+    from lowdim._io import atomic_save_npz
+
+    atomic_save_npz(path, **curves)
+
+
+def rows_files(out) -> list:
+    """Every evaluation and robustness rows file of the store, in a fixed order."""
+    from pathlib import Path
+
+    out = Path(out)
+    found = sorted((out / EVALS_DIR).glob("*/*/seed*/*.json"))
+    found += sorted((out / ROBUSTNESS_DIR).glob("*/*.json"))
+    return found
+
+
+def assemble_results(out):
+    """``results.csv`` from every rows file (pandas), sorted so that the same results give the
+    same file whatever order tasks finished in; returns the DataFrame."""
+    from pathlib import Path
+
+    import pandas as pd
+
+    from lowdim._io import atomic_write_text
+
+    frames = []
+    for path in rows_files(out):
+        content = read_rows_file(path)
+        if content is not None and content["rows"]:
+            frames.append(pd.DataFrame(content["rows"], columns=list(RESULT_COLUMNS)))
+    if frames:
+        table = pd.concat(frames, ignore_index=True)
+    else:
+        table = pd.DataFrame(columns=list(RESULT_COLUMNS))
+    table = table.astype({"seed": "int64", "episode": "int64", "level": "float64"})
+    table["value"] = table["value"].astype("float64")
+    table = table.sort_values(
+        ["env", "post", "seed", "disturbance", "level", "metric", "episode"], kind="stable"
+    ).reset_index(drop=True)
+    atomic_write_text(Path(out) / RESULTS_NAME, table.to_csv(index=False))
+    return table
+
+
+def check_run_config(folder, wanted) -> None:
+    """``ValueError`` when ``folder`` holds a run whose config is not ``wanted`` (a
+    :class:`lowdim.run.TrainConfig`); where its ``--init`` points does not matter."""
+    from lowdim.run import RunFolder
+
+    run = RunFolder(folder)
+    if not run.exists():
+        return
+    try:
+        saved = run.read_config()
+    except (ValueError, TypeError) as exc:
+        raise ValueError(
+            f"{run.config_path} is damaged ({exc}); move that run folder away"
+        ) from None
+    a, b = saved.to_dict(), wanted.to_dict()
+    for d in (a, b):
+        d.pop("init", None)
+        d.pop("checkpoint_every", None)
+    if a != b:
+        keys = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+        raise ValueError(
+            f"{run.path} holds a run with another config (it differs in {', '.join(keys)}); "
+            "it was not made by this reproduce: move it away"
+        )
+
+
+def run_finished(folder, wanted) -> bool:
+    """Whether the run in ``folder`` has all ``wanted.epochs`` epochs and its ``policy.npz`` is
+    the final checkpoint's policy (a run killed between the two writes is not finished). A
+    shipped run is finished once installed."""
+    import json
+
+    import numpy as np
+
+    from lowdim.policy import load_policy
+    from lowdim.run import RunFolder
+
+    run = RunFolder(folder)
+    if not run.exists() or not run.policy_path.is_file():
+        return False
+    try:
+        if json.loads(run.config_path.read_text()).get("shipped"):
+            return True
+        state = run.load_checkpoint(env=wanted.env)
+        if state.epoch < wanted.epochs:
+            return False
+        policy = load_policy(run.policy_path)
+    except (OSError, ValueError, UnicodeDecodeError, AttributeError):
+        return False
+    final = state.policy
+    return all(
+        np.array_equal(getattr(policy, k), getattr(final, k)) for k in ("W", "b", "mean", "std")
+    )
+
+
+def run_timesteps(folder) -> int:
+    """Env-steps the run's metrics record (0 when it has none, e.g. a shipped run)."""
+    from lowdim.run import RunFolder
+
+    try:
+        rows = RunFolder(folder).read_metrics()
+    except ValueError:
+        return 0
+    return int(rows[-1]["timesteps"]) if rows else 0
+
+
+def install_shipped_run(folder, config, policy_file, command: str) -> None:
+    """A run folder holding a policy shipped with the package: ``policy.npz`` (a byte copy)
+    and a ``config.json`` whose ``shipped`` says where it came from and which command made it
+    (no metrics.csv or checkpoint: it was not trained here)."""
+    from pathlib import Path
+
+    from lowdim._io import atomic_write_bytes, atomic_write_json
+    from lowdim.policy import load_policy
+
+    folder = Path(folder)
+    load_policy(policy_file, env=config.env)  # checked like any policy
+    atomic_write_bytes(folder / "policy.npz", Path(policy_file).read_bytes())
+    atomic_write_json(
+        folder / "config.json",
+        {
+            **config.to_dict(),
+            "shipped": {
+                "file": f"lowdim/data/{Path(policy_file).name}",
+                "command": command,
+                "note": "installed from the package's data, not trained by this reproduce; "
+                "bit-for-bit what the command gave on the machine that made it",
+            },
+        },
+    )
+
+
+def library_versions() -> dict:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in ("numpy", "scipy", "mujoco", "gymnasium", "pandas", "matplotlib"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def lowdim_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("lowdim")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
+def cpu_info() -> dict:
+    import os
+    import platform
+
+    model = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:
+        cores = os.cpu_count() or 1
+    return {"model": model or "unknown", "cores": cores, "machine": platform.machine()}
+
+
+def read_manifest(out) -> dict | None:
+    import json
+    from pathlib import Path
+
+    path = Path(out) / MANIFEST_NAME
+    if path.is_symlink() or not path.is_file():
+        return None
+    try:
+        content = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
+        return None
+    return content if isinstance(content, dict) else None
+
+
+def write_manifest(out, manifest: dict) -> None:
+    from pathlib import Path
+
+    from lowdim._io import atomic_write_json
+
+    missing = [k for k in MANIFEST_KEYS if k not in manifest]
+    if missing:
+        raise ValueError(f"manifest lacks {missing}")
+    atomic_write_json(Path(out) / MANIFEST_NAME, manifest)

@@ -1,0 +1,445 @@
+"""The grid of an experiment: its tasks, what each depends on, and how one task is done.
+
+:func:`build_grid` expands an :class:`~lowdim.experiment.config.ExperimentConfig` into three
+stages, as the paper ran them (Section 3.4):
+
+1. **train** (:class:`TrainTask`, one per env x post x seed). identity, madogram and variogram
+   train from scratch for ``train.scratch_epochs``; lower-mesh and upper-mesh continue
+   (``--init``) for ``train.mesh_epochs`` from the same seed's ``MESH_INIT_POST[env]`` run
+   (identity; Hopper: madogram), so they depend on it. With ``train.shipped_identity`` an
+   identity run whose policy ships with the package is *installed*, not trained (see
+   :func:`shipped_policy`).
+2. **evaluate** (:class:`EvalTask`, one per trained policy and kind): ``none`` is the undisturbed
+   evaluation (``evaluation.episodes`` x ``evaluation.steps``, returns over ``return_steps``),
+   ``table2`` the same policy under Table 2's noise on 1000-step rollouts.
+3. **robustness** (:class:`RobustnessTask`, one per env x disturbance): calibrate the
+   disturbance level on the env's baseline policies (``MESH_INIT_POST[env]``, every seed) to
+   about ``target`` failures, then measure every post's policies at that level (and at the
+   paper's Table 4 level). It depends on every training run of its env.
+
+A task is done when its output is in the store (:mod:`lowdim.experiment.store`); how tasks are
+scheduled is a back end's business (:mod:`lowdim.experiment.local`). Evaluation and robustness
+tasks are run by :meth:`EvalTask.run` and :meth:`RobustnessTask.run` wherever the back end likes;
+a training task is a ``lowdim train --resume`` of a run folder whose ``config.json`` the grid
+wrote (:meth:`TrainTask.prepare`), so any process (or machine) can run it.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from importlib.resources import files
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lowdim.experiment import store
+from lowdim.experiment.config import MESH_POSTS, ExperimentConfig
+from lowdim.profile import PRESETS, TABLE2_ACTION_STD, TABLE2_OBS_STD, Profile
+
+TABLE2_STEPS = 1000
+"""Table 2's rollouts are 1000 steps long (returns and dimensions over the same rollout)."""
+
+SHIPPED_EPOCHS = 100
+SHIPPED_COMMAND = "lowdim train --env {env} --post identity --epochs 100 --seed {seed}"
+"""How the shipped identity policies were made (paper profile, default ARS: N 50, b 20)."""
+
+TRAINING_SWITCHES = ("ars_step", "normalizer", "train_clip_actions", "env_version")
+"""Profile switches that change what training produces; a shipped policy (trained under the
+paper profile) stands in for a run only when they all have the paper preset's values."""
+
+
+def shipped_policy(env: str, seed: int) -> Path | None:
+    """The identity policy of ``env`` and ``seed`` shipped as package data, or None."""
+    path = Path(str(files("lowdim") / "data" / f"{env.lower()}-identity-seed{seed}.npz"))
+    return path if path.is_file() else None
+
+
+def _trains_like_paper(profile: Profile) -> bool:
+    return all(getattr(profile, s) == PRESETS["paper"][s] for s in TRAINING_SWITCHES)
+
+
+@dataclass(frozen=True)
+class TrainTask:
+    env: str
+    post: str
+    seed: int
+    epochs: int
+    init_post: str | None = None  # the run this one continues from (mesh posts)
+    shipped: Path | None = None  # a shipped policy installed instead of training
+
+    @property
+    def key(self) -> tuple[str, str, str, int]:
+        return ("train", self.env, self.post, self.seed)
+
+    @property
+    def deps(self) -> tuple[tuple[str, str, str, int], ...]:
+        if self.init_post is None:
+            return ()
+        return (("train", self.env, self.init_post, self.seed),)
+
+    @property
+    def label(self) -> str:
+        return f"{self.env} {self.post} seed {self.seed}"
+
+    def folder(self, out: Path) -> Path:
+        return store.run_dir(out, self.env, self.post, self.seed)
+
+    def train_config(self, config: ExperimentConfig, out: Path) -> Any:
+        """The :class:`lowdim.run.TrainConfig` of this run (shipped: the one that made it)."""
+        from lowdim.ars import ARSConfig
+        from lowdim.run import TrainConfig
+
+        if self.shipped is not None:
+            return TrainConfig(
+                env=self.env,
+                post="identity",
+                epochs=SHIPPED_EPOCHS,
+                seed=self.seed,
+                ars=ARSConfig(directions=Profile("paper").directions),
+                profile=Profile("paper"),
+            )
+        init = None
+        if self.init_post is not None:
+            init = str(store.run_dir(Path(out).resolve(), self.env, self.init_post, self.seed))
+        return TrainConfig(
+            env=self.env,
+            post=self.post,
+            epochs=self.epochs,
+            seed=self.seed,
+            init=init,
+            ars=config.ars,
+            checkpoint_every=config.train.checkpoint_every,
+            profile=config.profile,
+        )
+
+    def done(self, config: ExperimentConfig, out: Path) -> bool:
+        return store.run_finished(self.folder(out), self.train_config(config, out))
+
+    def prepare(self, config: ExperimentConfig, out: Path) -> None:
+        """Write the run's ``config.json`` (so ``lowdim train --resume`` runs it), or install
+        the shipped policy. A folder holding another run's config is refused."""
+        folder = self.folder(out)
+        wanted = self.train_config(config, out)
+        store.check_run_config(folder, wanted)
+        if self.shipped is not None:
+            command = SHIPPED_COMMAND.format(env=self.env, seed=self.seed)
+            store.install_shipped_run(folder, wanted, self.shipped, command)
+            return
+        from lowdim.run import RunFolder
+
+        run = RunFolder(folder)
+        if not run.exists():
+            run.write_config(wanted)
+
+    def env_steps(self, out: Path) -> int:
+        """Env-steps its metrics record (0 for a shipped run: nothing was simulated here)."""
+        return store.run_timesteps(self.folder(out))
+
+
+@dataclass(frozen=True)
+class EvalTask:
+    env: str
+    post: str
+    seed: int
+    kind: str  # "none" (undisturbed) or "table2"
+
+    @property
+    def key(self) -> tuple[str, str, str, int, str]:
+        return ("evaluate", self.env, self.post, self.seed, self.kind)
+
+    @property
+    def deps(self) -> tuple[tuple[str, str, str, int], ...]:
+        return (("train", self.env, self.post, self.seed),)
+
+    @property
+    def label(self) -> str:
+        return f"{self.env} {self.post} seed {self.seed} ({self.kind})"
+
+    def path(self, out: Path) -> Path:
+        return store.eval_dir(out, self.env, self.post, self.seed) / f"{self.kind}.json"
+
+    def done(self, out: Path) -> bool:
+        if self.kind == "none":
+            curves = store.eval_dir(out, self.env, self.post, self.seed) / store.MESH_CURVES_NAME
+            if not curves.is_file():
+                return False
+        return store.read_rows_file(self.path(out)) is not None
+
+    def sizes(self, config: ExperimentConfig) -> tuple[int, int]:
+        """(steps, return_steps) of this evaluation's rollouts."""
+        ev = config.evaluation
+        if self.kind == "table2":
+            return TABLE2_STEPS, min(ev.return_steps, TABLE2_STEPS)
+        return ev.steps, ev.return_steps
+
+    def run(self, config: ExperimentConfig, out: Path, threads: int | None = None) -> int:
+        """Evaluate the run's policy, write its rows (and mesh curves); returns env-steps."""
+        from lowdim.evaluate import evaluate_policy
+        from lowdim.policy import load_policy
+
+        started = time.perf_counter()
+        ev = config.evaluation
+        folder = store.run_dir(out, self.env, self.post, self.seed)
+        policy = load_policy(folder / "policy.npz", env=config.profile.env_id(self.env))
+        steps, return_steps = self.sizes(config)
+        noise = {}
+        if self.kind == "table2":
+            noise = {"action_std": TABLE2_ACTION_STD, "obs_std": TABLE2_OBS_STD}
+        result = evaluate_policy(
+            policy,
+            self.env,
+            episodes=ev.episodes,
+            steps=steps,
+            return_steps=return_steps,
+            seed=ev.seed + self.seed,
+            transient=ev.transient,
+            profile=config.profile,
+            threads=threads,
+            keep_states=self.kind == "none",
+            **noise,
+        )
+        if self.kind == "none":
+            curves = mesh_curves(result, policy, ev.transient, config.profile.mesh_d0)
+            store.write_mesh_curves(
+                store.eval_dir(out, self.env, self.post, self.seed) / store.MESH_CURVES_NAME,
+                curves,
+            )
+        if (
+            result.disturbed
+            and result.failed_authors is not None
+            and (config.profile.failure == "final-x")
+        ):
+            failed = result.failed_authors
+        else:
+            failed = result.terminated
+        level = TABLE2_ACTION_STD if self.kind == "table2" else 0.0
+        disturbance = self.kind
+        rows = []
+        for i in range(result.episodes):
+            values = {
+                "return": result.returns[i],
+                "lower": result.lower[i],
+                "upper": result.upper[i],
+                "madogram": result.madogram[i],
+                "variogram": result.variogram[i],
+                "failed": float(failed[i]),
+            }
+            for metric, value in values.items():
+                rows.append(
+                    [self.env, self.post, self.seed, i, disturbance, level, metric, float(value)]
+                )
+        env_steps = ev.episodes * steps * (2 if result.disturbed else 1)
+        store.write_rows_file(
+            self.path(out),
+            rows,
+            {
+                "task": list(self.key),
+                "steps": steps,
+                "return_steps": return_steps,
+                "terminated": int(np.sum(result.terminated)),
+                "unstable_warnings": result.unstable_warnings,
+                "env_steps": env_steps,
+                "wall_s": time.perf_counter() - started,
+            },
+        )
+        return env_steps
+
+
+def mesh_curves(result: Any, policy: Any, transient: int, d0: float) -> dict[str, np.ndarray]:
+    """Mesh size over box size of each episode of an undisturbed evaluation, on the states
+    the rollout recorded (normalised with the policy's statistics, the transient left out,
+    as :func:`lowdim.evaluate.evaluate_policy` measures them).
+
+    The box sizes are the union of every episode's Algorithm 2 search, so all episodes share one
+    axis; each episode's lower/upper dimension is recomputed here and must equal the
+    evaluation's (a check that the figure shows what the table reports)."""
+    from lowdim.dims import mesh_dimension, mesh_sizes
+
+    normalized = policy.normalize(result.states)
+    trajectories = []
+    for i in range(result.episodes):
+        states = normalized[i, transient:]
+        finite = np.isfinite(states).all(axis=1)
+        if not finite.all():  # an episode that stopped at termination: its recorded part
+            states = states[: int(np.argmin(finite))]
+        trajectories.append(states)
+    fits = [mesh_dimension(s, d0=d0) if len(s) >= 3 else None for s in trajectories]
+    for i, fit in enumerate(fits):
+        lower = np.nan if fit is None else fit.lower
+        upper = np.nan if fit is None else fit.upper
+        same = np.array_equal([lower, upper], [result.lower[i], result.upper[i]], equal_nan=True)
+        if not same:
+            raise RuntimeError(
+                f"episode {i}: mesh dimension of the recorded states ({lower}, {upper}) differs "
+                f"from the evaluation's ({result.lower[i]}, {result.upper[i]}); this is a bug"
+            )
+    sizes = [f.box_sizes for f in fits if f is not None]
+    box_sizes = np.unique(np.concatenate(sizes)) if sizes else np.zeros(0)
+    counts = np.zeros((result.episodes, len(box_sizes)), dtype=np.int64)
+    for i, states in enumerate(trajectories):
+        if len(states) >= 2 and len(box_sizes):
+            counts[i] = mesh_sizes(states, box_sizes)
+    return {
+        "box_sizes": box_sizes,
+        "mesh_sizes": counts,
+        "lower": np.array([np.nan if f is None else f.lower for f in fits]),
+        "upper": np.array([np.nan if f is None else f.upper for f in fits]),
+        "lower_intercept": np.array([np.nan if f is None else f.lower_intercept for f in fits]),
+        "fit_min_box_size": np.array(
+            [np.nan if f is None else f.box_sizes[f.fit_start] for f in fits]
+        ),
+        "n_states": np.array([len(s) for s in trajectories]),
+    }
+
+
+@dataclass(frozen=True)
+class RobustnessTask:
+    env: str
+    disturbance: str
+    baseline_post: str
+    posts: tuple[str, ...]
+    seeds: tuple[int, ...]
+
+    @property
+    def key(self) -> tuple[str, str, str]:
+        return ("robustness", self.env, self.disturbance)
+
+    @property
+    def deps(self) -> tuple[tuple[str, str, str, int], ...]:
+        return tuple(("train", self.env, p, s) for p in self.posts for s in self.seeds)
+
+    @property
+    def label(self) -> str:
+        return f"{self.env} {self.disturbance}"
+
+    def path(self, out: Path) -> Path:
+        return store.robustness_path(out, self.env, self.disturbance)
+
+    def done(self, out: Path) -> bool:
+        return store.read_rows_file(self.path(out)) is not None
+
+    def run(self, config: ExperimentConfig, out: Path, threads: int | None = None) -> int:
+        """Calibrate on the baseline, measure every post; write rows + calibration. Returns the
+        env-steps simulated (counted from the sizes the robustness API was asked for)."""
+        from lowdim.policy import load_policy
+        from lowdim.robustness import PAPER_LEVELS, calibrate, failures
+
+        started = time.perf_counter()
+        rb = config.robustness
+        env_id = config.profile.env_id(self.env)
+
+        def policies(post: str) -> list[Any]:
+            return [
+                load_policy(store.run_dir(out, self.env, post, s) / "policy.npz", env=env_id)
+                for s in self.seeds
+            ]
+
+        common = dict(
+            profile=config.profile,
+            episodes=rb.episodes,
+            steps=rb.steps,
+            seed=rb.seed,
+            push_rate=rb.push_rate,
+            threads=threads,
+        )
+        baseline = policies(self.baseline_post)
+        cal = calibrate(
+            baseline,
+            self.env,
+            self.disturbance,
+            target=rb.target,
+            tolerance=rb.tolerance,
+            **common,
+        )
+        paper_level = PAPER_LEVELS.get((self.env, self.disturbance))
+        levels = [float(cal.level)]
+        if rb.paper_levels and paper_level is not None:
+            levels.append(float(paper_level))
+        candidates = [
+            (p, s, pol) for p in self.posts for s, pol in zip(self.seeds, policies(p), strict=True)
+        ]
+        rows = []
+        for level in levels:
+            failed = np.asarray(
+                failures([c[2] for c in candidates], self.env, self.disturbance, level, **common)
+            )
+            for (post, seed, _), row in zip(candidates, failed, strict=True):
+                for episode, value in enumerate(row):
+                    rows.append(
+                        [
+                            self.env,
+                            post,
+                            seed,
+                            episode,
+                            self.disturbance,
+                            level,
+                            "failed",
+                            float(value),
+                        ]
+                    )
+        # Each probe and measurement simulates its episodes, and under the final-x rule an
+        # undisturbed reference of the same size too.
+        per_group = rb.episodes * rb.steps * (2 if config.profile.failure == "final-x" else 1)
+        env_steps = per_group * (len(cal.probes) * len(baseline) + len(levels) * len(candidates))
+        calibration = {
+            "level": float(cal.level),
+            "baseline_failure_rate": float(cal.failure_rate),
+            "probes": [[float(a), float(b)] for a, b in cal.probes],
+            "target": float(cal.target),
+            "tolerance": float(cal.tolerance),
+            "converged": bool(cal.converged),
+            "baseline_post": self.baseline_post,
+            "paper_level": None if paper_level is None else float(paper_level),
+            "push_rate": rb.push_rate if self.disturbance == "push" else None,
+        }
+        store.write_rows_file(
+            self.path(out),
+            rows,
+            {
+                "task": list(self.key),
+                "calibration": calibration,
+                "env_steps": env_steps,
+                "wall_s": time.perf_counter() - started,
+            },
+        )
+        return env_steps
+
+
+@dataclass
+class Grid:
+    train: list[TrainTask]
+    evaluations: list[EvalTask]
+    robustness: list[RobustnessTask]
+
+
+def build_grid(config: ExperimentConfig) -> Grid:
+    """Every task of ``config``; training runs are listed with each run after those it
+    depends on."""
+    train: list[TrainTask] = []
+    ordered = [p for p in config.posts if p not in MESH_POSTS] + [
+        p for p in config.posts if p in MESH_POSTS
+    ]
+    shipped_ok = config.train.shipped_identity and _trains_like_paper(config.profile)
+    for post in ordered:
+        for env in config.envs:
+            for seed in config.seeds:
+                task = TrainTask(env, post, seed, config.train.scratch_epochs)
+                if post in MESH_POSTS:
+                    task = replace(
+                        task, epochs=config.train.mesh_epochs, init_post=config.mesh_init_post(env)
+                    )
+                elif post == "identity" and shipped_ok:
+                    path = shipped_policy(env, seed)
+                    if path is not None:
+                        task = replace(task, shipped=path, epochs=SHIPPED_EPOCHS)
+                train.append(task)
+    kinds = ["none"] + (["table2"] if config.evaluation.table2 else [])
+    evaluations = [EvalTask(t.env, t.post, t.seed, k) for t in train for k in kinds]
+    robustness = [
+        RobustnessTask(env, d, config.mesh_init_post(env), config.posts, config.seeds)
+        for env in config.envs
+        for d in config.robustness.disturbances
+    ]
+    return Grid(train, evaluations, robustness)
