@@ -1,1 +1,320 @@
-"""lowdim robustness (issue 9; being written)."""
+"""``lowdim robustness``: the Table 4 study for policies from anywhere (paper Section 4).
+
+Calibrates each disturbance on the ``--baseline`` group (the level where it fails about
+``--target`` of the time, :func:`lowdim.robustness.calibrate`), then measures the
+``--candidate`` group at that level; both with 95% intervals, beside Table 4's level and rates.
+The work lives in :mod:`lowdim.robustness`; this module parses, validates and prints.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import typer
+from typer.core import TyperCommand
+
+from lowdim.commands._common import app, emit, exit_on_signals, fail, stderr, stdout
+
+LIST_OPTIONS = ("--baseline", "--candidate")
+
+
+class ListOptionsCommand(TyperCommand):
+    """Lets ``--baseline A.npz B.npz --candidate C.npz`` mean ``--baseline A.npz --baseline
+    B.npz --candidate C.npz``: Click options take one value each, so the words after a list
+    option, up to the next option, are rewritten as repetitions of it before parsing. Repeated
+    flags work as they are."""
+
+    def parse_args(self, ctx: Any, args: list[str]) -> list[str]:
+        rewritten: list[str] = []
+        current: str | None = None
+        taken = 0
+        for i, arg in enumerate(args):
+            if arg == "--":  # everything after it is positional, as usual
+                rewritten.extend(args[i:])
+                break
+            if arg.startswith("-") and arg != "-":
+                name = arg.split("=", 1)[0]
+                current = name if name in LIST_OPTIONS else None
+                # "--baseline=A.npz" already carries its value; "--baseline A.npz" does not.
+                taken = 1 if "=" in arg else 0
+                rewritten.append(arg)
+                continue
+            if current is not None and taken >= 1:
+                rewritten.append(current)
+            rewritten.append(arg)
+            taken += 1
+        return super().parse_args(ctx, rewritten)
+
+
+def _load_group(paths: list[Path], env: str, option: str) -> list[Any]:
+    from lowdim.policy import load_policy
+    from lowdim.run import resolve_policy_path
+
+    policies = []
+    for path in paths:
+        try:
+            policies.append(load_policy(resolve_policy_path(path), env=env))
+        except ValueError as exc:
+            fail(f"{option}: {exc}")
+    return policies
+
+
+def _fmt_interval(interval: Any) -> str:
+    return f"[{interval[0]:.2f}, {interval[1]:.2f}]"
+
+
+@app.command(cls=ListOptionsCommand)
+def robustness(
+    env: str = typer.Option(..., help="HalfCheetah, Hopper or Walker2d (-v5 accepted)."),
+    baseline: list[Path] = typer.Option(
+        None,
+        help="Baseline policies (.npz or run folders), space-separated or repeated; the "
+        "level is calibrated on them (paper: identity; Hopper: madogram).",
+    ),
+    candidate: list[Path] = typer.Option(
+        None,
+        help="Candidate policies, space-separated or repeated, measured at the calibrated "
+        "level (paper: lower-mesh).",
+    ),
+    disturbance: str | None = typer.Option(
+        None, help="action (noise std), obs (noise std) or push (magnitude, N) [all three]."
+    ),
+    target: float = typer.Option(0.2, help="Baseline failure rate to calibrate to."),
+    tolerance: float = typer.Option(0.05, help="Stop when |rate - target| <= this."),
+    episodes: int = typer.Option(10, help="Episodes per policy and level."),
+    steps: int = typer.Option(10_000, help="Steps per episode."),
+    push_rate: float = typer.Option(0.2, help="Probability of a push at each step."),
+    profile: str = typer.Option(
+        "paper",
+        help="paper (failure = early termination) or authors (final x < 0.85 x undisturbed "
+        "mean, their code's rule; the only one that can fail HalfCheetah).",
+    ),
+    level: float | None = typer.Option(
+        None, help="Skip calibration and measure both groups at this level (needs --disturbance)."
+    ),
+    seed: int = typer.Option(0, help="Policy i runs with seed + i at every level."),
+    max_probes: int = typer.Option(12, help="Most levels the calibration tries."),
+    threads: int | None = typer.Option(None, help="Simulation threads [all cores]."),
+    progress: bool = typer.Option(True, help="Print a line per probe on stderr."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+) -> None:
+    """Calibrate a disturbance on baseline policies (about 20% failures), compare candidates."""
+    from lowdim.commands.learn import _env_name, _profile
+    from lowdim.evaluate import check_evaluation_options
+    from lowdim.robustness import (
+        DISTURBANCES,
+        check_calibration_options,
+        check_can_fail,
+        check_disturbance,
+    )
+
+    # Everything is checked before the first simulation: a typo must not cost a calibration.
+    try:
+        chosen = [check_disturbance(disturbance)] if disturbance else list(DISTURBANCES)
+        check_calibration_options(
+            target=target, tolerance=tolerance, max_probes=max_probes, push_rate=push_rate
+        )
+    except ValueError as exc:
+        fail(str(exc))
+    if level is not None:
+        if disturbance is None:
+            fail(
+                "--level needs --disturbance: a level is an action noise std, an observation "
+                "noise std or a push magnitude"
+            )
+        if not (math.isfinite(level) and level >= 0):
+            fail(f"--level must be a finite number >= 0, got {level}")
+    if seed < 0:
+        fail(f"--seed must be >= 0 (numpy seeds are non-negative), got {seed}")
+    if not baseline:
+        fail("no --baseline policies; give at least one (e.g. --baseline A.npz B.npz)")
+    name = _env_name(env)
+    chosen_profile = _profile(profile)
+    try:
+        check_can_fail(name, chosen_profile)
+        check_evaluation_options(
+            episodes=episodes,
+            steps=steps,
+            return_steps=min(1000, steps),
+            seed=seed,
+            threads=threads,
+        )
+    except ValueError as exc:
+        fail(str(exc))
+    base = _load_group(list(baseline), name, "--baseline")
+    cand = _load_group(list(candidate or []), name, "--candidate")
+    try:
+        check_evaluation_options(
+            episodes=episodes, steps=steps, return_steps=min(1000, steps), n_obs=base[0].n_obs
+        )
+    except ValueError as exc:
+        fail(str(exc))
+
+    options = dict(
+        profile=chosen_profile,
+        episodes=episodes,
+        steps=steps,
+        seed=seed,
+        push_rate=push_rate,
+        threads=threads,
+    )
+    results: dict[str, dict[str, Any]] = {}
+    try:
+        with exit_on_signals("robustness study stopped, nothing was written"):
+            for dist in chosen:
+                results[dist] = _study(
+                    dist, name, base, cand, level, target, tolerance, max_probes, options, progress
+                )
+    except ValueError as exc:  # found only once simulating (a disturbance that blows it up)
+        fail(str(exc), code=1)
+
+    out: dict[str, Any] = {
+        "env": name,
+        "profile": chosen_profile.name,
+        "failure_rule": chosen_profile.failure,
+        "episodes": episodes,
+        "steps": steps,
+        "seed": seed,
+        "baseline": [str(p) for p in baseline],
+        "candidate": [str(p) for p in candidate or []],
+    }
+    if len(chosen) == 1:  # one disturbance: its fields at the top level, for scripts
+        out.update(results[chosen[0]])
+    out["results"] = results
+    if as_json:
+        emit(out, True)
+    else:
+        _print_table(out, results)
+
+
+def _study(
+    dist: str,
+    env: str,
+    base: list[Any],
+    cand: list[Any],
+    level: float | None,
+    target: float,
+    tolerance: float,
+    max_probes: int,
+    options: dict[str, Any],
+    progress: bool,
+) -> dict[str, Any]:
+    from lowdim.robustness import (
+        calibrate,
+        failures,
+        paper_failure_rates,
+        paper_level,
+        summarize_failures,
+    )
+
+    started = time.perf_counter()
+    last = [started]
+
+    def on_probe(k: int, at: float, failed: Any) -> None:
+        now = time.perf_counter()
+        if progress:
+            stderr.print(
+                f"{dist} probe {k}: level {at:.4g} -> baseline fails "
+                f"{failed.mean():.3f} ({int(failed.sum())}/{failed.size}), {now - last[0]:.1f} s",
+                highlight=False,
+            )
+        last[0] = now
+
+    if level is None:
+        cal = calibrate(
+            base,
+            env,
+            dist,
+            target=target,
+            tolerance=tolerance,
+            max_probes=max_probes,
+            on_probe=on_probe,
+            **options,
+        )
+        at, base_failed = cal.level, cal.failed
+        probes, converged = [list(p) for p in cal.probes], cal.converged
+    else:
+        at, probes, converged = float(level), [], None
+        base_failed = failures(base, env, dist, at, **options)
+        on_probe(1, at, base_failed)
+    row: dict[str, Any] = {
+        "disturbance": dist,
+        "level": at,
+        "calibrated": level is None,
+        "converged": converged,
+        "probes": probes,
+        "target": target,
+        "tolerance": tolerance,
+        "push_rate": options["push_rate"] if dist == "push" else None,
+    }
+    row.update(summarize_failures(base_failed).to_dict("baseline_"))
+    if cand:
+        cand_failed = failures(cand, env, dist, at, **options)
+        if progress:
+            stderr.print(
+                f"{dist} candidates at level {at:.4g}: fail {cand_failed.mean():.3f} "
+                f"({int(cand_failed.sum())}/{cand_failed.size})",
+                highlight=False,
+            )
+        row.update(summarize_failures(cand_failed).to_dict("candidate_"))
+    else:
+        row.update({"candidate_failure_rate": None, "candidate_failure_rate_ci": None})
+    paper = paper_failure_rates(env, dist)
+    row["paper_level"] = paper_level(env, dist)
+    row["paper_failure_rates"] = (
+        {"identity": paper[0], "lower_mesh": paper[1]} if paper is not None else None
+    )
+    row["wall_s"] = time.perf_counter() - started
+    return row
+
+
+def _print_table(out: dict[str, Any], results: dict[str, dict[str, Any]]) -> None:
+    from rich.table import Table
+
+    from lowdim.robustness import DISTURBANCE_NAMES
+
+    table = Table(
+        title=f"lowdim robustness {out['env']} (profile {out['profile']}: failure = "
+        f"{out['failure_rule']}; 95% intervals)",
+        header_style="bold",
+    )
+    for column in ("disturbance", "level", "search", "baseline", "candidate", "paper"):
+        table.add_column(column, justify="left" if column == "disturbance" else "right")
+    for dist, row in results.items():
+        if row["calibrated"]:
+            search = f"{len(row['probes'])} probes, " + (
+                "converged" if row["converged"] else "NOT within tolerance"
+            )
+        else:
+            search = "given"
+        cand = (
+            f"{row['candidate_failure_rate']:.2f} {_fmt_interval(row['candidate_failure_rate_ci'])}"
+            if row["candidate_failure_rate"] is not None
+            else "-"
+        )
+        paper = row["paper_failure_rates"]
+        paper_text = (
+            f"{paper['identity']:.2f} / {paper['lower_mesh']:.2f} at {row['paper_level']:g}"
+            if paper
+            else "-"
+        )
+        table.add_row(
+            dist,
+            f"{row['level']:.4g}",
+            search,
+            f"{row['baseline_failure_rate']:.2f} {_fmt_interval(row['baseline_failure_rate_ci'])}",
+            cand,
+            paper_text,
+        )
+    stdout.print(table)
+    units = "; ".join(f"{dist}: {DISTURBANCE_NAMES[dist]}" for dist in results)
+    push = f" at push rate {results['push']['push_rate']:g}" if "push" in results else ""
+    stdout.print(
+        f"level = {units}{push}. paper = Table 4's identity / lower-mesh failure rates at its "
+        "level. Intervals: the envelope of a Wilson interval over episodes and a bootstrap "
+        "over policies.",
+        highlight=False,
+    )
