@@ -1,1 +1,164 @@
-"""lowdim reproduce (issue 9; being written)."""
+"""``lowdim reproduce``: the paper's whole experiment from one command, resumable, then the report.
+
+The command parses and validates (the config, ``--out``, the options) before any work, so a bad
+config writes nothing; then :func:`lowdim.experiment.local.run_local` runs what is not finished
+yet and :func:`lowdim.report.write_report` writes the report. The protocol, the grid and the
+store are documented in :mod:`lowdim.experiment`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from lowdim.commands._common import app, emit, exit_on_signals, fail, stderr
+
+
+def _config(preset: str | None, config: Path | None):
+    from lowdim.experiment.config import ConfigError, load_config, load_preset
+
+    if preset is not None and config is not None:
+        fail("give --preset or --config, not both")
+    try:
+        if config is not None:
+            return load_config(config)
+        return load_preset(preset or "smoke")
+    except ConfigError as exc:
+        fail(str(exc))
+
+
+def _report(out: Path) -> str | None:
+    """Write the report; on any failure one line says so and how to retry, and None."""
+    try:
+        from lowdim.report import write_report
+    except ImportError:
+        typer.echo(
+            f"lowdim: note: the report is not available in this installation; once it is, run "
+            f"`lowdim report {out}`",
+            err=True,
+        )
+        return None
+    try:
+        path = write_report(out)
+    except Exception as exc:  # the results are kept whatever the report does
+        reason = " ".join(str(exc).split()) or type(exc).__name__
+        typer.echo(
+            f"lowdim: note: the report failed ({reason}); the results are kept, run "
+            f"`lowdim report {out}` to try again",
+            err=True,
+        )
+        return None
+    return str(path) if path is not None else str(out / "report")
+
+
+@app.command()
+def reproduce(
+    preset: str | None = typer.Option(
+        None, help="smoke (toy size, minutes), demo (HalfCheetah, make demo) or paper [smoke]."
+    ),
+    config: Path | None = typer.Option(
+        None, help="An experiment TOML file (see --show-config --preset paper for every key)."
+    ),
+    show_config: bool = typer.Option(
+        False, "--show-config", help="Print the config (a preset's file as shipped) and exit."
+    ),
+    out: Path | None = typer.Option(
+        None, help="The results store: a new or empty folder, or one reproduce made (continued)."
+    ),
+    backend: str = typer.Option("local", help="Where the grid runs: local (this machine)."),
+    jobs: int | None = typer.Option(
+        None, help="Training runs side by side [the widest stage's runs, up to the cores]."
+    ),
+    threads: int | None = typer.Option(
+        None, help="Simulation threads per training run [cores / jobs]."
+    ),
+    progress: bool = typer.Option(True, help="Show the progress display on stderr."),
+    report: bool = typer.Option(True, help="Write the report (lowdim report) at the end."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+) -> None:
+    """Run the paper's protocol (train, evaluate, robustness) into a results store, skipping
+    what is finished, then write the report (paper Sections 3.4 and 4)."""
+    from lowdim.experiment.config import preset_text
+
+    experiment = _config(preset, config)
+    if show_config:
+        if as_json:
+            emit(experiment.to_dict(), True)
+        elif config is None:
+            typer.echo(preset_text(preset or "smoke"), nl=False)
+        else:
+            typer.echo(f"# {config}, every key resolved\n" + experiment.to_toml(), nl=False)
+        return
+    if out is None:
+        fail("--out is required (the folder of the results store)")
+    if backend != "local":
+        fail(f"--backend {backend!r} is not available; this installation runs --backend local")
+    for name, value in (("--jobs", jobs), ("--threads", threads)):
+        if value is not None and value < 1:
+            fail(f"{name} must be >= 1, got {value}")
+    from lowdim.experiment import store
+    from lowdim.experiment.local import StageFailed, check_ready, run_local
+
+    try:
+        check_ready(experiment)
+        _check_out(out, experiment)
+    except ValueError as exc:
+        fail(str(exc))
+    note = f"stopped; what finished is kept in {out}: run the same command again to continue"
+    try:
+        with exit_on_signals(note):
+            summary = run_local(experiment, out, jobs=jobs, threads=threads, progress=progress)
+    except StageFailed as exc:
+        fail(f"{exc}; what finished is kept in {out}", code=1)
+    except (ValueError, OSError) as exc:  # another reproduce holds the store, disk full, ...
+        fail(str(exc))
+    report_path = None
+    if report:
+        with exit_on_signals("report stopped; the results are kept"):
+            report_path = _report(out)
+    result = {
+        "out": str(out),
+        "runs": summary.runs,
+        "runs_trained": summary.runs_trained,
+        "evaluations": summary.evaluations,
+        "robustness_tasks": summary.robustness,
+        "wall_s": summary.wall_s,
+        "env_steps": summary.env_steps,
+        "env_steps_per_s": summary.env_steps_per_s,
+        "train_env_steps_per_s": (
+            summary.stage_env_steps["train"] / summary.stage_wall_s["train"]
+            if summary.stage_wall_s["train"] > 0
+            else 0.0
+        ),
+        "jobs": summary.jobs,
+        "threads": summary.threads,
+        "results": str(out / store.RESULTS_NAME),
+        "manifest": str(out / store.MANIFEST_NAME),
+        "report": report_path,
+    }
+    if not as_json:
+        stderr.print(f"results in {out / store.RESULTS_NAME}")
+    emit(result, as_json, title="lowdim reproduce")
+
+
+def _check_out(out: Path, experiment) -> None:
+    """Refuse, before writing anything, an ``--out`` that is not (or cannot become) this
+    config's store: a file, a folder holding what lowdim did not write, another config."""
+    from lowdim.experiment import store
+
+    if out.is_symlink() or (out.exists() and not out.is_dir()):
+        raise ValueError(f"--out {str(out)!r} is not a folder; pass a new or empty folder")
+    if out.is_dir() and any(out.iterdir()):
+        marker = store.read_marker(out)
+        if marker is None:
+            raise ValueError(
+                f"--out {str(out)!r} is not empty and is not a lowdim reproduce store (no valid "
+                f"{store.MARKER_NAME}); reproduce writes only into a new or empty folder or one "
+                "it made: pick another --out"
+            )
+        if marker.get("config") != experiment.to_dict():
+            raise ValueError(
+                f"--out {str(out)!r} holds a reproduce of another config; continue it with the "
+                "same config (its manifest.json has it) or pick another --out"
+            )

@@ -1,0 +1,481 @@
+"""The local back end of ``lowdim reproduce``: run what is not finished yet, on this machine.
+
+Stages run in order (train, evaluate, robustness); inside a stage every task whose output is
+already in the store is skipped (:mod:`lowdim.experiment.grid` says when a task is done), so a
+killed reproduce continues where it stopped and, because every task is deterministic and each
+training run resumes exactly (:func:`lowdim.run.train`), ends with the results of one pass.
+
+**Side by side.** One training run rarely fills a machine: its batch holds ``2 * directions``
+simulations, and Hopper's and Walker2d's rollouts end early and leave it half empty. So training
+runs that do not depend on each other run at once, ``jobs`` of them with ``threads`` simulation
+threads each (default: as many runs as the widest stage has, up to the cores, and the cores
+shared between them). Each run is a child process ``lowdim train --resume --out RUN`` of a run
+folder whose ``config.json`` the grid wrote; its result does not depend on how many ran at once
+(training is deterministic at any thread count). A child holds an exclusive ``flock`` on
+``DIR/.locks/<run>.lock`` while it trains, and is asked by the kernel to stop (SIGTERM, it
+checkpoints) if reproduce dies, so a restarted reproduce waits for an orphan instead of training
+the same folder twice. Each child's output goes to ``DIR/logs/<run>.log``.
+
+Evaluations and the robustness study run in this process, one task at a time, each with all the
+cores (an evaluation simulates its episodes as one batch).
+
+The manifest records wall time and env-steps per stage, summed over passes, and this pass's
+aggregate env-steps/s (``throughput``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from lowdim.experiment import store
+from lowdim.experiment.config import ExperimentConfig
+from lowdim.experiment.grid import Grid, TrainTask, build_grid
+
+LOCKS_DIR = ".locks"
+LOGS_DIR = "logs"
+POLL_S = 0.2
+STAGES = ("train", "evaluate", "robustness")
+
+
+class StageFailed(RuntimeError):
+    """A task failed (training diverged, a simulation blew up); the message names it."""
+
+
+def available_cores() -> int:
+    from lowdim.envs.batch_env import available_cores as cores
+
+    return cores()
+
+
+def parallelism(grid: Grid, jobs: int | None, threads: int | None) -> tuple[int, int]:
+    """``(jobs, threads)``: training runs at once and simulation threads per run.
+
+    Given neither: as many runs as the widest training stage holds (runs from scratch, or the
+    mesh runs that continue them), at most one per core, and the cores split between them."""
+    cores = available_cores()
+    if jobs is None and threads is None:
+        trained = [t for t in grid.train if t.shipped is None]
+        width = max(
+            sum(1 for t in trained if t.init_post is None),
+            sum(1 for t in trained if t.init_post is not None),
+            1,
+        )
+        jobs = min(cores, width)
+    if jobs is None:
+        jobs = max(1, cores // threads)
+    if threads is None:
+        threads = max(1, cores // jobs)
+    return jobs, threads
+
+
+def check_ready(config: ExperimentConfig) -> None:
+    """``ValueError`` before any work when this installation cannot run ``config``."""
+    if config.robustness.disturbances:
+        try:
+            from lowdim.robustness import PAPER_LEVELS, calibrate, failures  # noqa: F401
+        except ImportError as exc:
+            raise ValueError(
+                f"the robustness stage needs lowdim.robustness (calibrate, failures), which "
+                f"this installation cannot import ({exc}); set robustness.disturbances = [] "
+                "to skip the stage"
+            ) from None
+
+
+@dataclass
+class Summary:
+    """What a pass did (the ``--json`` object of ``lowdim reproduce``, less the report)."""
+
+    out: str
+    runs: int
+    runs_trained: int
+    evaluations: int
+    robustness: int
+    wall_s: float
+    env_steps: int
+    stage_wall_s: dict[str, float] = field(default_factory=dict)
+    stage_env_steps: dict[str, int] = field(default_factory=dict)
+    jobs: int = 1
+    threads: int = 1
+
+    @property
+    def env_steps_per_s(self) -> float:
+        return self.env_steps / self.wall_s if self.wall_s > 0 else 0.0
+
+
+class _Display:
+    """The Rich progress display on stderr (a no-op with ``enabled=False``).
+
+    It is refreshed by the scheduler, never by a thread of its own: the robustness and
+    evaluation code may fork worker processes, which must not inherit a thread that holds
+    stderr's lock."""
+
+    def __init__(self, enabled: bool) -> None:
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        from lowdim.commands._common import stderr
+
+        self.enabled = enabled
+        self.progress = Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TextColumn("ETA"),
+            TimeRemainingColumn(),
+            console=stderr,
+            disable=not enabled,
+            auto_refresh=False,
+        )
+        self.runs: dict[Any, Any] = {}
+
+    def __enter__(self) -> _Display:
+        self.progress.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.progress.stop()
+
+    def add(self, description: str, total: float, completed: float = 0) -> Any:
+        return self.progress.add_task(description, total=total, completed=completed)
+
+    def update(self, task: Any, **kwargs: Any) -> None:
+        self.progress.update(task, **kwargs)
+
+    def remove(self, task: Any) -> None:
+        self.progress.remove_task(task)
+
+    def refresh(self) -> None:
+        if self.enabled:
+            self.progress.refresh()
+
+
+def _run_name(task: TrainTask) -> str:
+    return f"{task.env}-{task.post}-seed{task.seed}"
+
+
+def _epochs_done(folder: Path) -> int:
+    """Rows of the run's metrics.csv (cheap: counts lines; the progress display only)."""
+    try:
+        with open(folder / "metrics.csv", "rb") as f:
+            return max(0, sum(1 for _ in f) - 1)
+    except OSError:
+        return 0
+
+
+class _Child:
+    """One training run in a child process (see the module docstring)."""
+
+    def __init__(self, task: TrainTask, out: Path, threads: int) -> None:
+        self.task = task
+        self.folder = task.folder(out)
+        self.log_path = out / LOGS_DIR / f"{_run_name(task)}.log"
+        lock = out / LOCKS_DIR / f"{_run_name(task)}.lock"
+        lock.parent.mkdir(parents=True, exist_ok=True)
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        command = [
+            sys.executable,
+            "-m",
+            "lowdim.experiment.local",
+            str(os.getpid()),
+            str(lock),
+            "train",
+            "--resume",
+            "--out",
+            str(self.folder),
+            "--threads",
+            str(threads),
+            "--no-progress",
+            "--json",
+        ]
+        with open(self.log_path, "ab") as log:
+            # Own process group: a Ctrl-C in the terminal reaches reproduce, which stops the
+            # children itself (in order, so that it can wait for their checkpoints).
+            self.process = subprocess.Popen(
+                command,
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=log,
+                start_new_session=True,
+            )
+
+    def poll(self) -> int | None:
+        return self.process.poll()
+
+    def stop(self) -> None:
+        if self.process.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                self.process.send_signal(signal.SIGTERM)
+
+    def wait(self, timeout: float) -> None:
+        try:
+            self.process.wait(timeout)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                self.process.kill()
+            self.process.wait()
+
+    def failure(self) -> str:
+        try:
+            lines = self.log_path.read_text(errors="replace").strip().splitlines()
+        except OSError:
+            lines = []
+        last = lines[-1] if lines else "(no output)"
+        return (
+            f"training run {self.task.label} failed (exit {self.process.returncode}): {last} "
+            f"(log: {self.log_path})"
+        )
+
+
+def _train_stage(
+    grid: Grid, config: ExperimentConfig, out: Path, jobs: int, threads: int, display: _Display
+) -> tuple[int, int]:
+    """Train every unfinished run; returns (runs trained or installed, env-steps simulated)."""
+    pending = [t for t in grid.train if not t.done(config, out)]
+    finished = {t.key for t in grid.train if t not in pending}
+    trainable = [t for t in grid.train if t.shipped is None]
+    before = {t.key: t.env_steps(out) for t in trainable}
+    total_epochs = sum(t.epochs for t in trainable)
+    done_epochs = sum(min(t.epochs, _epochs_done(t.folder(out))) for t in trainable)
+    overall = display.add("train", total=max(total_epochs, 1), completed=done_epochs)
+    running: dict[Any, tuple[_Child, Any]] = {}
+    count = 0
+    try:
+        while pending or running:
+            for key, (child, bar) in list(running.items()):
+                rc = child.poll()
+                if rc is None:
+                    continue
+                del running[key]
+                display.remove(bar)
+                if rc != 0 or not child.task.done(config, out):
+                    raise StageFailed(child.failure())
+                finished.add(key)
+                count += 1
+            for task in list(pending):
+                if len(running) >= jobs:
+                    break
+                if not all(d in finished for d in task.deps):
+                    continue
+                pending.remove(task)
+                task.prepare(config, out)
+                if task.shipped is not None:
+                    finished.add(task.key)
+                    count += 1
+                    continue
+                bar = display.add(f"  {task.label}", total=task.epochs)
+                running[task.key] = (_Child(task, out, threads), bar)
+            if (
+                pending
+                and not running
+                and not any(all(d in finished for d in t.deps) for t in pending)
+            ):
+                raise StageFailed(f"{pending[0].label} depends on a run that is not in the grid")
+            epochs = 0
+            for t in trainable:
+                if t.key in running:
+                    done = min(t.epochs, _epochs_done(t.folder(out)))
+                    display.update(running[t.key][1], completed=done)
+                    epochs += done
+                elif t.key in finished:
+                    epochs += t.epochs
+            left = len(pending)
+            display.update(
+                overall,
+                completed=epochs,
+                description=f"train: {len(finished)} done, {len(running)} running, {left} left",
+            )
+            display.refresh()
+            if running:
+                time.sleep(POLL_S)
+    finally:
+        # Interrupted or failed: ask every child to checkpoint and stop, and wait for it, so the
+        # store is left as a resumable whole.
+        for child, _ in running.values():
+            child.stop()
+        for child, bar in running.values():
+            child.wait(timeout=60)
+            display.remove(bar)
+    steps = sum(max(0, t.env_steps(out) - before[t.key]) for t in trainable)
+    return count, steps
+
+
+def _task_stage(
+    name: str,
+    tasks: list[Any],
+    config: ExperimentConfig,
+    out: Path,
+    threads: int | None,
+    display: _Display,
+) -> tuple[int, int]:
+    """Run every unfinished evaluation or robustness task here, one at a time."""
+    pending = [t for t in tasks if not t.done(out)]
+    if not tasks:
+        return 0, 0
+    bar = display.add(name, total=max(len(tasks), 1), completed=len(tasks) - len(pending))
+    display.refresh()
+    steps = 0
+    for i, task in enumerate(pending):
+        display.update(bar, description=f"{name}: {task.label}")
+        display.refresh()
+        try:
+            steps += task.run(config, out, threads=threads)
+        except ValueError as exc:  # a simulation that blew up, a damaged policy file
+            raise StageFailed(f"{name} of {task.label} failed: {exc}") from None
+        display.update(bar, completed=len(tasks) - len(pending) + i + 1)
+    display.update(bar, description=name)
+    display.refresh()
+    return len(pending), steps
+
+
+def _manifest(
+    config: ExperimentConfig,
+    out: Path,
+    grid: Grid,
+    wall: dict[str, float],
+    steps: dict[str, int],
+    throughput: dict[str, float],
+    complete: bool,
+) -> dict[str, Any]:
+    previous = store.read_manifest(out) or {}
+    old_wall = previous.get("wall_s") if isinstance(previous.get("wall_s"), dict) else {}
+    old_steps = previous.get("env_steps") if isinstance(previous.get("env_steps"), dict) else {}
+
+    def add(old: dict, new: dict) -> dict:
+        keys = [*STAGES, "total"]
+        return {k: (old.get(k) or 0) + new.get(k, 0) for k in keys}
+
+    calibrations: dict[str, dict[str, Any]] = {}
+    for task in grid.robustness:
+        content = store.read_rows_file(task.path(out))
+        if content is not None and isinstance(content.get("calibration"), dict):
+            calibrations.setdefault(task.env, {})[task.disturbance] = content["calibration"]
+    # Env-steps of training are those the run folders record (the grid's total), so that a
+    # resumed grid reports what it simulated once, not the epochs a kill made it redo.
+    steps_total = dict(add(old_steps, steps))
+    steps_total["train"] = sum(t.env_steps(out) for t in grid.train)
+    steps_total["total"] = sum(steps_total[s] for s in STAGES)
+    return {
+        "lowdim_version": store.lowdim_version(),
+        "config": config.to_dict(),
+        "profile": config.profile.to_dict(),
+        "libraries": store.library_versions(),
+        "cpu": store.cpu_info(),
+        "wall_s": add(old_wall, wall),
+        "env_steps": steps_total,
+        "robustness": calibrations,
+        "complete": complete,
+        "throughput": throughput,
+        "shipped_runs": [str(t.folder(Path("."))) for t in grid.train if t.shipped is not None],
+        "passes": int(previous.get("passes", 0) or 0) + 1,
+    }
+
+
+def run_local(
+    config: ExperimentConfig,
+    out: str | Path,
+    *,
+    jobs: int | None = None,
+    threads: int | None = None,
+    progress: bool = True,
+) -> Summary:
+    """Run the grid of ``config`` into the store ``out`` (claimed and locked here; see
+    :func:`lowdim.experiment.store.claim_store`). SIGINT/SIGTERM (as ``KeyboardInterrupt`` or
+    any exception the caller's handler raises) stops the children after their checkpoint,
+    writes the manifest (``complete`` false) and propagates."""
+    out = Path(out)
+    check_ready(config)
+    grid = build_grid(config)
+    jobs, threads = parallelism(grid, jobs, threads)
+    store.claim_store(out, config.to_dict())
+    lock = store.lock_store(out)
+    started = time.perf_counter()
+    wall = {s: 0.0 for s in STAGES}
+    steps = {s: 0 for s in STAGES}
+    counts = {s: 0 for s in STAGES}
+    complete = False
+    eval_threads = min(available_cores(), jobs * threads)
+    try:
+        with _Display(progress) as display:
+            t0 = time.perf_counter()
+            counts["train"], steps["train"] = _train_stage(
+                grid, config, out, jobs, threads, display
+            )
+            wall["train"] = time.perf_counter() - t0
+            for name, tasks in (("evaluate", grid.evaluations), ("robustness", grid.robustness)):
+                t0 = time.perf_counter()
+                try:
+                    counts[name], steps[name] = _task_stage(
+                        name, tasks, config, out, eval_threads, display
+                    )
+                finally:
+                    wall[name] = time.perf_counter() - t0
+                    store.assemble_results(out)
+            complete = True
+    finally:
+        wall["total"] = time.perf_counter() - started
+        steps["total"] = sum(steps[s] for s in STAGES)
+        throughput = {s: (steps[s] / wall[s] if wall[s] > 0 else 0.0) for s in (*STAGES, "total")}
+        try:
+            store.assemble_results(out)
+            store.write_manifest(
+                out, _manifest(config, out, grid, wall, steps, throughput, complete)
+            )
+        finally:
+            lock.close()
+    return Summary(
+        out=str(out),
+        runs=len(grid.train),
+        runs_trained=counts["train"],
+        evaluations=len(grid.evaluations),
+        robustness=len(grid.robustness),
+        wall_s=wall["total"],
+        env_steps=steps["total"],
+        stage_wall_s={s: wall[s] for s in STAGES},
+        stage_env_steps={s: steps[s] for s in STAGES},
+        jobs=jobs,
+        threads=threads,
+    )
+
+
+# ---------------------------------------------------------------------------- child process
+
+
+def _child_main(argv: list[str]) -> None:
+    """``python -m lowdim.experiment.local PARENT_PID LOCK train ...``: die with the parent
+    (Linux: SIGTERM when it exits, so an orphan checkpoints and stops), hold the run's lock,
+    then run the ``lowdim`` command line."""
+    parent, lock_path, args = int(argv[0]), argv[1], argv[2:]
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        with contextlib.suppress(OSError, AttributeError):
+            libc = ctypes.CDLL("libc.so.6", use_errno=True)
+            libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    if os.getppid() != parent:  # the parent died before the line above took effect
+        sys.exit(128 + signal.SIGTERM)
+    import fcntl
+
+    handle = open(lock_path, "a")  # held open until this process exits: it is the lock
+    fcntl.flock(handle, fcntl.LOCK_EX)  # waits for an orphan of a killed reproduce
+    from lowdim.cli import app
+
+    app(args=args, prog_name="lowdim")
+
+
+if __name__ == "__main__":
+    _child_main(sys.argv[1:])
