@@ -10,10 +10,10 @@ paper's size), so a config names only what it changes. The schema::
     posts = ["identity", "madogram", "variogram", "lower-mesh", "upper-mesh"]
     seeds = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]          # distinct integers >= 0
 
-    profile = "paper"              # or a table: name = "paper" | "authors" plus any switch of
-    # [profile]                    # lowdim.profile.Profile as an override, e.g.
-    # name = "paper"               #   failure = "final-x"  (HalfCheetah cannot fail by
-    # failure = "final-x"          #   termination)
+    [profile]                      # or profile = "paper" | "authors" (a preset, no overrides)
+    name = "paper"                 # plus any switch of lowdim.profile.Profile as an override;
+    failure = "final-x"            # the default: Table 4's rule (HalfCheetah cannot fail by
+                                   # termination)
 
     [ars]                          # lowdim.ars.ARSConfig: step_size, noise, directions, top,
     directions = 50                # rollout_steps, bias, transient; directions defaults to the
@@ -44,6 +44,10 @@ paper's size), so a config names only what it changes. The schema::
     push_rate = 0.2                # pushes: probability per step (the level is the magnitude)
     seed = 0
     paper_levels = true            # also measure at the paper's Table 4 levels
+    max_probes = 12                # the search stops after this many levels
+
+The robustness stage needs a failure rule that can fail every env: HalfCheetah never terminates,
+so with it use ``profile.failure = "final-x"`` (the authors' rule, which Table 4 used).
 
 Dependencies checked here: a mesh post needs its init post in ``posts`` for every env (Hopper's
 mesh runs need ``madogram``), the robustness stage needs each env's baseline post, and mesh
@@ -68,6 +72,11 @@ MESH_POSTS: tuple[str, ...] = ("lower-mesh", "upper-mesh")
 ROBUSTNESS_DISTURBANCES: tuple[str, ...] = ("action", "obs", "push")
 CONFIG_MAX_BYTES = 1 << 20
 """A config file larger than this is not a config (ours are well under 5 kB)."""
+
+
+DEFAULT_PROFILE: dict[str, Any] = {"name": "paper", "failure": "final-x"}
+"""The profile of a config that names none: the paper's, with Table 4's failure rule (the
+authors' final-x; termination cannot fail HalfCheetah), as in the paper preset."""
 
 
 class ConfigError(ValueError):
@@ -102,6 +111,7 @@ class RobustnessSettings:
     push_rate: float = 0.2
     seed: int = 0
     paper_levels: bool = True
+    max_probes: int = 12
 
 
 @dataclass(frozen=True)
@@ -112,7 +122,7 @@ class ExperimentConfig:
     envs: tuple[str, ...] = ("HalfCheetah", "Hopper", "Walker2d")
     posts: tuple[str, ...] = ALL_POSTS
     seeds: tuple[int, ...] = tuple(range(10))
-    profile: Profile = field(default_factory=Profile)
+    profile: Profile = field(default_factory=lambda: Profile(**DEFAULT_PROFILE))
     ars: ARSConfig = field(default_factory=ARSConfig)
     train: TrainSettings = field(default_factory=TrainSettings)
     evaluation: EvaluationSettings = field(default_factory=EvaluationSettings)
@@ -335,7 +345,7 @@ def _parse(data: Any) -> ExperimentConfig:
     top = {f.name for f in fields(ExperimentConfig)}
     data = _check_keys(data, top, "")
     defaults = ExperimentConfig()
-    profile = _parse_profile(data.get("profile", "paper"))
+    profile = _parse_profile(data.get("profile", DEFAULT_PROFILE))
     train = _parse_section(
         TrainSettings,
         data.get("train", {}),
@@ -366,13 +376,14 @@ def _parse(data: Any) -> ExperimentConfig:
         "robustness",
         {
             "disturbances": _parse_disturbances,
-            "target": lambda v, k: _float(v, k, 0.0, 1.0, open_low=True),
+            "target": lambda v, k: _float(v, k, 0.0, 0.999, open_low=True),
             "tolerance": lambda v, k: _float(v, k, 0.0, 1.0, open_low=True),
             "episodes": lambda v, k: _int(v, k, 1),
             "steps": lambda v, k: _int(v, k, 1),
             "push_rate": lambda v, k: _float(v, k, 0.0, 1.0, open_low=True),
             "seed": lambda v, k: _int(v, k, 0),
             "paper_levels": _bool,
+            "max_probes": lambda v, k: _int(v, k, 1),
         },
     )
     config = ExperimentConfig(
@@ -419,6 +430,18 @@ def validate(config: ExperimentConfig) -> ExperimentConfig:
         )
     rb = config.robustness
     if rb.disturbances:
+        try:
+            from lowdim.robustness import can_fail
+        except ImportError:  # reported by the back end's check_ready, before any work
+            can_fail = None
+        for env in config.envs:
+            if can_fail is not None and not can_fail(env, config.profile):
+                raise ConfigError(
+                    f"robustness.disturbances: {env} never terminates, so under the failure "
+                    f"rule {config.profile.failure!r} it cannot fail; set profile.failure = "
+                    '"final-x" (the authors\' rule, which Table 4 used) or '
+                    "robustness.disturbances = []"
+                )
         for env in config.envs:
             base = config.mesh_init_post(env)
             if base not in config.posts:

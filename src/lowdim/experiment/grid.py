@@ -351,38 +351,40 @@ class RobustnessTask:
             self.disturbance,
             target=rb.target,
             tolerance=rb.tolerance,
+            max_probes=rb.max_probes,
             **common,
         )
         paper_level = PAPER_LEVELS.get((self.env, self.disturbance))
         levels = [float(cal.level)]
-        if rb.paper_levels and paper_level is not None:
+        if rb.paper_levels and paper_level is not None and float(paper_level) != levels[0]:
             levels.append(float(paper_level))
-        candidates = [
-            (p, s, pol) for p in self.posts for s, pol in zip(self.seeds, policies(p), strict=True)
-        ]
         rows = []
+        measured = 0
         for level in levels:
-            failed = np.asarray(
-                failures([c[2] for c in candidates], self.env, self.disturbance, level, **common)
-            )
-            for (post, seed, _), row in zip(candidates, failed, strict=True):
-                for episode, value in enumerate(row):
-                    rows.append(
-                        [
-                            self.env,
-                            post,
-                            seed,
-                            episode,
-                            self.disturbance,
-                            level,
-                            "failed",
-                            float(value),
-                        ]
-                    )
+            # One call per post: its seed-k policy runs with seed + k, as the baseline's did in
+            # the calibration, so every post meets the same initial states and noise draws.
+            for post in self.posts:
+                group = baseline if post == self.baseline_post else policies(post)
+                failed = np.asarray(failures(group, self.env, self.disturbance, level, **common))
+                measured += len(group)
+                for seed, row in zip(self.seeds, failed, strict=True):
+                    for episode, value in enumerate(row):
+                        rows.append(
+                            [
+                                self.env,
+                                post,
+                                seed,
+                                episode,
+                                self.disturbance,
+                                level,
+                                "failed",
+                                float(value),
+                            ]
+                        )
         # Each probe and measurement simulates its episodes, and under the final-x rule an
         # undisturbed reference of the same size too.
-        per_group = rb.episodes * rb.steps * (2 if config.profile.failure == "final-x" else 1)
-        env_steps = per_group * (len(cal.probes) * len(baseline) + len(levels) * len(candidates))
+        per_policy = rb.episodes * rb.steps * (2 if config.profile.failure == "final-x" else 1)
+        env_steps = per_policy * (len(cal.probes) * len(baseline) + measured)
         calibration = {
             "level": float(cal.level),
             "baseline_failure_rate": float(cal.failure_rate),

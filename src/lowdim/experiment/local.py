@@ -87,6 +87,18 @@ def check_ready(config: ExperimentConfig) -> None:
                 f"this installation cannot import ({exc}); set robustness.disturbances = [] "
                 "to skip the stage"
             ) from None
+        from lowdim.robustness import check_calibration_options
+
+        rb = config.robustness
+        try:
+            check_calibration_options(
+                target=rb.target,
+                tolerance=rb.tolerance,
+                max_probes=rb.max_probes,
+                push_rate=rb.push_rate,
+            )
+        except ValueError as exc:
+            raise ValueError(f"robustness: {exc}") from None
 
 
 @dataclass

@@ -1,0 +1,215 @@
+"""The experiment config of ``lowdim reproduce``: presets, round trips, and refusals that name
+the key before any work."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from lowdim.cli import app
+from lowdim.experiment.config import (
+    PRESET_NAMES,
+    ConfigError,
+    ExperimentConfig,
+    load_preset,
+    parse_config,
+    preset_text,
+)
+from lowdim.experiment.grid import build_grid
+from lowdim.experiment.local import parallelism
+
+runner = CliRunner()
+
+TINY = """
+envs = ["HalfCheetah"]
+posts = ["identity", "lower-mesh"]
+seeds = [0, 1]
+[ars]
+directions = 2
+top = 1
+rollout_steps = 80
+transient = 20
+[train]
+scratch_epochs = 2
+mesh_epochs = 2
+[evaluation]
+episodes = 2
+steps = 150
+transient = 20
+[robustness]
+disturbances = []
+"""
+
+
+@pytest.mark.parametrize("name", PRESET_NAMES)
+def test_presets_parse_and_round_trip(name):
+    config = load_preset(name)
+    assert parse_config(config.to_toml()) == config
+    assert ExperimentConfig.from_dict(config.to_dict()) == config
+    # Every preset spells out every key, so the shipped file documents the whole schema.
+    raw = tomllib.loads(preset_text(name))
+    full = config.to_dict()
+    assert set(raw) == set(full)
+    for section in ("ars", "train", "evaluation", "robustness"):
+        assert set(raw[section]) == set(full[section]), section
+
+
+def test_paper_preset_is_the_papers_protocol():
+    config = load_preset("paper")
+    assert config.envs == ("HalfCheetah", "Hopper", "Walker2d")
+    assert len(config.posts) == 5 and config.seeds == tuple(range(10))
+    assert (config.train.scratch_epochs, config.train.mesh_epochs) == (750, 250)
+    assert (config.ars.directions, config.ars.top) == (50, 20)
+    assert (config.evaluation.episodes, config.evaluation.steps) == (5, 10_000)
+    assert config.robustness.episodes == 10
+    grid = build_grid(config)
+    assert len(grid.train) == 150
+    hopper = [t for t in grid.train if t.env == "Hopper" and t.post == "lower-mesh"]
+    assert {t.init_post for t in hopper} == {"madogram"}
+
+
+@pytest.mark.parametrize("name", PRESET_NAMES)
+def test_show_config_prints_a_preset_that_parses_back(name):
+    result = runner.invoke(app, ["reproduce", "--show-config", "--preset", name])
+    assert result.exit_code == 0, result.output
+    assert parse_config(result.stdout) == load_preset(name)
+
+
+def test_show_config_of_a_file_resolves_every_key(tmp_path):
+    path = tmp_path / "tiny.toml"
+    path.write_text(TINY)
+    result = runner.invoke(app, ["reproduce", "--show-config", "--config", str(path)])
+    assert result.exit_code == 0, result.output
+    assert "scratch_epochs = 2" in result.stdout and "step_size = 0.02" in result.stdout
+    assert parse_config(result.stdout) == parse_config(TINY)
+
+
+def test_directions_default_to_the_profile():
+    assert parse_config('profile = "authors"').ars.directions == 60
+    assert parse_config("").ars.directions == 50
+    assert parse_config("").profile.failure == "final-x"  # Table 4's rule by default
+    assert parse_config('[profile]\nname = "paper"\nfailure = "final-x"').profile.failure == (
+        "final-x"
+    )
+
+
+BAD = [
+    ("colour = 3", "colour"),
+    ("[ars]\nspeed = 1", "ars.speed"),
+    ("[train]\nepochs = 1", "train.epochs"),
+    ("[evaluation]\nepisode = 1", "evaluation.episode"),
+    ("[robustness]\ntargets = 0.2", "robustness.targets"),
+    ("[profile]\nname = 'paper'\nwobble = true", "wobble"),
+    ('envs = ["Ant"]', "envs"),
+    ('posts = ["identity", "spline"]', "posts"),
+    ("[train]\nscratch_epochs = -1", "train.scratch_epochs"),
+    ("[train]\nmesh_epochs = -5", "train.mesh_epochs"),
+    ("[train]\nscratch_epochs = 'ten'", "train.scratch_epochs"),
+    ("[train]\nshipped_identity = 1", "train.shipped_identity"),
+    ("seeds = [0, 0]", "seeds"),
+    ("seeds = [-1]", "seeds"),
+    ("[ars]\ndirections = 4\ntop = 8", "ars.top"),
+    ("[ars]\nstep_size = 0", "ars.step_size"),
+    ('[robustness]\ndisturbances = ["wind"]', "robustness.disturbances"),
+    ("[evaluation]\nsteps = 100\ntransient = 200", "evaluation.steps"),
+    ('profile = "lazy"', "profile"),
+    # Hopper's mesh runs continue from its madogram policies (paper Table 1 footnote).
+    ('envs = ["Hopper"]\nposts = ["identity", "lower-mesh"]', "madogram"),
+    # Every mesh run continues from a policy of the grid.
+    ('envs = ["Walker2d"]\nposts = ["upper-mesh"]', "identity"),
+    # HalfCheetah never terminates: the paper's termination rule cannot fail it.
+    ('envs = ["HalfCheetah"]\nposts = ["identity"]\nprofile = "paper"', "profile.failure"),
+    ("[ars]\nrollout_steps = 100\ntransient = 200", "ars.rollout_steps"),
+    ("envs = [", "TOML"),
+]
+
+
+@pytest.mark.parametrize(("text", "key"), BAD)
+def test_bad_configs_are_refused_naming_the_key(text, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        parse_config(text)
+
+
+def test_hopper_mesh_runs_with_madogram_are_accepted():
+    text = 'envs = ["Hopper"]\nposts = ["madogram", "lower-mesh"]\n[robustness]\ndisturbances=[]'
+    config = parse_config(text)
+    (mesh,) = [t for t in build_grid(config).train if t.post == "lower-mesh" and t.seed == 0]
+    assert mesh.deps == (("train", "Hopper", "madogram", 0),)
+
+
+@pytest.mark.parametrize(
+    ("text", "key"),
+    [
+        ("[train]\nscratch_epochs = -3", "train.scratch_epochs"),
+        ('envs = ["Hopper"]\nposts = ["identity", "upper-mesh"]', "madogram"),
+        ("[ars]\nunknown_knob = 1", "ars.unknown_knob"),
+    ],
+)
+def test_reproduce_refuses_a_bad_config_before_writing_anything(tmp_path, text, key):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    out = tmp_path / "store"
+    result = runner.invoke(app, ["reproduce", "--config", str(path), "--out", str(out)])
+    assert result.exit_code == 2
+    assert key in result.stderr
+    assert not out.exists()
+
+
+def test_preset_and_config_together_are_refused(tmp_path):
+    path = tmp_path / "tiny.toml"
+    path.write_text(TINY)
+    result = runner.invoke(
+        app, ["reproduce", "--preset", "smoke", "--config", str(path), "--out", str(tmp_path / "o")]
+    )
+    assert result.exit_code == 2 and "not both" in result.stderr
+
+
+def test_shipped_identity_policy_is_installed_not_trained(tmp_path):
+    import json
+
+    from lowdim.experiment.grid import shipped_policy
+
+    base = parse_config(TINY).to_dict()
+    config = ExperimentConfig.from_dict(
+        {**base, "seeds": [0, 99], "train": {**base["train"], "shipped_identity": True}}
+    )
+    grid = build_grid(config)
+    identity = {t.seed: t for t in grid.train if t.post == "identity"}
+    assert identity[0].shipped == shipped_policy("HalfCheetah", 0)
+    assert identity[99].shipped is None  # no shipped file: trained normally
+    identity[0].prepare(config, tmp_path)
+    folder = identity[0].folder(tmp_path)
+    assert (folder / "policy.npz").read_bytes() == identity[0].shipped.read_bytes()
+    saved = json.loads((folder / "config.json").read_text())
+    assert "lowdim train --env HalfCheetah" in saved["shipped"]["command"]
+    assert saved["epochs"] == 100 and saved["ars"]["directions"] == 50
+    assert identity[0].done(config, tmp_path)
+    # The authors' profile trains differently: the paper-profile policy does not stand in.
+    authors = ExperimentConfig.from_dict({**config.to_dict(), "profile": "authors"})
+    assert all(t.shipped is None for t in build_grid(authors).train)
+
+
+def test_parallelism_fills_the_cores(monkeypatch):
+    import lowdim.experiment.local as local
+
+    monkeypatch.setattr(local, "available_cores", lambda: 8)
+    grid = build_grid(parse_config(TINY))  # 2 runs from scratch, then 2 mesh runs
+    assert parallelism(grid, None, None) == (2, 4)
+    assert parallelism(grid, None, 1) == (8, 1)
+    assert parallelism(grid, 3, None) == (3, 2)
+    monkeypatch.setattr(local, "available_cores", lambda: 2)
+    assert parallelism(build_grid(load_preset("paper")), None, None) == (2, 1)
+
+
+def test_config_file_errors_name_the_file(tmp_path):
+    from lowdim.experiment.config import load_config
+
+    with pytest.raises(ConfigError, match="is not a file"):
+        load_config(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_bytes(b"\xff\xfe")
+    with pytest.raises(ConfigError, match=str(Path(bad).name)):
+        load_config(bad)
