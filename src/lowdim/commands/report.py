@@ -1,1 +1,58 @@
-"""lowdim report (issue 9; being written)."""
+"""``lowdim report DIR``: the paper's tables and figures from a reproduce's results store.
+
+Reads only ``DIR/manifest.json``, ``DIR/results.csv`` and the run/evaluation folders next to
+them (nothing is trained or evaluated again) and writes ``DIR/report/`` (index.md, a CSV per
+table, PNG figures): see :mod:`lowdim.report`. A folder that is not a store, or a damaged
+store, is refused in one line (exit 2) before anything is written.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from lowdim.commands._common import app, emit, fail
+
+
+@app.command()
+def report(
+    directory: Path = typer.Argument(
+        ..., metavar="DIR", help="The --out folder of a lowdim reproduce (its results store)."
+    ),
+    no_render: bool = typer.Option(
+        False,
+        "--no-render",
+        help="Skip the rendered rollout overlay (needs a headless OpenGL: MUJOCO_GL=egl or "
+        "osmesa). Without this flag the report renders when it can and says so when it cannot.",
+    ),
+    as_json: bool = typer.Option(
+        False, "--json", help="Print one JSON object: index, tables, figures, rendered."
+    ),
+) -> None:
+    """Write DIR/report/index.md: Tables 1-4 in the paper's layout (with the paper's numbers,
+    seed bootstrap intervals and tests against the baseline), CSVs and figures."""
+    from lowdim._io import WriteError
+    from lowdim.report import StoreError, build_report
+
+    try:
+        result = build_report(directory, render=False if no_render else None)
+    except (StoreError, WriteError) as exc:
+        fail(str(exc))
+    summary = {
+        "index": str(result.index),
+        "tables": [str(p) for p in result.tables],
+        "figures": [str(p) for p in result.figures],
+        "rendered": result.rendered,
+        "render_note": result.render_note,
+        "notes": result.notes,
+    }
+    if as_json:
+        emit(summary, as_json=True)
+        return
+    typer.echo(f"report: {result.index}")
+    typer.echo(f"tables: {', '.join(p.name for p in result.tables)}")
+    typer.echo(f"figures: {', '.join(p.name for p in result.figures) or 'none'}")
+    typer.echo(result.render_note)
+    for note in result.notes:
+        typer.echo(f"note: {note}", err=True)

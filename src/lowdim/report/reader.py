@@ -1,0 +1,297 @@
+"""Reading a results store (``lowdim reproduce --out DIR``) for the report, as untrusted input.
+
+The store's layout is :mod:`lowdim.experiment.store`. The report reads nothing else, so what
+it prints is exactly what the store holds. A store can be damaged (a disk filled up, someone
+edited the CSV) or hostile (a file handed over by someone else), so everything is checked
+before it is used and any defect is a :class:`StoreError` whose one-line message names the file,
+the row or key, and what to do:
+
+- ``manifest.json`` and ``results.csv`` must both be regular files, not larger than
+  :data:`MAX_MANIFEST_BYTES` / :data:`MAX_RESULTS_BYTES` (checked before reading);
+- ``results.csv`` must have exactly the columns :data:`~lowdim.experiment.store.RESULT_COLUMNS`,
+  numbers where numbers belong (finite), and only the known environments, post-processors,
+  disturbances and metrics (so no text from the file reaches the Markdown unchecked);
+- the manifest must be a JSON object; its fields are read defensively (a missing or mistyped
+  field is reported as unknown, not trusted).
+
+Run folders and mesh curves are optional extras for the figures: a missing or damaged one is
+left out of its figure with a note, never a failure of the whole report.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from lowdim.experiment.store import (
+    DISTURBANCES,
+    EVALS_DIR,
+    MANIFEST_NAME,
+    MESH_CURVES_NAME,
+    METRICS,
+    RESULT_COLUMNS,
+    RESULTS_NAME,
+    RUNS_DIR,
+)
+
+MAX_RESULTS_BYTES = 512 * 2**20
+"""Largest results.csv read. The paper's whole grid (3 tasks x 5 posts x 10 seeds, evaluation
+and robustness) is some tens of MB; a file past this is not a reproduce store's."""
+MAX_MANIFEST_BYTES = 16 * 2**20
+MAX_METRICS_BYTES = 64 * 2**20
+
+POSTS = ("identity", "madogram", "variogram", "lower-mesh", "upper-mesh")
+"""Post-processors in the order the report lists them (lowdim.postprocess's names)."""
+ENV_PATTERN = re.compile(r"^(HalfCheetah|Hopper|Walker2d)(-v[45])?$")
+"""Environment names a store may hold (lowdim.envs.specs accepts these)."""
+
+_INT_COLUMNS = ("seed", "episode")
+_FLOAT_COLUMNS = ("level", "value")
+_TEXT_CHOICES = {
+    "post": POSTS,
+    "disturbance": DISTURBANCES,
+    "metric": METRICS,
+}
+
+
+class StoreError(ValueError):
+    """The folder is not a results store, or the store is damaged; the message says which."""
+
+
+@dataclass
+class Store:
+    """A checked results store: its folder, manifest and results table."""
+
+    root: Path
+    manifest: dict[str, Any]
+    results: pd.DataFrame  # RESULT_COLUMNS; seed/episode int64, level/value float64
+    notes: list[str] = field(default_factory=list)  # what was left out, and why
+
+    @property
+    def envs(self) -> list[str]:
+        """Environments in the order they first appear in results.csv."""
+        return list(dict.fromkeys(self.results["env"]))
+
+    def posts(self, env: str) -> list[str]:
+        """The post-processors present for ``env``, in :data:`POSTS` order."""
+        present = set(self.results.loc[self.results["env"] == env, "post"])
+        return [p for p in POSTS if p in present]
+
+    def robustness(self) -> dict[str, dict[str, dict[str, Any]]]:
+        """The manifest's calibrations, ``env -> disturbance -> dict`` (only well-formed ones)."""
+        raw = self.manifest.get("robustness")
+        out: dict[str, dict[str, dict[str, Any]]] = {}
+        if not isinstance(raw, dict):
+            return out
+        for env, by_dist in raw.items():
+            if not isinstance(by_dist, dict):
+                continue
+            for dist, cal in by_dist.items():
+                if isinstance(cal, dict) and _finite_number(cal.get("level")):
+                    out.setdefault(str(env), {})[str(dist)] = cal
+        return out
+
+
+def is_store(root: Path) -> bool:
+    """Does ``root`` look like a results store (both files present)?"""
+    return (root / MANIFEST_NAME).is_file() and (root / RESULTS_NAME).is_file()
+
+
+def load_store(root: str | Path) -> Store:
+    """Read and check the store at ``root``; raises :class:`StoreError`."""
+    root = Path(root)
+    if not root.is_dir():
+        raise StoreError(
+            f"{str(root)!r} is not a folder; give the --out folder of a lowdim reproduce"
+        )
+    missing = [n for n in (MANIFEST_NAME, RESULTS_NAME) if not (root / n).is_file()]
+    if missing:
+        raise StoreError(
+            f"{str(root)!r} is not a reproduce store (no {' or '.join(missing)}); give the --out "
+            f"folder of a lowdim reproduce, or run lowdim reproduce --out {str(root)!r} first"
+        )
+    try:
+        manifest = read_manifest(root / MANIFEST_NAME)
+        results = read_results(root / RESULTS_NAME)
+    except OSError as exc:  # permissions, a file vanishing under us
+        raise StoreError(f"cannot read the store {str(root)!r}: {exc.strerror or exc}") from None
+    return Store(root=root, manifest=manifest, results=results)
+
+
+def _check_size(path: Path, limit: int) -> None:
+    size = path.stat().st_size
+    if size > limit:
+        raise StoreError(
+            f"{str(path)!r} is {size / 2**20:.0f} MiB, more than a reproduce store's "
+            f"{limit / 2**20:.0f} MiB at most; it is not a results file lowdim wrote"
+        )
+
+
+def read_manifest(path: Path) -> dict[str, Any]:
+    """``manifest.json`` as a dict (a JSON object), size-checked before reading."""
+    _check_size(path, MAX_MANIFEST_BYTES)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise StoreError(
+            f"{str(path)!r} is not valid JSON ({type(exc).__name__}); the store is damaged: "
+            "run lowdim reproduce again with the same --out to rewrite it"
+        ) from None
+    if not isinstance(data, dict):
+        raise StoreError(f"{str(path)!r} holds a JSON {type(data).__name__}, not an object")
+    return data
+
+
+def read_results(path: Path) -> pd.DataFrame:
+    """``results.csv`` as a checked DataFrame (module docstring lists the checks)."""
+    _check_size(path, MAX_RESULTS_BYTES)
+    where = str(path)
+    try:
+        with path.open(newline="", encoding="utf-8") as f:
+            header = next(csv.reader(f), [])
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise StoreError(f"cannot read {where!r}: {exc}") from None
+    if tuple(header) != RESULT_COLUMNS:
+        shown = ",".join(header)[:120]
+        raise StoreError(
+            f"{where!r} has columns {shown!r}, not {','.join(RESULT_COLUMNS)!r}; "
+            "it is not a results.csv of lowdim reproduce"
+        )
+    try:
+        # Everything as text first: pandas' own type guessing would turn a damaged number into
+        # an object column silently; the conversions below say which row is wrong.
+        table = pd.read_csv(path, dtype=str, keep_default_na=False, na_filter=False, engine="c")
+    except (ValueError, pd.errors.ParserError, UnicodeDecodeError, OSError) as exc:
+        message = " ".join(str(exc).split())[:160]
+        raise StoreError(f"{where!r} is not a well-formed CSV: {message}") from None
+    if list(table.columns) != list(RESULT_COLUMNS):
+        raise StoreError(f"{where!r} has a damaged header (duplicate or blank columns)")
+    if table.empty:
+        raise StoreError(f"{where!r} has no rows: the reproduce did not evaluate anything yet")
+
+    bad_env = ~table["env"].str.fullmatch(ENV_PATTERN)
+    _refuse_rows(where, table, bad_env, "env", "HalfCheetah, Hopper or Walker2d (-v5/-v4)")
+    for column, choices in _TEXT_CHOICES.items():
+        _refuse_rows(where, table, ~table[column].isin(choices), column, ", ".join(choices))
+    for column in _INT_COLUMNS:
+        numbers = pd.to_numeric(table[column], errors="coerce")
+        bad = numbers.isna() | (numbers < 0) | (numbers != np.floor(numbers))
+        _refuse_rows(where, table, bad, column, "a whole number >= 0")
+        table[column] = numbers.astype(np.int64)
+    for column in _FLOAT_COLUMNS:
+        numbers = pd.to_numeric(table[column], errors="coerce")
+        bad = ~np.isfinite(numbers.to_numpy(dtype=np.float64, na_value=np.nan))
+        _refuse_rows(where, table, pd.Series(bad, index=table.index), column, "a finite number")
+        table[column] = numbers.astype(np.float64)
+    failed = table["metric"] == "failed"
+    _refuse_rows(
+        where, table, failed & ~table["value"].isin([0.0, 1.0]), "value", "0 or 1 for 'failed'"
+    )
+    return table
+
+
+def _refuse_rows(where: str, table: pd.DataFrame, bad: pd.Series, column: str, want: str) -> None:
+    if not bool(bad.any()):
+        return
+    first = int(np.flatnonzero(bad.to_numpy())[0])
+    value = str(table[column].iloc[first])
+    shown = value if len(value) <= 40 else value[:40] + "..."
+    raise StoreError(
+        f"{where!r} row {first + 2} (and {int(bad.sum()) - 1} more): {column} is {shown!r}, "
+        f"expected {want}; the store is damaged: run lowdim reproduce again with the same --out"
+    )
+
+
+def _finite_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def read_metrics(run: Path) -> pd.DataFrame | None:
+    """A run folder's ``metrics.csv`` (epoch and the numeric columns), or None when absent or
+    unreadable (the learning-curve figure then leaves that run out)."""
+    path = run / "metrics.csv"
+    try:
+        if not path.is_file() or path.stat().st_size > MAX_METRICS_BYTES:
+            return None
+        table = pd.read_csv(path)
+    except (OSError, ValueError, pd.errors.ParserError, UnicodeDecodeError):
+        return None
+    if "epoch" not in table.columns:
+        return None
+    numeric = table.apply(pd.to_numeric, errors="coerce")
+    return numeric.dropna(subset=["epoch"])
+
+
+def run_init(run: Path) -> str | None:
+    """The ``init`` of a run's ``config.json`` (the policy it continued from), or None."""
+    try:
+        path = run / "config.json"
+        if not path.is_file() or path.stat().st_size > MAX_MANIFEST_BYTES:
+            return None
+        init = json.loads(path.read_text(encoding="utf-8")).get("init")
+    except (OSError, ValueError, AttributeError, RecursionError):
+        return None
+    return init if isinstance(init, str) and init else None
+
+
+def run_folders(store: Store) -> dict[tuple[str, str, int], Path]:
+    """``(env, post, seed) -> runs/<env>/<post>/seed<k>`` for every folder that exists."""
+    out: dict[tuple[str, str, int], Path] = {}
+    base = store.root / RUNS_DIR
+    if not base.is_dir():
+        return out
+    for env_dir in sorted(base.iterdir()):
+        if not (env_dir.is_dir() and ENV_PATTERN.fullmatch(env_dir.name)):
+            continue
+        for post_dir in sorted(env_dir.iterdir()):
+            if not (post_dir.is_dir() and post_dir.name in POSTS):
+                continue
+            for seed_dir in sorted(post_dir.iterdir()):
+                match = re.fullmatch(r"seed(\d{1,9})", seed_dir.name)
+                if match and seed_dir.is_dir():
+                    out[(env_dir.name, post_dir.name, int(match.group(1)))] = seed_dir
+    return out
+
+
+@dataclass(frozen=True)
+class MeshCurves:
+    """One evaluation's saved mesh curves: ``box_sizes (n,)``, ``mesh_sizes (episodes, n)``."""
+
+    box_sizes: np.ndarray
+    mesh_sizes: np.ndarray
+    n_states: int | None  # the trajectory length, when the file says
+
+
+def read_mesh_curves(store: Store, env: str, post: str, seed: int) -> MeshCurves | None:
+    """``evals/<env>/<post>/seed<k>/mesh_curves.npz`` checked (read without unpickling), or
+    None when absent or malformed."""
+    from lowdim._npz import NpzLimits, read_npz
+
+    path = store.root / EVALS_DIR / env / post / f"seed{seed}" / MESH_CURVES_NAME
+    if not path.is_file():
+        return None
+    try:
+        data = read_npz(path, NpzLimits(max_elements=10**7, max_member_bytes=128 * 2**20))
+        box = np.asarray(data["box_sizes"], dtype=np.float64)
+        sizes = np.asarray(data["mesh_sizes"], dtype=np.float64)
+        n_states = int(data["n_states"]) if "n_states" in data else None
+    except (ValueError, KeyError, TypeError, OverflowError) as exc:
+        store.notes.append(f"{path.relative_to(store.root)} left out: {exc}")
+        return None
+    if sizes.ndim == 1:
+        sizes = sizes[None, :]
+    if box.ndim != 1 or sizes.ndim != 2 or sizes.shape[1] != box.shape[0] or box.size < 2:
+        store.notes.append(
+            f"{path.relative_to(store.root)} left out: box_sizes {box.shape} and mesh_sizes "
+            f"{sizes.shape} do not match (expected (n,) and (episodes, n))"
+        )
+        return None
+    return MeshCurves(box, sizes, n_states)

@@ -1,0 +1,464 @@
+"""The paper's Tables 1-4 from ``results.csv``: one long DataFrame per table, then Markdown.
+
+Every table is built the same way (pandas does the grouping): select the rows of one
+disturbance (and level), group by ``(env, post, metric)``, summarise each group with
+:func:`lowdim.report.stats.cell_stats`, compare each post-processor's per-seed means with the
+task's baseline (:func:`~lowdim.report.stats.compare`) and put the paper's number beside it
+(:mod:`lowdim.report.paper_numbers`). The long frame is what goes to CSV (one row per cell,
+every number the Markdown shows and more); the Markdown has two parts per table: the paper's
+layout (``ours (paper ...)`` per cell) and a statistics block (per-seed means, the seed
+bootstrap interval and the test against the baseline).
+
+- Table 1 (``tab:mesh``, noiseless) and Table 2 (the same under the ``table2`` noise): lower
+  and upper mesh dimension and return of each task's baseline and the mesh post-processors.
+  The baseline is identity, and madogram on Hopper (the paper's footnote).
+- Table 3 (``tab:dims``): variogram, madogram, lower mesh dimension and return of identity and
+  the variational post-processors, against identity.
+- Table 4 (``tab:robust``): failure rates under action noise, observation noise and pushes at
+  the level the manifest's robustness study calibrated (baseline near 20% failures), and at
+  the paper's level where the store has it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from lowdim.report import paper_numbers as paper
+from lowdim.report.reader import POSTS, Store
+from lowdim.report.stats import CellStats, Comparison, cell_stats, compare, format_p
+
+METRIC_LABELS = {
+    "lower": "Lower mesh dim.",
+    "upper": "Upper mesh dim.",
+    "return": "Return",
+    "variogram": "Variogram",
+    "madogram": "Madogram",
+    "failed": "Failure rate",
+}
+DISTURBANCE_LABELS = {
+    "action": "action noise std",
+    "obs": "observation noise std",
+    "push": "push magnitude",
+}
+MESH_POSTS = ("lower-mesh", "upper-mesh")
+VARIATION_POSTS = ("variogram", "madogram")
+ROBUSTNESS_DISTURBANCES = ("action", "obs", "push")
+
+CSV_COLUMNS = [
+    "table",
+    "env",
+    "post",
+    "baseline",
+    "metric",
+    "disturbance",
+    "level",
+    "level_kind",
+    "n_seeds",
+    "n_values",
+    "mean",
+    "std",
+    "ci_low",
+    "ci_high",
+    "ci_note",
+    "seeds",
+    "per_seed",
+    "p_value",
+    "t_statistic",
+    "diff_vs_baseline",
+    "test_note",
+    "paper_mean",
+    "paper_std",
+    "paper_level",
+]
+
+
+@dataclass
+class Table:
+    """One report table: its long frame (the CSV) and its Markdown."""
+
+    key: str  # file stem: table1, table2, ...
+    title: str
+    frame: pd.DataFrame  # CSV_COLUMNS
+    markdown: str
+
+
+def baseline_post(env: str, posts: Sequence[str]) -> str:
+    """The post-processor ``env``'s mesh post-processors are compared with (paper Table 1):
+    identity, Hopper madogram; the first present one when that one is missing."""
+    wanted = paper.BASELINE_POST.get(paper.task_of(env), "identity")
+    if wanted in posts:
+        return wanted
+    return "identity" if "identity" in posts else posts[0]
+
+
+def fmt_value(metric: str, value: float | None) -> str:
+    """Returns as whole numbers, dimensions and rates with two decimals (as the paper)."""
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "n/a"
+    return f"{value:.0f}" if metric == "return" else f"{value:.2f}"
+
+
+def fmt_cell(metric: str, mean: float, std: float | None) -> str:
+    if std is None or (isinstance(std, float) and math.isnan(std)):
+        return fmt_value(metric, mean)
+    return f"{fmt_value(metric, mean)} ± {fmt_value(metric, std)}"
+
+
+def fmt_ci(metric: str, cell: CellStats) -> str:
+    if cell.ci_low is None or cell.ci_high is None:
+        return cell.ci_note
+    return f"[{fmt_value(metric, cell.ci_low)}, {fmt_value(metric, cell.ci_high)}]"
+
+
+def _row(
+    table: str,
+    env: str,
+    post: str,
+    base: str,
+    metric: str,
+    disturbance: str,
+    level: float | None,
+    level_kind: str,
+    cell: CellStats,
+    test: Comparison | None,
+    paper_cell: paper.Cell | None,
+    paper_level: float | None = None,
+) -> dict[str, object]:
+    return {
+        "table": table,
+        "env": env,
+        "post": post,
+        "baseline": base,
+        "metric": metric,
+        "disturbance": disturbance,
+        "level": level,
+        "level_kind": level_kind,
+        "n_seeds": len(cell.seeds),
+        "n_values": cell.n_values,
+        "mean": cell.mean,
+        "std": cell.std,
+        "ci_low": cell.ci_low,
+        "ci_high": cell.ci_high,
+        "ci_note": cell.ci_note,
+        "seeds": " ".join(str(s) for s in cell.seeds),
+        "per_seed": " ".join(repr(v) for v in cell.per_seed),
+        "p_value": None if test is None else test.p_value,
+        "t_statistic": None if test is None else test.statistic,
+        "diff_vs_baseline": None if test is None else test.difference,
+        "test_note": "baseline" if test is None else test.note,
+        "paper_mean": None if paper_cell is None else paper_cell[0],
+        "paper_std": None if paper_cell is None else paper_cell[1],
+        "paper_level": paper_level,
+    }
+
+
+def _cells(rows: pd.DataFrame, metrics: Sequence[str]) -> dict[tuple[str, str, str], CellStats]:
+    """``(env, post, metric) -> CellStats`` of ``rows`` (pandas groupby, one group per cell)."""
+    rows = rows[rows["metric"].isin(metrics)]
+    return {
+        (str(env), str(post), str(metric)): cell_stats(group[["seed", "value"]])
+        for (env, post, metric), group in rows.groupby(["env", "post", "metric"], sort=False)
+    }
+
+
+def _dims_table(
+    store: Store,
+    key: str,
+    title: str,
+    disturbance: str,
+    metrics: Sequence[str],
+    paper_table: paper.PaperTable,
+    choose_posts: Callable[[str, list[str]], tuple[str, list[str]]],
+) -> Table:
+    """Tables 1-3: per task, a baseline and the posts ``choose_posts`` picks, over ``metrics``."""
+    rows = store.results[store.results["disturbance"] == disturbance]
+    cells = _cells(rows, metrics)
+    records: list[dict[str, object]] = []
+    layout: list[tuple[str, str, str]] = []  # (env, post, baseline) in display order
+    for env in store.envs:
+        present = [p for p in POSTS if any((env, p, m) in cells for m in metrics)]
+        if not present:
+            continue
+        base, posts = choose_posts(env, present)
+        if base not in present:
+            continue
+        # one level per disturbance here (none: 0; table2: the action std)
+        level = float(rows.loc[rows["env"] == env, "level"].iloc[0])
+        for post in [base] + [p for p in posts if p != base and p in present]:
+            layout.append((env, post, base))
+            for metric in metrics:
+                cell = cells.get((env, post, metric))
+                if cell is None:
+                    continue
+                base_cell = cells.get((env, base, metric))
+                test = None if post == base or base_cell is None else compare(base_cell, cell)
+                records.append(
+                    _row(
+                        key,
+                        env,
+                        post,
+                        base,
+                        metric,
+                        disturbance,
+                        level,
+                        "",
+                        cell,
+                        test,
+                        paper.paper_cell(paper_table, env, post, metric),
+                    )
+                )
+    frame = pd.DataFrame.from_records(records, columns=CSV_COLUMNS)
+    return Table(key, title, frame, _dims_markdown(title, frame, layout, metrics))
+
+
+def _dims_markdown(
+    title: str,
+    frame: pd.DataFrame,
+    layout: list[tuple[str, str, str]],
+    metrics: Sequence[str],
+) -> str:
+    if frame.empty:
+        return f"### {title}\n\nNo rows for this table in results.csv.\n"
+    by_cell = {(r.env, r.post, r.metric): r for r in frame.itertuples(index=False)}
+    lines = [f"### {title}", ""]
+    head = ["Environment", "Post-processor"] + [METRIC_LABELS[m] for m in metrics]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for env, post, base in layout:
+        cells = []
+        for metric in metrics:
+            r = by_cell.get((env, post, metric))
+            if r is None:
+                cells.append("")
+                continue
+            ours = fmt_cell(metric, r.mean, r.std)
+            theirs = (
+                "paper -"
+                if _missing(r.paper_mean)
+                else "paper " + fmt_cell(metric, r.paper_mean, _none(r.paper_std))
+            )
+            cells.append(f"{ours} ({theirs})")
+        label = f"{post} (baseline)" if post == base else post
+        lines.append(f"| {env} | {label} | " + " | ".join(cells) + " |")
+    lines += ["", "Statistics over seeds (the unit of replication):", ""]
+    head = ["Environment", "Post-processor", "Metric", "Per-seed means", "95% CI", "vs baseline"]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for env, post, base in layout:
+        for metric in metrics:
+            r = by_cell.get((env, post, metric))
+            if r is None:
+                continue
+            lines.append(
+                f"| {env} | {post} | {METRIC_LABELS[metric]} | {_per_seed_text(metric, r)} | "
+                f"{_ci_text(metric, r)} | {_test_text(metric, r, base)} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def _missing(value: object) -> bool:
+    return value is None or (isinstance(value, float) and math.isnan(value))
+
+
+def _none(value: object) -> float | None:
+    return None if _missing(value) else float(value)  # type: ignore[arg-type]
+
+
+def _per_seed_text(metric: str, r: object) -> str:
+    seeds = str(r.seeds).split()  # type: ignore[attr-defined]
+    values = [float(v) for v in str(r.per_seed).split()]  # type: ignore[attr-defined]
+    return ", ".join(f"s{s}: {fmt_value(metric, v)}" for s, v in zip(seeds, values, strict=True))
+
+
+def _ci_text(metric: str, r: object) -> str:
+    low, high = _none(r.ci_low), _none(r.ci_high)  # type: ignore[attr-defined]
+    if low is None or high is None:
+        return str(r.ci_note)  # type: ignore[attr-defined]
+    return f"[{fmt_value(metric, low)}, {fmt_value(metric, high)}]"
+
+
+def _test_text(metric: str, r: object, base: str) -> str:
+    if r.post == base:  # type: ignore[attr-defined]
+        return "(baseline)"
+    diff = _none(r.diff_vs_baseline)  # type: ignore[attr-defined]
+    sign = "+" if diff is not None and diff >= 0 else ""
+    shown = "" if diff is None else f"{sign}{fmt_value(metric, diff)}, "
+    return shown + format_p(_none(r.p_value), str(r.test_note))  # type: ignore[attr-defined]
+
+
+def table1(store: Store) -> Table:
+    return _dims_table(
+        store,
+        "table1",
+        "Table 1: mesh dimensions and returns after training (noiseless)",
+        "none",
+        ("lower", "upper", "return"),
+        paper.TABLE1,
+        lambda env, present: (baseline_post(env, present), list(MESH_POSTS)),
+    )
+
+
+def table2(store: Store) -> Table:
+    return _dims_table(
+        store,
+        "table2",
+        "Table 2: mesh dimensions and returns under noise (action std 0.01, observation std 0.001)",
+        "table2",
+        ("lower", "upper", "return"),
+        paper.TABLE2,
+        lambda env, present: (baseline_post(env, present), list(MESH_POSTS)),
+    )
+
+
+def table3(store: Store) -> Table:
+    return _dims_table(
+        store,
+        "table3",
+        "Table 3: variation dimensions, lower mesh dimension and return (noiseless)",
+        "none",
+        ("variogram", "madogram", "lower", "return"),
+        paper.TABLE3,
+        lambda env, present: ("identity", list(VARIATION_POSTS)),
+    )
+
+
+def _levels(store: Store, env: str, disturbance: str) -> list[tuple[str, float]]:
+    """``(kind, level)`` rows of Table 4 for one task and disturbance: the manifest's
+    calibrated level, then the paper's; every level in the store when neither is known."""
+    rows = store.results
+    rows = rows[(rows["env"] == env) & (rows["disturbance"] == disturbance)]
+    present = np.unique(rows["level"].to_numpy())
+    cal = store.robustness().get(env, {}).get(disturbance)
+    wanted: list[tuple[str, float]] = []
+    if cal is not None:
+        wanted.append(("calibrated", float(cal["level"])))
+    paper_level = None
+    if cal is not None and isinstance(cal.get("paper_level"), int | float):
+        paper_level = float(cal["paper_level"])
+    if paper_level is None:
+        paper_level = paper.paper_level(env, disturbance)
+    if paper_level is not None:
+        wanted.append(("paper", paper_level))
+    found = [
+        (k, float(present[np.isclose(present, v)][0]))
+        for k, v in wanted
+        if np.isclose(present, v).any()
+    ]
+    if cal is None and not found:
+        found = [("measured", float(v)) for v in present]
+    # one row per level: a calibrated level equal to the paper's is listed once
+    unique: list[tuple[str, float]] = []
+    for kind, level in found:
+        if not any(np.isclose(level, u) for _, u in unique):
+            unique.append((kind, level))
+    return unique
+
+
+def table4(store: Store) -> Table:
+    key, title = "table4", "Table 4: failure rates under noise and pushes"
+    rows = store.results[
+        store.results["disturbance"].isin(ROBUSTNESS_DISTURBANCES)
+        & (store.results["metric"] == "failed")
+    ]
+    records: list[dict[str, object]] = []
+    for env in store.envs:
+        for disturbance in ROBUSTNESS_DISTURBANCES:
+            cal = store.robustness().get(env, {}).get(disturbance, {})
+            for kind, level in _levels(store, env, disturbance):
+                at = rows[
+                    (rows["env"] == env)
+                    & (rows["disturbance"] == disturbance)
+                    & np.isclose(rows["level"], level)
+                ]
+                if at.empty:
+                    continue
+                cells = _cells(at, ("failed",))
+                present = [p for p in POSTS if (env, p, "failed") in cells]
+                base = str(cal.get("baseline_post", "")) or baseline_post(env, present)
+                if base not in present:
+                    base = baseline_post(env, present)
+                for post in [base] + [p for p in present if p != base]:
+                    cell = cells[(env, post, "failed")]
+                    test = None if post == base else compare(cells[(env, base, "failed")], cell)
+                    rate = paper.paper_failure_rate(env, disturbance, post, base)
+                    records.append(
+                        _row(
+                            key,
+                            env,
+                            post,
+                            base,
+                            "failed",
+                            disturbance,
+                            level,
+                            kind,
+                            cell,
+                            test,
+                            None if rate is None else (rate, None),
+                            paper.paper_level(env, disturbance),
+                        )
+                    )
+    frame = pd.DataFrame.from_records(records, columns=CSV_COLUMNS)
+    return Table(key, title, frame, _robust_markdown(title, frame, store))
+
+
+def _robust_markdown(title: str, frame: pd.DataFrame, store: Store) -> str:
+    lines = [f"### {title}", ""]
+    if frame.empty:
+        return "\n".join(lines) + "No robustness rows (action/obs/push) in results.csv.\n"
+    lines.append(
+        "Failure rate ± std over seeds x rollouts; the 95% CI is over per-seed rates; the test "
+        "compares per-seed rates with the baseline's. *calibrated*: the level where the baseline "
+        "failed about 20% of the time in this store's robustness study; *paper*: the paper's "
+        "level. The paper's number is its own failure rate at its own (calibrated) level."
+    )
+    lines.append("")
+    head = [
+        "Environment",
+        "Disturbance",
+        "Level",
+        "Post-processor",
+        "Failure rate",
+        "Per-seed rates",
+        "95% CI",
+        "vs baseline",
+        "Paper",
+    ]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in frame.itertuples(index=False):
+        level = f"{r.level:g} ({r.level_kind})"
+        paper_text = "-"
+        if not _missing(r.paper_mean):
+            paper_text = f"{r.paper_mean:.2f} at {r.paper_level:g}"
+            if r.disturbance == "push":
+                paper_text += " (rate 0.2)"
+        post = f"{r.post} (baseline)" if r.post == r.baseline else r.post
+        lines.append(
+            f"| {r.env} | {DISTURBANCE_LABELS[r.disturbance]} | {level} | {post} | "
+            f"{fmt_cell('failed', r.mean, r.std)} | {_per_seed_text('failed', r)} | "
+            f"{_ci_text('failed', r)} | {_test_text('failed', r, r.baseline)} | {paper_text} |"
+        )
+    cal_lines = []
+    for env, by_dist in store.robustness().items():
+        for dist, cal in by_dist.items():
+            probes = cal.get("probes")
+            n_probes = len(probes) if isinstance(probes, list) else "?"
+            rate = cal.get("baseline_failure_rate")
+            rate_text = f"{rate:.2f}" if isinstance(rate, int | float) else "?"
+            conv = cal.get("converged")
+            cal_lines.append(
+                f"- {env}, {dist}: level {float(cal['level']):g}, baseline "
+                f"({cal.get('baseline_post', '?')}) failure rate {rate_text} after {n_probes} "
+                f"probes (target {cal.get('target', '?')} ± {cal.get('tolerance', '?')}"
+                f"{'' if conv is not False else ', NOT converged'})"
+            )
+    if cal_lines:
+        lines += ["", "Calibration (manifest `robustness`):", "", *cal_lines]
+    return "\n".join(lines) + "\n"
+
+
+def all_tables(store: Store) -> list[Table]:
+    """Tables 1-4 of ``store``, in the paper's order."""
+    return [table1(store), table2(store), table3(store), table4(store)]

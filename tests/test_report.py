@@ -1,0 +1,357 @@
+"""lowdim report on a synthetic results store: files, numbers, statistics, bad stores.
+
+The store is written here by hand (known values for 3 seeds x 2 posts x 2 rollouts, a manifest,
+two tiny run folders, mesh curves), so every number in the report can be recomputed with plain
+numpy and compared; nothing is trained.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats as sp_stats
+from typer.testing import CliRunner
+
+from lowdim.cli import app
+from lowdim.experiment.store import RESULT_COLUMNS
+from lowdim.report import StoreError, build_report, write_report
+from lowdim.report import paper_numbers as paper
+
+SEEDS = (0, 1, 2)
+EPISODES = (0, 1)
+POSTS = ("identity", "lower-mesh")
+ENV = "HalfCheetah"
+TABLE_FILES = ("table1.csv", "table2.csv", "table3.csv", "table4.csv")
+FIGURE_FILES = (
+    "learning_curves.png",
+    "mesh_sizes.png",
+    "failure_rates.png",
+    "return_vs_lower.png",
+)
+
+
+def _value(post: str, seed: int, episode: int, metric: str, disturbance: str) -> float:
+    """Known, distinct values: lower-mesh has a clearly lower 'lower' than identity."""
+    base = {"return": 5000.0, "lower": 2.0, "upper": 6.0, "madogram": 1.4, "variogram": 1.7}
+    shift = {"identity": 0.0, "lower-mesh": -1.0}[post]
+    if metric == "failed":
+        return float((seed + episode + (post == "identity")) % 2)
+    scale = 1000.0 if metric == "return" else 0.1
+    noise = 0.5 if disturbance == "table2" else 0.0
+    return base[metric] + scale * (shift + 0.3 * seed + 0.1 * episode + noise)
+
+
+def _rows() -> list[dict[str, object]]:
+    rows = []
+    for post in POSTS:
+        for seed in SEEDS:
+            for episode in EPISODES:
+                for disturbance, level in (("none", 0.0), ("table2", 0.01)):
+                    for metric in ("return", "lower", "upper", "madogram", "variogram"):
+                        rows.append(
+                            dict(
+                                env=ENV,
+                                post=post,
+                                seed=seed,
+                                episode=episode,
+                                disturbance=disturbance,
+                                level=level,
+                                metric=metric,
+                                value=_value(post, seed, episode, metric, disturbance),
+                            )
+                        )
+                rows.append(
+                    dict(
+                        env=ENV,
+                        post=post,
+                        seed=seed,
+                        episode=episode,
+                        disturbance="action",
+                        level=0.05,
+                        metric="failed",
+                        value=_value(post, seed, episode, "failed", "action"),
+                    )
+                )
+    return rows
+
+
+def _write_csv(path: Path, rows: list[dict[str, object]]) -> None:
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(RESULT_COLUMNS))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def make_store(root: Path) -> Path:
+    root.mkdir(parents=True, exist_ok=True)
+    _write_csv(root / "results.csv", _rows())
+    manifest = {
+        "lowdim_version": "0.0-test",
+        "config": {},
+        "profile": {"name": "paper"},
+        "libraries": {"numpy": np.__version__},
+        "cpu": {"model": "Test CPU", "cores": 2, "machine": "x86_64"},
+        "wall_s": {"train": 10.0, "evaluate": 5.0, "robustness": 2.0, "total": 17.0},
+        "env_steps": {"train": 100000, "evaluate": 50000, "robustness": 20000},
+        "robustness": {
+            ENV: {
+                "action": {
+                    "level": 0.05,
+                    "baseline_failure_rate": 0.5,
+                    "probes": [[0.05, 0.5]],
+                    "target": 0.2,
+                    "tolerance": 0.05,
+                    "converged": True,
+                    "baseline_post": "identity",
+                    "paper_level": 0.05,
+                }
+            }
+        },
+        "complete": True,
+    }
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    for post in POSTS:
+        for seed in SEEDS[:1]:
+            run = root / "runs" / ENV / post / f"seed{seed}"
+            run.mkdir(parents=True)
+            epochs = np.arange(4)
+            pd.DataFrame(
+                {
+                    "epoch": epochs,
+                    "timesteps": (epochs + 1) * 1000,
+                    "return_mean": 100.0 * epochs,
+                    "post_return_mean": 50.0 * epochs,
+                }
+            ).to_csv(run / "metrics.csv", index=False)
+            init = None if post == "identity" else str(root / "runs" / ENV / "identity" / "seed0")
+            (run / "config.json").write_text(json.dumps({"init": init}))
+            ev = root / "evals" / ENV / post / f"seed{seed}"
+            ev.mkdir(parents=True)
+            box = 1e-2 * 1.5 ** np.arange(-6, 12)
+            dim = 2.0 if post == "identity" else 1.0
+            sizes = np.clip(np.round(1000 * (box / box[0]) ** (-dim)), 1, 1000)
+            np.savez(ev / "mesh_curves.npz", box_sizes=box, mesh_sizes=np.stack([sizes, sizes]))
+    return root
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = make_store(tmp_path_factory.mktemp("store") / "out")
+    write_report(root, render=False)
+    return root
+
+
+def test_every_table_and_figure_is_written(store: Path) -> None:
+    report = store / "report"
+    assert (report / "index.md").is_file()
+    for name in TABLE_FILES + FIGURE_FILES:
+        assert (report / name).is_file(), name
+        assert (report / name).stat().st_size > 0
+    for name in FIGURE_FILES:
+        assert (report / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert {p.name for p in store.iterdir()} == {
+        "report",
+        "results.csv",
+        "manifest.json",
+        "runs",
+        "evals",
+    }
+
+
+def _expected(disturbance: str, post: str, metric: str) -> tuple[float, float, np.ndarray]:
+    """Mean, std over seeds x rollouts and per-seed means, recomputed with plain numpy."""
+    values = np.array([[_value(post, s, e, metric, disturbance) for e in EPISODES] for s in SEEDS])
+    return values.mean(), values.std(), values.mean(axis=1)
+
+
+@pytest.mark.parametrize("key,disturbance", [("table1", "none"), ("table2", "table2")])
+def test_table_numbers_equal_a_recomputation(store: Path, key: str, disturbance: str) -> None:
+    frame = pd.read_csv(store / "report" / f"{key}.csv")
+    assert set(frame["post"]) == set(POSTS)
+    for metric in ("lower", "upper", "return"):
+        base_seed = _expected(disturbance, "identity", metric)[2]
+        for post in POSTS:
+            row = frame[(frame["post"] == post) & (frame["metric"] == metric)].iloc[0]
+            mean, std, per_seed = _expected(disturbance, post, metric)
+            assert row["mean"] == pytest.approx(mean, rel=1e-12)
+            assert row["std"] == pytest.approx(std, rel=1e-12)
+            got = np.array([float(v) for v in row["per_seed"].split()])
+            np.testing.assert_allclose(got, per_seed, rtol=1e-12)
+            assert row["ci_low"] <= per_seed.mean() <= row["ci_high"]
+            if post == "identity":
+                assert row["test_note"] == "baseline"
+            else:
+                p = sp_stats.ttest_ind(per_seed, base_seed, equal_var=False).pvalue
+                assert row["p_value"] == pytest.approx(p, rel=1e-9)
+            cell = paper.paper_cell(
+                paper.TABLE1 if key == "table1" else paper.TABLE2, ENV, post, metric
+            )
+            assert row["paper_mean"] == pytest.approx(cell[0])
+            assert row["paper_std"] == pytest.approx(cell[1])
+
+
+def test_table3_and_table4(store: Path) -> None:
+    t3 = pd.read_csv(store / "report" / "table3.csv")
+    row = t3[(t3["post"] == "identity") & (t3["metric"] == "madogram")].iloc[0]
+    assert row["mean"] == pytest.approx(_expected("none", "identity", "madogram")[0])
+    assert row["paper_mean"] == pytest.approx(1.42)
+    t4 = pd.read_csv(store / "report" / "table4.csv")
+    assert set(t4["level_kind"]) == {"calibrated"}  # calibrated == paper level: one row each
+    for post in POSTS:
+        row = t4[t4["post"] == post].iloc[0]
+        mean, _, per_seed = _expected("action", post, "failed")
+        assert row["mean"] == pytest.approx(mean)
+        np.testing.assert_allclose([float(v) for v in row["per_seed"].split()], per_seed)
+    assert t4.loc[t4["post"] == "identity", "paper_mean"].iloc[0] == pytest.approx(0.24)
+    assert t4.loc[t4["post"] == "lower-mesh", "paper_mean"].iloc[0] == pytest.approx(0.05)
+
+
+def test_index_shows_ours_beside_the_papers(store: Path) -> None:
+    text = (store / "report" / "index.md").read_text()
+    mean, std, _ = _expected("none", "identity", "lower")
+    assert f"{mean:.2f} ± {std:.2f} (paper 2.31 ± 0.71)" in text
+    assert "(paper 0.66 ± 0.51)" in text  # lower-mesh's lower mesh dim. in the paper
+    assert "lower-mesh lowers HalfCheetah's lower mesh dimension from" in text
+    assert "profile: paper" in text and "Test CPU" in text
+    assert "env-steps/s" in text
+    assert text.count("Rendered rollouts: skipped (--no-render).") == 1
+
+
+def test_few_seeds_say_na(tmp_path: Path) -> None:
+    root = make_store(tmp_path / "out")
+    table = pd.read_csv(root / "results.csv")
+    table[table["seed"] < 2].to_csv(root / "results.csv", index=False)  # 2 seeds
+    build_report(root, render=False)
+    frame = pd.read_csv(root / "report" / "table1.csv")
+    assert frame["ci_low"].isna().all()
+    assert frame["ci_note"].str.startswith("n/a").all()
+    assert "n/a (2 seeds)" in (root / "report" / "index.md").read_text()
+
+
+def test_cli_json_and_no_render(store: Path) -> None:
+    result = CliRunner().invoke(app, ["report", str(store), "--no-render", "--json"])
+    assert result.exit_code == 0, result.output
+    data = json.loads(result.stdout)
+    assert data["index"].endswith("report/index.md")
+    assert [Path(p).name for p in data["tables"]] == list(TABLE_FILES)
+    assert {Path(p).name for p in data["figures"]} == set(FIGURE_FILES)
+    assert data["rendered"] is False
+
+
+def test_unavailable_rendering_is_one_line(tmp_path: Path, monkeypatch) -> None:
+    root = make_store(tmp_path / "out")
+    for post in POSTS:  # policies exist, but no OpenGL back end works
+        (root / "runs" / ENV / post / "seed0" / "policy.npz").write_bytes(b"")
+    monkeypatch.setenv("MUJOCO_GL", "no-such-backend")
+    result = build_report(root)
+    assert result.rendered is False
+    lines = [
+        ln
+        for ln in (root / "report" / "index.md").read_text().splitlines()
+        if ln.startswith("Rendered rollouts:")
+    ]
+    assert len(lines) == 1 and "not available" in lines[0]
+    assert all((root / "report" / n).is_file() for n in TABLE_FILES + FIGURE_FILES)
+    assert not list((root / "report").glob(".render.*"))
+
+
+def _cli_error(root: Path) -> str:
+    result = CliRunner().invoke(app, ["report", str(root)])
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("lowdim: error: "), result.stderr
+    assert not (root / "report").exists()
+    return lines[0]
+
+
+def test_not_a_store(tmp_path: Path) -> None:
+    assert "not a reproduce store" in _cli_error(tmp_path)
+    assert "not a folder" in _cli_error(tmp_path / "missing")
+
+
+def _damaged(tmp_path: Path, edit) -> str:
+    root = make_store(tmp_path / "out")
+    path = root / "results.csv"
+    table = pd.read_csv(path, dtype=str)
+    edit(table, path)
+    return _cli_error(root)
+
+
+def test_damaged_results(tmp_path: Path) -> None:
+    def wrong_columns(t, p):
+        t.rename(columns={"value": "val"}).to_csv(p, index=False)
+
+    def text_value(t, p):
+        t.loc[3, "value"] = "abc"
+        t.to_csv(p, index=False)
+
+    def unknown_metric(t, p):
+        t.loc[5, "metric"] = "<script>"
+        t.to_csv(p, index=False)
+
+    def infinite(t, p):
+        t.loc[2, "value"] = "inf"
+        t.to_csv(p, index=False)
+
+    def bad_seed(t, p):
+        t.loc[0, "seed"] = "1.5"
+        t.to_csv(p, index=False)
+
+    assert "columns" in _damaged(tmp_path / "a", wrong_columns)
+    assert "row 5" in _damaged(tmp_path / "b", text_value)
+    assert "metric" in _damaged(tmp_path / "c", unknown_metric)
+    assert "finite" in _damaged(tmp_path / "d", infinite)
+    assert "seed" in _damaged(tmp_path / "e", bad_seed)
+
+
+def test_huge_and_non_json(tmp_path: Path, monkeypatch) -> None:
+    from lowdim.report import reader
+
+    root = make_store(tmp_path / "out")
+    monkeypatch.setattr(reader, "MAX_RESULTS_BYTES", 100)
+    assert "MiB" in _cli_error(root)
+    monkeypatch.undo()
+    (root / "manifest.json").write_text("{not json")
+    assert "JSON" in _cli_error(root)
+    with pytest.raises(StoreError):
+        write_report(root)
+
+
+def _rendering_works() -> bool:
+    code = (
+        "import os; os.environ.setdefault('MUJOCO_GL', 'egl'); import mujoco; "
+        "m = mujoco.MjModel.from_xml_string('<mujoco/>'); r = mujoco.Renderer(m, 8, 8); "
+        "r.update_scene(mujoco.MjData(m)); r.render(); r.close()"
+    )
+    try:
+        return (
+            subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=60).returncode
+            == 0
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+
+
+@pytest.mark.skipif(not _rendering_works(), reason="no headless OpenGL (MUJOCO_GL=egl) here")
+def test_rendered_overlay(tmp_path: Path) -> None:
+    from lowdim.policy import LinearPolicy
+
+    root = make_store(tmp_path / "out")
+    for post in POSTS:
+        policy = LinearPolicy.zeros(17, 6, env=ENV)
+        policy.b[:] = 0.5 if post == "identity" else -0.5
+        policy.save(root / "runs" / ENV / post / "seed0" / "policy.npz")
+    result = build_report(root)
+    assert result.rendered, result.render_note
+    image = root / "report" / f"rollout_{ENV}.png"
+    assert image.is_file() and image.read_bytes()[:4] == b"\x89PNG"
+    assert (
+        "Rendered rollouts: rendered with MUJOCO_GL=" in (root / "report" / "index.md").read_text()
+    )
