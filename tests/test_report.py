@@ -137,7 +137,12 @@ def make_store(root: Path) -> Path:
             box = 1e-2 * 1.5 ** np.arange(-6, 12)
             dim = 2.0 if post == "identity" else 1.0
             sizes = np.clip(np.round(1000 * (box / box[0]) ** (-dim)), 1, 1000)
-            np.savez(ev / "mesh_curves.npz", box_sizes=box, mesh_sizes=np.stack([sizes, sizes]))
+            np.savez(
+                ev / "mesh_curves.npz",
+                box_sizes=box,
+                mesh_sizes=np.stack([sizes, sizes]).astype(np.int64),
+                n_states=np.array([1000, 1000]),
+            )
     return root
 
 
@@ -308,7 +313,19 @@ def test_damaged_results(tmp_path: Path) -> None:
     assert "row 5" in _damaged(tmp_path / "b", text_value)
     assert "metric" in _damaged(tmp_path / "c", unknown_metric)
     assert "finite" in _damaged(tmp_path / "d", infinite)
+
+    def huge_seed(t, p):
+        t.loc[0, "seed"] = "9" * 30
+        t.to_csv(p, index=False)
+
+    def extra_field(t, p):
+        t.to_csv(p, index=False)
+        with p.open("a") as f:
+            f.write("HalfCheetah,identity,0,0,none,0,return,1,9\n")
+
     assert "seed" in _damaged(tmp_path / "e", bad_seed)
+    assert "seed" in _damaged(tmp_path / "f", huge_seed)
+    assert "fields" in _damaged(tmp_path / "g", extra_field)
 
 
 def test_huge_and_non_json(tmp_path: Path, monkeypatch) -> None:
@@ -355,3 +372,33 @@ def test_rendered_overlay(tmp_path: Path) -> None:
     assert (
         "Rendered rollouts: rendered with MUJOCO_GL=" in (root / "report" / "index.md").read_text()
     )
+
+
+def test_mesh_figure_fits_equal_mesh_dimension(tmp_path: Path) -> None:
+    """Curves saved as reproduce saves them (box sizes: the union of every episode's search)
+    give back each episode's own Algorithm 2 result."""
+    from lowdim.dims import mesh_dimension, mesh_sizes
+    from lowdim.report.figures import _curve_for
+    from lowdim.report.reader import load_store
+
+    root = make_store(tmp_path / "out")
+    rng = np.random.default_rng(3)
+    t = np.arange(600) * 0.05
+    trajectories = [
+        np.c_[np.sin(t), np.cos(2 * t)] + 0.01 * rng.standard_normal((600, 2)),
+        rng.standard_normal((400, 3)),  # a wider search: extends the shared grid both ways
+    ]
+    fits = [mesh_dimension(x) for x in trajectories]
+    box = np.unique(np.concatenate([f.box_sizes for f in fits]))
+    counts = np.stack([mesh_sizes(x, box) for x in trajectories])
+    np.savez(
+        root / "evals" / ENV / "identity" / "seed0" / "mesh_curves.npz",
+        box_sizes=box,
+        mesh_sizes=counts,
+        n_states=np.array([len(x) for x in trajectories]),
+    )
+    fit = _curve_for(load_store(root), ENV, "identity", 0)
+    assert fit is not None
+    assert fit.lower == pytest.approx(fits[0].lower, rel=1e-12)
+    assert fit.upper == pytest.approx(fits[0].upper, rel=1e-12)
+    np.testing.assert_array_equal(fit.mesh_sizes, fits[0].mesh_sizes)

@@ -146,19 +146,29 @@ def _curve_for(store: Store, env: str, post: str, seed: int):
     curves = read_mesh_curves(store, env, post, seed)
     if curves is None:
         return None
-    sizes = curves.mesh_sizes[0]
-    keep = np.isfinite(sizes) & (sizes >= 1) & np.isfinite(curves.box_sizes)
+    # The first episode with a measured curve (an episode too short to measure has zeros).
+    usable = np.flatnonzero((curves.mesh_sizes >= 1).all(axis=1))
+    if not usable.size:
+        return None
+    episode = int(usable[0])
+    sizes = curves.mesh_sizes[episode]
+    keep = np.isfinite(sizes) & np.isfinite(curves.box_sizes)
     box, sizes = curves.box_sizes[keep], sizes[keep]
     order = np.argsort(box)
     box, sizes = box[order], sizes[order]
+    # The box sizes are the union of every episode's search (reproduce), so this episode's
+    # curve may run past its own one-box mesh: Algorithm 2's curve ends at the first one.
     ones = np.flatnonzero(sizes <= 1)
-    if ones.size:  # Algorithm 2's curve ends at the first one-box mesh
+    if ones.size:
         box, sizes = box[: ones[0] + 1], sizes[: ones[0] + 1]
     if box.size < 2:
         return None
-    # The trajectory length sets the fit region (mesh size < 0.8 n); a curve that reaches
-    # "every state its own box" has n as its largest mesh size.
-    n_states = curves.n_states or int(np.nanmax(curves.mesh_sizes[0]))
+    # The trajectory length sets the fit region (mesh size < 0.8 n); without it, a curve that
+    # reaches "every state its own box" has n as its largest mesh size.
+    if curves.n_states is not None:
+        n_states = int(curves.n_states[episode])
+    else:
+        n_states = int(np.nanmax(curves.mesh_sizes[episode]))
     try:
         return fit_mesh_curve(box, sizes.astype(np.int64), n_states)
     except ValueError as exc:

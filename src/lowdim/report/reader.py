@@ -24,6 +24,7 @@ import csv
 import json
 import math
 import re
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -47,6 +48,8 @@ MAX_RESULTS_BYTES = 512 * 2**20
 and robustness) is some tens of MB; a file past this is not a reproduce store's."""
 MAX_MANIFEST_BYTES = 16 * 2**20
 MAX_METRICS_BYTES = 64 * 2**20
+MAX_INDEX = 2**31 - 1
+"""Largest seed or episode number (lowdim's seeds are 32-bit; larger ones are damage)."""
 
 POSTS = ("identity", "madogram", "variogram", "lower-mesh", "upper-mesh")
 """Post-processors in the order the report lists them (lowdim.postprocess's names)."""
@@ -168,7 +171,22 @@ def read_results(path: Path) -> pd.DataFrame:
     try:
         # Everything as text first: pandas' own type guessing would turn a damaged number into
         # an object column silently; the conversions below say which row is wrong.
-        table = pd.read_csv(path, dtype=str, keep_default_na=False, na_filter=False, engine="c")
+        # index_col=False: a row with an extra field is an error, not a silent index column.
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", pd.errors.ParserWarning)
+            table = pd.read_csv(
+                path,
+                dtype=str,
+                keep_default_na=False,
+                na_filter=False,
+                index_col=False,
+                engine="c",
+            )
+    except pd.errors.ParserWarning:
+        raise StoreError(
+            f"{where!r} has a row with more fields than its header; the store is damaged: "
+            "run lowdim reproduce again with the same --out"
+        ) from None
     except (ValueError, pd.errors.ParserError, UnicodeDecodeError, OSError) as exc:
         message = " ".join(str(exc).split())[:160]
         raise StoreError(f"{where!r} is not a well-formed CSV: {message}") from None
@@ -183,8 +201,9 @@ def read_results(path: Path) -> pd.DataFrame:
         _refuse_rows(where, table, ~table[column].isin(choices), column, ", ".join(choices))
     for column in _INT_COLUMNS:
         numbers = pd.to_numeric(table[column], errors="coerce")
-        bad = numbers.isna() | (numbers < 0) | (numbers != np.floor(numbers))
-        _refuse_rows(where, table, bad, column, "a whole number >= 0")
+        bad = numbers.isna() | (numbers < 0) | (numbers > MAX_INDEX)
+        bad |= numbers != np.floor(numbers)
+        _refuse_rows(where, table, bad, column, f"a whole number from 0 to {MAX_INDEX}")
         table[column] = numbers.astype(np.int64)
     for column in _FLOAT_COLUMNS:
         numbers = pd.to_numeric(table[column], errors="coerce")
@@ -267,7 +286,7 @@ class MeshCurves:
 
     box_sizes: np.ndarray
     mesh_sizes: np.ndarray
-    n_states: int | None  # the trajectory length, when the file says
+    n_states: np.ndarray | None  # (episodes,) trajectory lengths, when the file says
 
 
 def read_mesh_curves(store: Store, env: str, post: str, seed: int) -> MeshCurves | None:
@@ -282,7 +301,11 @@ def read_mesh_curves(store: Store, env: str, post: str, seed: int) -> MeshCurves
         data = read_npz(path, NpzLimits(max_elements=10**7, max_member_bytes=128 * 2**20))
         box = np.asarray(data["box_sizes"], dtype=np.float64)
         sizes = np.asarray(data["mesh_sizes"], dtype=np.float64)
-        n_states = int(data["n_states"]) if "n_states" in data else None
+        n_states = (
+            np.atleast_1d(np.asarray(data["n_states"], dtype=np.int64))
+            if "n_states" in data
+            else None
+        )
     except (ValueError, KeyError, TypeError, OverflowError) as exc:
         store.notes.append(f"{path.relative_to(store.root)} left out: {exc}")
         return None
@@ -294,4 +317,6 @@ def read_mesh_curves(store: Store, env: str, post: str, seed: int) -> MeshCurves
             f"{sizes.shape} do not match (expected (n,) and (episodes, n))"
         )
         return None
+    if n_states is not None and n_states.shape != (sizes.shape[0],):
+        n_states = None  # a length per episode, or nothing: the figure then infers it
     return MeshCurves(box, sizes, n_states)
