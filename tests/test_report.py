@@ -402,3 +402,13 @@ def test_mesh_figure_fits_equal_mesh_dimension(tmp_path: Path) -> None:
     assert fit.lower == pytest.approx(fits[0].lower, rel=1e-12)
     assert fit.upper == pytest.approx(fits[0].upper, rel=1e-12)
     np.testing.assert_array_equal(fit.mesh_sizes, fits[0].mesh_sizes)
+
+
+def test_continued_runs_follow_their_parent(tmp_path: Path) -> None:
+    from lowdim.report.figures import _parent_last_epoch
+    from lowdim.report.reader import load_store
+
+    root = make_store(tmp_path / "out")
+    store = load_store(root)
+    assert _parent_last_epoch(store, root / "runs" / ENV / "identity" / "seed0") is None
+    assert _parent_last_epoch(store, root / "runs" / ENV / "lower-mesh" / "seed0") == 3

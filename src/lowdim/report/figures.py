@@ -57,7 +57,7 @@ def _pyplot():
 
 def _save(fig, path: Path) -> Path:
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    fig.savefig(buf, format="png", dpi=110)
     _pyplot().close(fig)
     return atomic_write_bytes(path, buf.getvalue())
 
@@ -75,22 +75,21 @@ def _t_band(values: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return mean, mean - half, mean + half
 
 
-def _parent_epochs(store: Store, run: Path, folders: dict[tuple[str, str, int], Path]) -> int:
-    """Epochs of the run this one continued from (0 for a run from scratch)."""
+def _parent_last_epoch(store: Store, run: Path) -> int | None:
+    """The last epoch of the run this one continued from (None for a run from scratch)."""
     init = run_init(run)
     if init is None:
-        return 0
+        return None
     parts = Path(init).parts
     if "runs" not in parts:
-        return 0
+        return None
     tail = parts[parts.index("runs") + 1 :]
     if len(tail) < 3 or not tail[2].startswith("seed"):
-        return 0
-    parent = store.root / "runs" / tail[0] / tail[1] / tail[2]
-    metrics = read_metrics(parent)
+        return None
+    metrics = read_metrics(store.root / "runs" / tail[0] / tail[1] / tail[2])
     if metrics is None or metrics.empty:
-        return 0
-    return int(metrics["epoch"].max()) + 1
+        return None
+    return int(metrics["epoch"].max())
 
 
 def learning_curves(store: Store, path: Path) -> Path | None:
@@ -100,7 +99,10 @@ def learning_curves(store: Store, path: Path) -> Path | None:
         metrics = read_metrics(run)
         if metrics is None or metrics.empty or "return_mean" not in metrics:
             continue
-        metrics = metrics.assign(epoch=metrics["epoch"] + _parent_epochs(store, run, folders))
+        parent_last = _parent_last_epoch(store, run)
+        if parent_last is not None:  # the first continued epoch follows the parent's last
+            offset = parent_last - int(metrics["epoch"].min()) + 1
+            metrics = metrics.assign(epoch=metrics["epoch"] + offset)
         curves.setdefault((env, post), {})[seed] = metrics.set_index("epoch")
     if not curves:
         store.notes.append("learning curves: no run folder with a readable metrics.csv")
@@ -195,7 +197,9 @@ def mesh_sizes(store: Store, path: Path) -> Path | None:
         )
         return None
     plt = _pyplot()
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4.5), squeeze=False)
+    fig, axes = plt.subplots(
+        1, len(panels), figsize=(5.5 * len(panels), 4.5), squeeze=False, layout="constrained"
+    )
     for ax, (env, seed, fits) in zip(axes[0], panels, strict=True):
         for post, fit in fits.items():
             color = COLORS[post]
@@ -224,7 +228,7 @@ def mesh_sizes(store: Store, path: Path) -> Path | None:
         ax.set_title(f"{env}, seed {seed}, first rollout")
         ax.set_xlabel("box size d")
         ax.set_ylabel("mesh size m (boxes)")
-        ax.grid(alpha=0.3, which="both")
+        ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.suptitle(
         "Mesh size over box size; dotted: start of the fit region (m < 0.8 n);\n"
@@ -247,7 +251,9 @@ def failure_rates(store: Store, table4: Table, path: Path) -> Path | None:
     frame = frame[np.isclose(frame["level"], first_level)]
     envs = list(dict.fromkeys(frame["env"]))
     plt = _pyplot()
-    fig, axes = plt.subplots(1, len(envs), figsize=(5.5 * len(envs), 4.2), squeeze=False)
+    fig, axes = plt.subplots(
+        1, len(envs), figsize=(5.5 * len(envs), 4.2), squeeze=False, layout="constrained"
+    )
     used_wilson = False
     for ax, env in zip(axes[0], envs, strict=True):
         sub = frame[frame["env"] == env]
@@ -302,7 +308,9 @@ def return_vs_lower(store: Store, path: Path) -> Path | None:
         return None
     envs = list(dict.fromkeys(per_seed.index.get_level_values("env")))
     plt = _pyplot()
-    fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 4), squeeze=False)
+    fig, axes = plt.subplots(
+        1, len(envs), figsize=(5 * len(envs), 4), squeeze=False, layout="constrained"
+    )
     for ax, env in zip(axes[0], envs, strict=True):
         sub = per_seed.xs(env, level="env")
         for post in POSTS:

@@ -150,7 +150,7 @@ def _index(
     lines += ["", "## What the numbers show", ""]
     said = findings(tables)
     if said:
-        lines.append(" ".join(said))
+        lines += [f"- {sentence}" for sentence in said]
     else:
         lines.append(
             "No comparison between a post-processor and its baseline can be made from "
