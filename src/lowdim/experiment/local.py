@@ -41,6 +41,7 @@ from lowdim.experiment.grid import Grid, TrainTask, build_grid
 
 LOCKS_DIR = ".locks"
 LOGS_DIR = "logs"
+TASKS_COMMAND = "run-tasks"
 POLL_S = 0.2
 STAGES = ("train", "evaluate", "robustness")
 
@@ -190,30 +191,17 @@ def _epochs_done(folder: Path) -> int:
 
 
 class _Child:
-    """One training run in a child process (see the module docstring)."""
+    """One child process: a training run, or a worker of evaluation/robustness tasks (see
+    the module docstring)."""
 
-    def __init__(self, task: TrainTask, out: Path, threads: int) -> None:
+    def __init__(
+        self, task: TrainTask | None, label: str, log_path: Path, lock: str, args: list[str]
+    ) -> None:
         self.task = task
-        self.folder = task.folder(out)
-        self.log_path = out / LOGS_DIR / f"{_run_name(task)}.log"
-        lock = out / LOCKS_DIR / f"{_run_name(task)}.lock"
-        lock.parent.mkdir(parents=True, exist_ok=True)
-        self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        command = [
-            sys.executable,
-            "-m",
-            "lowdim.experiment.local",
-            str(os.getpid()),
-            str(lock),
-            "train",
-            "--resume",
-            "--out",
-            str(self.folder),
-            "--threads",
-            str(threads),
-            "--no-progress",
-            "--json",
-        ]
+        self.label = label
+        self.log_path = log_path
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        command = [sys.executable, "-m", "lowdim.experiment.local", str(os.getpid()), lock, *args]
         with open(self.log_path, "ab") as log:
             # Own process group: a Ctrl-C in the terminal reaches reproduce, which stops the
             # children itself (in order, so that it can wait for their checkpoints).
@@ -224,6 +212,23 @@ class _Child:
                 stderr=log,
                 start_new_session=True,
             )
+
+    @classmethod
+    def train(cls, task: TrainTask, out: Path, threads: int) -> _Child:
+        lock = out / LOCKS_DIR / f"{_run_name(task)}.lock"
+        lock.parent.mkdir(parents=True, exist_ok=True)
+        args = ["train", "--resume", "--out", str(task.folder(out)), "--threads", str(threads)]
+        args += ["--no-progress", "--json"]
+        log = out / LOGS_DIR / f"{_run_name(task)}.log"
+        return cls(task, f"training run {task.label}", log, str(lock), args)
+
+    @classmethod
+    def tasks(cls, name: str, indices: list[int], out: Path, threads: int, worker: int) -> _Child:
+        # Evaluation and robustness files are written whole and identical by whoever writes
+        # them, so these workers need no lock: an orphan can only write what a worker would.
+        args = [TASKS_COMMAND, str(out), name, ",".join(map(str, indices)), str(threads)]
+        log = out / LOGS_DIR / f"{name}-worker{worker}.log"
+        return cls(None, f"{name} worker {worker}", log, "-", args)
 
     def poll(self) -> int | None:
         return self.process.poll()
@@ -248,8 +253,7 @@ class _Child:
             lines = []
         last = lines[-1] if lines else "(no output)"
         return (
-            f"training run {self.task.label} failed (exit {self.process.returncode}): {last} "
-            f"(log: {self.log_path})"
+            f"{self.label} failed (exit {self.process.returncode}): {last} (log: {self.log_path})"
         )
 
 
@@ -290,7 +294,7 @@ def _train_stage(
                     count += 1
                     continue
                 bar = display.add(f"  {task.label}", total=task.epochs)
-                running[task.key] = (_Child(task, out, threads), bar)
+                running[task.key] = (_Child.train(task, out, threads), bar)
             if (
                 pending
                 and not running
@@ -331,27 +335,87 @@ def _task_stage(
     tasks: list[Any],
     config: ExperimentConfig,
     out: Path,
-    threads: int | None,
+    workers: int,
     display: _Display,
 ) -> tuple[int, int]:
-    """Run every unfinished evaluation or robustness task here, one at a time."""
-    pending = [t for t in tasks if not t.done(out)]
+    """Run every unfinished evaluation or robustness task; returns (tasks run, env-steps).
+
+    One task's simulation is too small to fill the cores (and the per-step work holds
+    Python's GIL), so ``workers`` child processes each take every ``workers``-th pending task
+    (see :func:`_run_tasks`) with the cores split between them; one worker runs here."""
     if not tasks:
         return 0, 0
-    bar = display.add(name, total=max(len(tasks), 1), completed=len(tasks) - len(pending))
+    pending = [i for i, t in enumerate(tasks) if not t.done(out)]
+    bar = display.add(name, total=len(tasks), completed=len(tasks) - len(pending))
+    display.refresh()
+    workers = max(1, min(workers, len(pending)))
+    threads = max(1, available_cores() // workers)
+    if workers == 1:
+        for k, i in enumerate(pending):
+            display.update(bar, description=f"{name}: {tasks[i].label}")
+            display.refresh()
+            _run_one(name, tasks[i], config, out, threads)
+            display.update(bar, completed=len(tasks) - len(pending) + k + 1)
+    else:
+        children = [
+            _Child.tasks(name, pending[w::workers], out, threads, w) for w in range(workers)
+        ]
+        left = set(pending)
+        try:
+            while children:
+                for child in list(children):
+                    if child.poll() is not None:
+                        children.remove(child)
+                        if child.process.returncode != 0:
+                            raise StageFailed(child.failure())
+                left = {i for i in left if not tasks[i].done(out)}
+                display.update(
+                    bar,
+                    completed=len(tasks) - len(left),
+                    description=f"{name}: {len(children)} workers",
+                )
+                display.refresh()
+                time.sleep(POLL_S)
+        finally:
+            for child in children:
+                child.stop()
+            for child in children:
+                child.wait(timeout=60)
+        missing = [tasks[i].label for i in pending if not tasks[i].done(out)]
+        if missing:
+            raise StageFailed(f"{name} of {missing[0]} did not finish")
+    display.update(bar, description=name, completed=len(tasks))
     display.refresh()
     steps = 0
-    for i, task in enumerate(pending):
-        display.update(bar, description=f"{name}: {task.label}")
-        display.refresh()
-        try:
-            steps += task.run(config, out, threads=threads)
-        except ValueError as exc:  # a simulation that blew up, a damaged policy file
-            raise StageFailed(f"{name} of {task.label} failed: {exc}") from None
-        display.update(bar, completed=len(tasks) - len(pending) + i + 1)
-    display.update(bar, description=name)
-    display.refresh()
+    for i in pending:
+        content = store.read_rows_file(tasks[i].path(out)) or {}
+        steps += int(content.get("env_steps", 0) or 0)
     return len(pending), steps
+
+
+def _run_one(name: str, task: Any, config: ExperimentConfig, out: Path, threads: int) -> None:
+    try:
+        task.run(config, out, threads=threads)
+    except ValueError as exc:  # a simulation that blew up, a damaged policy file
+        raise StageFailed(f"{name} of {task.label} failed: {exc}") from None
+
+
+def _run_tasks(out: Path, name: str, indices: list[int], threads: int) -> None:
+    """A worker child: run tasks ``indices`` of stage ``name`` of the store's own config (read
+    back from its marker, so parent and child cannot disagree on the grid)."""
+    marker = store.read_marker(out)
+    if marker is None:
+        raise SystemExit(f"{out} is not a reproduce store")
+    config = ExperimentConfig.from_dict(marker["config"])
+    grid = build_grid(config)
+    tasks = grid.evaluations if name == "evaluate" else grid.robustness
+    for i in indices:
+        if not tasks[i].done(out):
+            try:
+                _run_one(name, tasks[i], config, out, threads)
+            except StageFailed as exc:
+                print(f"lowdim: error: {exc}", file=sys.stderr)
+                raise SystemExit(1) from None
 
 
 def _manifest(
@@ -420,7 +484,7 @@ def run_local(
     steps = {s: 0 for s in STAGES}
     counts = {s: 0 for s in STAGES}
     complete = False
-    eval_threads = min(available_cores(), jobs * threads)
+    workers = max(1, min(available_cores(), jobs * threads))
     try:
         with _Display(progress) as display:
             t0 = time.perf_counter()
@@ -432,7 +496,7 @@ def run_local(
                 t0 = time.perf_counter()
                 try:
                     counts[name], steps[name] = _task_stage(
-                        name, tasks, config, out, eval_threads, display
+                        name, tasks, config, out, workers, display
                     )
                 finally:
                     wall[name] = time.perf_counter() - t0
@@ -480,6 +544,10 @@ def _child_main(argv: list[str]) -> None:
             libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     if os.getppid() != parent:  # the parent died before the line above took effect
         sys.exit(128 + signal.SIGTERM)
+    if args and args[0] == TASKS_COMMAND:
+        out, name, indices, threads = args[1:5]
+        _run_tasks(Path(out), name, [int(i) for i in indices.split(",") if i], int(threads))
+        return
     import fcntl
 
     handle = open(lock_path, "a")  # held open until this process exits: it is the lock
