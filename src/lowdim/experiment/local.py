@@ -16,8 +16,11 @@ folder whose ``config.json`` the grid wrote; its result does not depend on how m
 checkpoints) if reproduce dies, so a restarted reproduce waits for an orphan instead of training
 the same folder twice. Each child's output goes to ``DIR/logs/<run>.log``.
 
-Evaluations and the robustness study run in this process, one task at a time, each with all the
-cores (an evaluation simulates its episodes as one batch).
+Evaluations and robustness tasks are small simulations whose per-step work holds Python's GIL,
+so they too run in child processes: up to one worker per core, each taking every k-th pending
+task of the stage (``python -m lowdim.experiment.local ... run-tasks``; the worker rebuilds the
+grid from the store's own marker). Their files are written whole and identical by whoever writes
+them, so they need no lock. A stage with one pending task runs it in this process.
 
 The manifest records wall time and env-steps per stage, summed over passes, and this pass's
 aggregate env-steps/s (``throughput``).
