@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/lowdim demo --out demo-output
+	$(BIN)/lowdim reproduce --preset demo --out demo-output
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

@@ -1,15 +1,40 @@
-"""The demo's embedded starting point is a working HalfCheetah identity policy."""
+"""The demo: shipped identity policies that work, and `lowdim demo` = the demo preset."""
+
+import inspect
 
 import numpy as np
+import pytest
 
-from lowdim.commands.demo import DEMO, embedded_policy_path
+from lowdim.commands.demo import DEMO_ENV, DEMO_SEEDS, demo, embedded_policy_path
 from lowdim.evaluate import mean_return
+from lowdim.experiment.config import load_preset
 from lowdim.policy import load_policy
 
 
-def test_embedded_policy_is_a_working_halfcheetah_policy():
-    policy = load_policy(embedded_policy_path(), env="HalfCheetah")
+@pytest.mark.parametrize("seed", DEMO_SEEDS)
+def test_shipped_identity_policies_are_working_halfcheetah_policies(seed):
+    policy = load_policy(embedded_policy_path(seed), env=DEMO_ENV)
     assert policy.W.shape == (6, 17)
     assert np.all(policy.std > 0)
-    # Plain ARS reaches ~5600 on this seed; a broken file or a wrong normaliser stays near 0.
-    assert mean_return(policy, DEMO["env"], episodes=2, steps=1000, seed=0) > 4000
+    # Plain ARS reaches 3500-5600 on these seeds; a broken file or normaliser stays near 0.
+    assert mean_return(policy, DEMO_ENV, episodes=2, steps=1000, seed=0) > 2500
+
+
+def test_the_demo_preset_uses_every_shipped_policy():
+    config = load_preset("demo")
+    assert tuple(config.envs) == (DEMO_ENV,)
+    assert tuple(config.seeds) == DEMO_SEEDS
+    assert all(embedded_policy_path(seed).is_file() for seed in config.seeds)
+
+
+def test_demo_passes_every_reproduce_option_a_value():
+    from lowdim.commands.reproduce import reproduce
+
+    # demo fills reproduce's options from their defaults: a new required one would break it.
+    required = [
+        name
+        for name, p in inspect.signature(reproduce).parameters.items()
+        if getattr(p.default, "default", p.default) is ...
+    ]
+    assert required == []
+    assert "out" in inspect.signature(demo).parameters
