@@ -1,9 +1,10 @@
 """``lowdim reproduce``: the paper's whole experiment from one command, resumable, then the report.
 
 The command parses and validates (the config, ``--out``, the options) before any work, so a bad
-config writes nothing; then :func:`lowdim.experiment.local.run_local` runs what is not finished
-yet and :func:`lowdim.report.write_report` writes the report. The protocol, the grid and the
-store are documented in :mod:`lowdim.experiment`.
+config writes nothing; then :func:`lowdim.experiment.local.run_local` (``--backend ray``:
+:func:`lowdim.experiment.ray_backend.run_ray`) runs what is not finished yet and
+:func:`lowdim.report.write_report` writes the report. The protocol, the grid and the store are
+documented in :mod:`lowdim.experiment`.
 """
 
 from __future__ import annotations
@@ -66,7 +67,15 @@ def reproduce(
     out: Path | None = typer.Option(
         None, help="The results store: a new or empty folder, or one reproduce made (continued)."
     ),
-    backend: str = typer.Option("local", help="Where the grid runs: local (this machine)."),
+    backend: str = typer.Option(
+        "local", help="Where the grid runs: local (this machine) or ray (a Ray cluster)."
+    ),
+    address: str | None = typer.Option(
+        None, help="--backend ray: the cluster (auto: the one `ray start` made here) [a new one]."
+    ),
+    cpus_per_run: int | None = typer.Option(
+        None, help="--backend ray: CPUs per task [widest stage at once on the cluster]."
+    ),
     jobs: int | None = typer.Option(
         None, help="Training runs side by side [the widest stage's runs, up to the cores]."
     ),
@@ -92,11 +101,22 @@ def reproduce(
         return
     if out is None:
         fail("--out is required (the folder of the results store)")
-    if backend != "local":
-        fail(f"--backend {backend!r} is not available; this installation runs --backend local")
-    for name, value in (("--jobs", jobs), ("--threads", threads)):
+    if backend not in ("local", "ray"):
+        fail(f"--backend must be local or ray, got {backend!r}")
+    for name, value in (("--jobs", jobs), ("--threads", threads), ("--cpus-per-run", cpus_per_run)):
         if value is not None and value < 1:
             fail(f"{name} must be >= 1, got {value}")
+    if backend == "local" and (address is not None or cpus_per_run is not None):
+        fail("--address and --cpus-per-run are --backend ray options")
+    if backend == "ray":
+        if jobs is not None or threads is not None:
+            fail("--jobs and --threads are --backend local options; use --cpus-per-run")
+        from lowdim.experiment.ray_backend import RayUnavailable, require_ray
+
+        try:
+            require_ray()
+        except RayUnavailable as exc:
+            fail(str(exc))
     from lowdim.experiment import store
     from lowdim.experiment.local import StageFailed, check_ready, run_local
 
@@ -108,7 +128,14 @@ def reproduce(
     note = f"stopped; what finished is kept in {out}: run the same command again to continue"
     try:
         with exit_on_signals(note):
-            summary = run_local(experiment, out, jobs=jobs, threads=threads, progress=progress)
+            if backend == "ray":
+                from lowdim.experiment.ray_backend import run_ray
+
+                summary = run_ray(
+                    experiment, out, address=address, cpus=cpus_per_run, progress=progress
+                )
+            else:
+                summary = run_local(experiment, out, jobs=jobs, threads=threads, progress=progress)
     except StageFailed as exc:
         fail(f"{exc}; what finished is kept in {out}", code=1)
     except (ValueError, OSError) as exc:  # another reproduce holds the store, disk full, ...
@@ -131,6 +158,7 @@ def reproduce(
             if summary.stage_wall_s["train"] > 0
             else 0.0
         ),
+        "backend": backend,
         "jobs": summary.jobs,
         "threads": summary.threads,
         "results": str(out / store.RESULTS_NAME),

@@ -176,6 +176,24 @@ class EvalTask:
 
     def run(self, config: ExperimentConfig, out: Path, threads: int | None = None) -> int:
         """Evaluate the run's policy, write its rows (and mesh curves); returns env-steps."""
+        return self.write(out, self.measure(config, out, threads))
+
+    def write(self, out: Path, measured: dict[str, Any]) -> int:
+        """Write what :meth:`measure` returned into the store; returns its env-steps."""
+        if measured["curves"] is not None:
+            store.write_mesh_curves(
+                store.eval_dir(out, self.env, self.post, self.seed) / store.MESH_CURVES_NAME,
+                measured["curves"],
+            )
+        store.write_rows_file(self.path(out), measured["rows"], measured["extra"])
+        return int(measured["extra"]["env_steps"])
+
+    def measure(
+        self, config: ExperimentConfig, out: Path, threads: int | None = None
+    ) -> dict[str, Any]:
+        """Evaluate the run's policy and write nothing: ``rows``, ``extra`` (the rows file's
+        other keys) and ``curves`` (the mesh curves, or None), for :meth:`write` (the Ray back
+        end measures on a worker and writes on the driver)."""
         from lowdim.evaluate import evaluate_policy
         from lowdim.policy import load_policy
 
@@ -200,12 +218,9 @@ class EvalTask:
             keep_states=self.kind == "none",
             **noise,
         )
+        curves = None
         if self.kind == "none":
             curves = mesh_curves(result, policy, ev.transient, config.profile.mesh_d0)
-            store.write_mesh_curves(
-                store.eval_dir(out, self.env, self.post, self.seed) / store.MESH_CURVES_NAME,
-                curves,
-            )
         if (
             result.disturbed
             and result.failed_authors is not None
@@ -231,20 +246,16 @@ class EvalTask:
                     [self.env, self.post, self.seed, i, disturbance, level, metric, float(value)]
                 )
         env_steps = ev.episodes * steps * (2 if result.disturbed else 1)
-        store.write_rows_file(
-            self.path(out),
-            rows,
-            {
-                "task": list(self.key),
-                "steps": steps,
-                "return_steps": return_steps,
-                "terminated": int(np.sum(result.terminated)),
-                "unstable_warnings": result.unstable_warnings,
-                "env_steps": env_steps,
-                "wall_s": time.perf_counter() - started,
-            },
-        )
-        return env_steps
+        extra = {
+            "task": list(self.key),
+            "steps": steps,
+            "return_steps": return_steps,
+            "terminated": int(np.sum(result.terminated)),
+            "unstable_warnings": result.unstable_warnings,
+            "env_steps": env_steps,
+            "wall_s": time.perf_counter() - started,
+        }
+        return {"rows": rows, "extra": extra, "curves": curves}
 
 
 def mesh_curves(result: Any, policy: Any, transient: int, d0: float) -> dict[str, np.ndarray]:
@@ -323,6 +334,18 @@ class RobustnessTask:
     def run(self, config: ExperimentConfig, out: Path, threads: int | None = None) -> int:
         """Calibrate on the baseline, measure every post; write rows + calibration. Returns the
         env-steps simulated (counted from the sizes the robustness API was asked for)."""
+        return self.write(out, self.measure(config, out, threads))
+
+    def write(self, out: Path, measured: dict[str, Any]) -> int:
+        """Write what :meth:`measure` returned into the store; returns its env-steps."""
+        store.write_rows_file(self.path(out), measured["rows"], measured["extra"])
+        return int(measured["extra"]["env_steps"])
+
+    def measure(
+        self, config: ExperimentConfig, out: Path, threads: int | None = None
+    ) -> dict[str, Any]:
+        """What :meth:`run` writes, written nowhere: ``rows`` and ``extra`` (the rows file's
+        other keys, the calibration among them)."""
         from lowdim.policy import load_policy
         from lowdim.robustness import PAPER_LEVELS, calibrate, failures
 
@@ -396,17 +419,13 @@ class RobustnessTask:
             "paper_level": None if paper_level is None else float(paper_level),
             "push_rate": rb.push_rate if self.disturbance == "push" else None,
         }
-        store.write_rows_file(
-            self.path(out),
-            rows,
-            {
-                "task": list(self.key),
-                "calibration": calibration,
-                "env_steps": env_steps,
-                "wall_s": time.perf_counter() - started,
-            },
-        )
-        return env_steps
+        extra = {
+            "task": list(self.key),
+            "calibration": calibration,
+            "env_steps": env_steps,
+            "wall_s": time.perf_counter() - started,
+        }
+        return {"rows": rows, "extra": extra}
 
 
 @dataclass

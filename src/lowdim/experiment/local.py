@@ -59,6 +59,17 @@ def available_cores() -> int:
     return cores()
 
 
+def stage_width(grid: Grid) -> int:
+    """Training runs that can run at once: the widest training stage (runs from scratch, or the
+    mesh runs that continue them; shipped runs are not trained), at least 1."""
+    trained = [t for t in grid.train if t.shipped is None]
+    return max(
+        sum(1 for t in trained if t.init_post is None),
+        sum(1 for t in trained if t.init_post is not None),
+        1,
+    )
+
+
 def parallelism(grid: Grid, jobs: int | None, threads: int | None) -> tuple[int, int]:
     """``(jobs, threads)``: training runs at once and simulation threads per run.
 
@@ -66,13 +77,7 @@ def parallelism(grid: Grid, jobs: int | None, threads: int | None) -> tuple[int,
     mesh runs that continue them), at most one per core, and the cores split between them."""
     cores = available_cores()
     if jobs is None and threads is None:
-        trained = [t for t in grid.train if t.shipped is None]
-        width = max(
-            sum(1 for t in trained if t.init_post is None),
-            sum(1 for t in trained if t.init_post is not None),
-            1,
-        )
-        jobs = min(cores, width)
+        jobs = min(cores, stage_width(grid))
     if jobs is None:
         jobs = max(1, cores // threads)
     if threads is None:
