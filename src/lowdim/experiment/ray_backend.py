@@ -50,6 +50,7 @@ import contextlib
 import json
 import os
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -326,6 +327,29 @@ def run_ray(
             ray.shutdown()
 
 
+@dataclass
+class _Pass:
+    """What this pass did so far (the manifest's wall times, env-steps, ``backend.tasks``)."""
+
+    started: float = field(default_factory=time.perf_counter)
+    counts: dict[str, int] = field(default_factory=lambda: dict.fromkeys(STAGES, 0))
+    steps: dict[str, int] = field(default_factory=lambda: dict.fromkeys(STAGES, 0))
+    finished_at: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
+    tasks: list[dict[str, Any]] = field(default_factory=list)
+
+    def record(self, stage: str, label: str, result: dict[str, Any]) -> None:
+        """A task finished: count it; note where it ran, on how many CPUs, with how many BLAS
+        threads (and, for a training run, the epoch it resumed from)."""
+        self.counts[stage] += 1
+        self.finished_at[stage] = time.perf_counter() - self.started
+        blas = sorted({str(v) for v in result["blas_threads"].values()})
+        entry = {"stage": stage, "task": label, "node": result["node"], "cpus": result["cpus"]}
+        entry["blas_threads"] = blas[0] if len(blas) == 1 else result["blas_threads"]
+        if "resumed_from" in result:
+            entry["resumed_from"] = result["resumed_from"]
+        self.tasks.append(entry)
+
+
 def _run_grid(
     ray: Any,
     grid: Grid,
@@ -336,7 +360,7 @@ def _run_grid(
     progress: bool,
     worker_env: dict[str, str] | None,
 ) -> Summary:
-    started = time.perf_counter()
+    this = _Pass()
     eval_cpus = min(k, config.evaluation.episodes)
     train_remote, measure_remote = ray.remote(train_run), ray.remote(measure_task)
 
@@ -351,9 +375,6 @@ def _run_grid(
 
     trainable = [t for t in grid.train if t.shipped is None]
     before = {t.key: t.env_steps(out) for t in trainable}
-    counts = {s: 0 for s in STAGES}
-    steps = {s: 0 for s in STAGES}
-    finished_at = {s: 0.0 for s in STAGES}
     complete = False
     # What a downstream task is given: the upstream task's ref, or (finished before this pass)
     # the result a task would have returned.
@@ -369,7 +390,7 @@ def _run_grid(
                 task.prepare(config, out)
                 if task.shipped is not None:
                     upstream[task.key] = {"folder": str(task.folder(out))}
-                    counts["train"] += 1
+                    this.counts["train"] += 1
                     continue
                 missing = [d for d in task.deps if d not in upstream]
                 if missing:  # build_grid lists each run after those it depends on
@@ -393,7 +414,7 @@ def _run_grid(
                         config_ref, str(out), task, *(upstream[d] for d in task.deps)
                     )
                     pending[ref] = (name, task)
-            _stream(ray, pending, grid, config, out, display, counts, steps, finished_at, started)
+            _stream(ray, pending, grid, config, out, display, this)
             complete = True
     finally:
         if pending:  # interrupted or failed: stop the rest, let training runs checkpoint
@@ -402,8 +423,9 @@ def _run_grid(
                     ray.cancel(ref)
             with contextlib.suppress(Exception):
                 ray.wait(list(pending), num_returns=len(pending), timeout=60)
-        wall = {s: finished_at[s] for s in STAGES}
-        wall["total"] = time.perf_counter() - started
+        wall = {s: this.finished_at[s] for s in STAGES}
+        wall["total"] = time.perf_counter() - this.started
+        steps = this.steps
         steps["train"] = sum(max(0, t.env_steps(out) - before[t.key]) for t in trainable)
         steps["total"] = sum(steps[s] for s in STAGES)
         throughput = {s: (steps[s] / wall[s] if wall[s] > 0 else 0.0) for s in (*STAGES, "total")}
@@ -418,12 +440,13 @@ def _run_grid(
             # Stages overlap on Ray: a stage's wall_s runs from the pass's start to its last
             # task's end.
             "stage_wall_s": "from the start of the pass to the stage's last task",
+            "tasks": this.tasks,
         }
         store.write_manifest(out, manifest)
     return Summary(
         out=str(out),
         runs=len(grid.train),
-        runs_trained=counts["train"],
+        runs_trained=this.counts["train"],
         evaluations=len(grid.evaluations),
         robustness=len(grid.robustness),
         wall_s=wall["total"],
@@ -442,10 +465,7 @@ def _stream(
     config: ExperimentConfig,
     out: Path,
     display: _Display,
-    counts: dict[str, int],
-    steps: dict[str, int],
-    finished_at: dict[str, float],
-    started: float,
+    this: _Pass,
 ) -> None:
     """Handle each task as it finishes (``ray.wait``) until none is left; removes them from
     ``pending``. The first failure raises :class:`StageFailed` (the caller cancels the rest)."""
@@ -476,11 +496,10 @@ def _stream(
                     )
                 finished_runs.add(task.key)
             else:
-                steps[stage] += task.write(out, result)
+                this.steps[stage] += task.write(out, result)
                 dirty = True
-            counts[stage] += 1
+            this.record(stage, task.label, result)
             left[stage] -= 1
-            finished_at[stage] = time.perf_counter() - started
         if dirty and time.perf_counter() - assembled >= ASSEMBLE_EVERY_S:
             store.assemble_results(out)  # results.csv grows as tasks finish
             dirty, assembled = False, time.perf_counter()
