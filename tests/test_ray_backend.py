@@ -6,6 +6,8 @@ refusals (no Ray installed, options of the other back end, a task too large for 
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -17,7 +19,7 @@ import pytest
 from lowdim.experiment import store
 from lowdim.experiment.config import parse_config
 from lowdim.run import TIMING_FIELDS
-from test_reproduce import TINY, _command, _run
+from test_reproduce import TINY, _command, _run, _wait_for
 
 # The tiny grid of tests/test_reproduce.py: HalfCheetah, identity + lower-mesh, seeds 0 and 1,
 # 2 + 2 epochs, 2 directions, evaluation 2 x 150 steps, one robustness disturbance.
@@ -27,7 +29,8 @@ from test_reproduce import TINY, _command, _run
 def ray_cluster():
     """A 2-CPU local Ray for this module; yields the address other drivers connect to."""
     ray = pytest.importorskip("ray", reason="pip install 'lowdim[ray]' to test --backend ray")
-    ray.init(num_cpus=2, log_to_driver=False, include_dashboard=False)
+    # address="local": a new Ray of its own, even where `ray start` made one on this machine.
+    ray.init(address="local", num_cpus=2, log_to_driver=False, include_dashboard=False)
     try:
         yield ray.get_runtime_context().gcs_address
     finally:
@@ -89,6 +92,32 @@ def test_ray_backend_gives_the_local_store_bit_for_bit(ray_cluster, reference, t
     assert (
         manifest["env_steps"] == json.loads((local / store.MANIFEST_NAME).read_text())["env_steps"]
     )
+
+
+def test_sigterm_stops_the_driver_in_order_and_the_same_command_continues(
+    ray_cluster, reference, tmp_path
+):
+    config, local = reference
+    out = tmp_path / "stopped"
+    command = [*_command(config, out), "--backend", "ray", "--address", ray_cluster]
+
+    def trained_an_epoch() -> bool:
+        return any(
+            len(p.read_text().splitlines()) > 1 for p in (out / "runs").glob("*/*/*/metrics.csv")
+        )
+
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    reached = _wait_for(trained_an_epoch, process)
+    os.kill(process.pid, signal.SIGTERM)
+    _, err = process.communicate(timeout=120)
+    assert process.returncode in (143, 0), err  # 0: it finished before the signal
+    if reached and process.returncode == 143:
+        # One line from the command (Ray's own handler would exit 1 with a stack dump).
+        assert "lowdim: SIGTERM received" in err and "Traceback" not in err, err
+        assert json.loads((out / store.MANIFEST_NAME).read_text())["complete"] is False
+    done = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    _assert_same_store(local, out)
 
 
 def test_a_worker_killed_mid_run_is_retried_from_its_checkpoint(ray_cluster, reference, tmp_path):

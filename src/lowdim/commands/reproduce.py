@@ -71,7 +71,7 @@ def reproduce(
         "local", help="Where the grid runs: local (this machine) or ray (a Ray cluster)."
     ),
     address: str | None = typer.Option(
-        None, help="--backend ray: the cluster (auto: the one `ray start` made here) [a new one]."
+        None, help="--backend ray: the cluster, HEAD:6379 [RAY_ADDRESS, ray start's, or a new one]."
     ),
     cpus_per_run: int | None = typer.Option(
         None, help="--backend ray: CPUs per task [widest stage at once on the cluster]."

@@ -18,8 +18,10 @@ stages, as the paper ran them (Section 3.4):
    paper's Table 4 level). It depends on every training run of its env.
 
 A task is done when its output is in the store (:mod:`lowdim.experiment.store`); how tasks are
-scheduled is a back end's business (:mod:`lowdim.experiment.local`). Evaluation and robustness
-tasks are run by :meth:`EvalTask.run` and :meth:`RobustnessTask.run` wherever the back end likes;
+scheduled is a back end's business (:mod:`lowdim.experiment.local`,
+:mod:`lowdim.experiment.ray_backend`). Evaluation and robustness tasks are run by
+:meth:`EvalTask.run` and :meth:`RobustnessTask.run` wherever the back end likes (``run`` is
+``measure``, which writes nothing, then ``write``, so a worker can measure and a driver write);
 a training task is a ``lowdim train --resume`` of a run folder whose ``config.json`` the grid
 wrote (:meth:`TrainTask.prepare`), so any process (or machine) can run it.
 """

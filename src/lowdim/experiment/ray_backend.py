@@ -49,6 +49,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -219,12 +220,16 @@ def measure_task(
 
 
 def connect(address: str | None) -> bool:
-    """Connect to the Ray cluster at ``address`` (None: ``RAY_ADDRESS``, else a new local Ray
-    on this machine's cores), unless this process is connected already. Returns whether it
-    connected here (and so should disconnect at the end). ``ValueError`` when it cannot."""
+    """Connect to the Ray cluster at ``address``, unless this process is connected already.
+    None is Ray's default: ``RAY_ADDRESS``, else the cluster ``ray start`` made on this machine,
+    else a new local Ray on this machine's cores. Returns whether it connected here (and so
+    should disconnect at the end). ``ValueError`` when it cannot."""
     ray = require_ray()
     if ray.is_initialized():
         return False
+    # ray.init replaces the driver's SIGTERM handler with one that exits at once; keep the
+    # command's own (the grid is stopped in order, runs checkpoint, the manifest is written).
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         # Workers' output stays in Ray's session logs: the driver's stderr is the progress.
         ray.init(address=address, log_to_driver=False)
@@ -236,6 +241,11 @@ def connect(address: str | None) -> bool:
             "--address auto on that node (or --address HEAD_IP:6379 elsewhere), or leave "
             "--address out to start Ray on this machine"
         ) from None
+    finally:
+        for signum, handler in handlers.items():
+            if handler is not None:
+                with contextlib.suppress(ValueError):  # not the main thread
+                    signal.signal(signum, handler)
     return True
 
 
@@ -300,8 +310,8 @@ def run_ray(
 ) -> Summary:
     """Run the grid of ``config`` into the store ``out`` on Ray (see the module docstring).
 
-    ``address``: the cluster (None: ``RAY_ADDRESS`` or a new local Ray; a process already
-    connected, e.g. a test's ``ray.init``, stays on its cluster). ``cpus``: ``--cpus-per-run``
+    ``address``: the cluster (None: see :func:`connect`; a process already connected, e.g. a
+    test's ``ray.init``, stays on its cluster). ``cpus``: ``--cpus-per-run``
     (None: see :func:`cpus_per_run`). ``worker_env``: extra environment variables of every
     task's worker (the tests inject a fault with it). Interrupted (``KeyboardInterrupt``, or
     whatever the caller's signal handler raises), it cancels the running tasks, whose training
@@ -479,7 +489,14 @@ def _stream(
     dirty, assembled = False, time.perf_counter()
     finished_runs = {t.key for t in trainable if t.done(config, out)}
     while pending:
-        ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=POLL_S)
+        try:
+            ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=POLL_S)
+        except SystemError as exc:
+            # An exception of the command's signal handler (SIGTERM), raised while Ray waits,
+            # comes out of Ray's extension as a SystemError caused by it: raise it as itself.
+            if isinstance(exc.__cause__, Exception):
+                raise exc.__cause__ from None
+            raise
         for ref in ready:
             stage, task = pending.pop(ref)
             try:
