@@ -1,0 +1,323 @@
+"""Mesh-based metastability of a policy: MFPT from the reachable mesh, checked by Monte Carlo.
+
+The paper's motivation (Sections 1-2) is that a closed loop whose states fill a low-dimensional
+set can be *meshed*: discretise the states it reaches under disturbances, build the transition
+matrix, and read off how long it survives -- its mean first passage time to failure (MFPT; Byl
+& Tedrake 2009; Saglam & Byl 2015). The paper stops before doing it; this module does it:
+
+1. :func:`~lowdim.analysis.section.nominal_run`: undisturbed episodes give the Poincare section's
+   levels and the seed states (the section and the failure set are defined in
+   :mod:`lowdim.analysis.section`);
+2. :class:`~lowdim.analysis.section.PushedSectionMap`: the section-to-section map under one of
+   ``K`` pushes of ``magnitude`` newtons;
+3. :func:`~lowdim.analysis.mesh.grow_mesh`: the reachable mesh at box size ``d`` and its
+   absorbing chain (:mod:`lowdim.analysis.markov`): ``lambda2``, ``MFPT = -1/log(lambda2)``
+   and the linear-system MFPT from the undisturbed run's cells;
+4. :func:`~lowdim.analysis.montecarlo.monte_carlo`: the same map and pushes run without the mesh,
+   from the same seed states, with an exact interval.
+
+The mesh's linear-system MFPT averages over the cells the undisturbed run starts in, as Monte
+Carlo does, so the two estimate the same number up to the mesh's discretisation error, which
+shrinks with ``d`` while the number of cells grows as ``d**-D`` for a reachable set of
+dimension ``D``: the trade the paper's low-dimensional policies are meant to improve.
+``-1/log(lambda2)`` is the start-independent (quasi-stationary) form; it is smaller where the
+undisturbed gait is safer than the states pushes lead to.
+
+Typical use (the report's "cells and MFPT at one box size" table)::
+
+    from lowdim.analysis import mesh_mfpt
+    cells, mfpt = mesh_mfpt(policy, "Hopper", box_size=1.0)
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from lowdim.analysis.mesh import Mesh, grow_mesh
+from lowdim.analysis.montecarlo import MonteCarlo, monte_carlo
+from lowdim.analysis.section import NominalRun, PushedSectionMap, nominal_run, push_angles
+from lowdim.envs import canonical_env_name, env_spec
+from lowdim.policy import LinearPolicy
+
+
+@dataclass(frozen=True)
+class EnvDefaults:
+    """Per task: the default box size (normalised units) and push magnitude (N), and why."""
+
+    box_size: float
+    magnitude: float
+    note: str
+
+
+# Chosen by experiment on this project's 2-core machine (see the closing notes of issue 11):
+# the magnitude makes failures happen within tens to hundreds of section steps, so Monte Carlo
+# measures the MFPT in seconds; the box size gives a mesh of a few thousand cells.
+ENV_DEFAULTS: dict[str, EnvDefaults] = {
+    "HalfCheetah": EnvDefaults(
+        box_size=1.4,
+        magnitude=100.0,
+        note="shipped identity policy: Monte Carlo MFPT about 40 gait cycles; about 4,000 cells",
+    ),
+    "Hopper": EnvDefaults(
+        box_size=1.0,
+        magnitude=100.0,
+        note="placeholder until measured",
+    ),
+    "Walker2d": EnvDefaults(
+        box_size=1.0,
+        magnitude=100.0,
+        note="untested: no trained Walker2d policy was at hand; pick --magnitude by experiment",
+    ),
+}
+
+DEFAULT_PUSHES = 8
+DEFAULT_MAX_CELLS = 20_000
+DEFAULT_MC_EPISODES = 200
+DEFAULT_MC_MAX_STEPS = 2000
+
+
+@dataclass(frozen=True)
+class MeshOptions:
+    """Everything a mesh analysis depends on besides the policy and the box size."""
+
+    env: str
+    pushes: int = DEFAULT_PUSHES
+    magnitude: float | None = None  # None: ENV_DEFAULTS
+    push_steps: int = 1
+    seed: int = 0
+    threads: int | None = None
+    nominal_episodes: int = 4
+    nominal_steps: int = 1000
+
+    def validated(self) -> MeshOptions:
+        """A copy with the environment's canonical name and magnitude; ``ValueError`` naming
+        the option for anything out of range (checked before any simulation)."""
+        env = canonical_env_name(self.env)
+        magnitude = ENV_DEFAULTS[env_spec(env).task].magnitude
+        if self.magnitude is not None:
+            magnitude = float(self.magnitude)
+        if not (math.isfinite(magnitude) and magnitude >= 0):
+            raise ValueError(f"--magnitude must be a finite force >= 0 (N), got {magnitude}")
+        _check_int(self.pushes, "--pushes", 1)
+        _check_int(self.push_steps, "--push-steps", 1)
+        _check_int(self.seed, "--seed", 0)
+        _check_int(self.nominal_episodes, "nominal_episodes", 1)
+        _check_int(self.nominal_steps, "nominal_steps", 300)
+        if self.threads is not None:
+            _check_int(self.threads, "--threads", 1)
+        return MeshOptions(**{**self.__dict__, "env": env, "magnitude": magnitude})
+
+
+def _check_int(value: Any, what: str, low: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
+        raise ValueError(f"{what} must be an integer >= {low}, got {value!r}")
+
+
+def check_box_size(box_size: Any, what: str = "--box-size") -> float:
+    """A box size as a positive finite float, or a ``ValueError`` that says so."""
+    try:
+        d = float(box_size)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be a positive number, got {box_size!r}") from None
+    if not (math.isfinite(d) and d > 0):
+        raise ValueError(f"{what} must be a positive number (normalised units), got {box_size!r}")
+    return d
+
+
+class PolicyMeshStudy:
+    """One policy under one push model: meshes at any box size, and a Monte Carlo check.
+
+    The undisturbed run and the ``K`` push angles are fixed at construction (from ``seed``),
+    so meshes at several box sizes and the Monte Carlo estimate all describe the same map.
+    """
+
+    def __init__(self, policy: LinearPolicy, options: MeshOptions) -> None:
+        options = options.validated()
+        if policy.n_obs != env_spec(options.env).obs_dim:
+            raise ValueError(
+                f"the policy takes {policy.n_obs} observations but {options.env} has "
+                f"{env_spec(options.env).obs_dim}"
+            )
+        self.policy, self.options = policy, options
+        started = time.perf_counter()
+        self.nominal: NominalRun = nominal_run(
+            policy,
+            options.env,
+            seed=options.seed,
+            episodes=options.nominal_episodes,
+            steps=options.nominal_steps,
+            nthread=options.threads,
+        )
+        self.angles = push_angles(options.pushes, np.random.default_rng([options.seed, 1]))
+        self.map = PushedSectionMap(
+            policy,
+            options.env,
+            self.nominal.rule,
+            self.angles,
+            float(options.magnitude),  # type: ignore[arg-type]
+            period=self.nominal.period,
+            push_steps=options.push_steps,
+            nthread=options.threads,
+        )
+        self.nominal_wall_s = time.perf_counter() - started
+
+    def mesh(
+        self,
+        box_size: float,
+        *,
+        max_cells: int = DEFAULT_MAX_CELLS,
+        on_sweep: Callable[[int, int, int], None] | None = None,
+    ) -> Mesh:
+        return grow_mesh(
+            self.map,
+            self.nominal.states,
+            self.nominal.features,
+            check_box_size(box_size),
+            max_cells=max_cells,
+            on_sweep=on_sweep,
+        )
+
+    def monte_carlo(
+        self,
+        *,
+        episodes: int = DEFAULT_MC_EPISODES,
+        max_steps: int = DEFAULT_MC_MAX_STEPS,
+        confidence: float = 0.95,
+    ) -> MonteCarlo:
+        return monte_carlo(
+            self.map,
+            self.nominal.states,
+            episodes=episodes,
+            max_steps=max_steps,
+            rng=np.random.default_rng([self.options.seed, 2]),
+            confidence=confidence,
+        )
+
+
+def mesh_mfpt(
+    policy: LinearPolicy,
+    env: str,
+    box_size: float,
+    *,
+    pushes: int = DEFAULT_PUSHES,
+    magnitude: float | None = None,
+    max_cells: int = DEFAULT_MAX_CELLS,
+    seed: int = 0,
+    threads: int | None = None,
+) -> tuple[int, float]:
+    """``(cells, mfpt_mesh)`` of ``policy`` on ``env`` at ``box_size`` (no Monte Carlo).
+
+    ``mfpt_mesh = -1 / log(lambda2)`` in section steps; ``magnitude`` ``None`` is the task's
+    default (:data:`ENV_DEFAULTS`). Raises ``ValueError`` for bad options or a policy that does
+    not keep a gait undisturbed. Same arguments, same answer (bit for bit on one machine).
+    """
+    options = MeshOptions(env=env, pushes=pushes, magnitude=magnitude, seed=seed, threads=threads)
+    mesh = PolicyMeshStudy(policy, options).mesh(box_size, max_cells=max_cells)
+    return mesh.cells, mesh.summary.mfpt_eigen
+
+
+@dataclass
+class MeshAnalysis:
+    """What ``lowdim mesh-analysis`` reports: the mesh at the box size, Monte Carlo, a curve."""
+
+    options: MeshOptions
+    mesh: Mesh
+    monte_carlo: MonteCarlo | None
+    nominal: NominalRun
+    curve: list[Mesh] = field(default_factory=list)  # meshes at the plot's box sizes
+    wall_s: float = 0.0
+
+    def summary(self) -> dict[str, Any]:
+        """The ``--json`` object (keys ``cells``, ``mfpt_mesh``, ``mfpt_monte_carlo``, ...)."""
+        s, mesh, mc = self.mesh.summary, self.mesh, self.monte_carlo
+        out: dict[str, Any] = {
+            "env": self.options.env,
+            "box_size": mesh.box_size,
+            "pushes": self.options.pushes,
+            "magnitude": self.options.magnitude,
+            "push_steps": self.options.push_steps,
+            "cells": mesh.cells,
+            "mfpt_mesh": s.mfpt_eigen,
+            "mfpt_linear": s.mfpt_linear,
+            "mfpt_quasi_stationary": s.mfpt_quasi_stationary,
+            "lambda2": s.lambda2,
+            "mesh_complete": mesh.complete,
+            "mesh_outside": mesh.outside,
+            "mesh_failures": mesh.failures,
+            "mesh_transitions": mesh.transitions,
+            "mesh_sweeps": mesh.sweeps,
+            "mesh_wall_s": mesh.wall_s,
+            "mfpt_monte_carlo": None if mc is None else mc.mean,
+            "mfpt_monte_carlo_ci": None if mc is None else list(mc.interval),
+            "mc_episodes": 0 if mc is None else mc.episodes,
+            "mc_censored": 0 if mc is None else mc.censored,
+            "mc_max_steps": None if mc is None else mc.max_steps,
+            "mc_wall_s": None if mc is None else mc.wall_s,
+            "section": self.nominal.rule.description,
+            "section_period_steps": self.nominal.period,
+            "seed_states": len(self.nominal.states),
+            "start_cells": int((mesh.start_weights > 0).sum()),
+            "wall_s": self.wall_s,
+        }
+        if self.curve:
+            out["curve"] = [
+                {"box_size": m.box_size, "cells": m.cells, "mfpt_mesh": m.summary.mfpt_eigen,
+                 "mfpt_linear": m.summary.mfpt_linear, "complete": m.complete}
+                for m in self.curve
+            ]  # fmt: skip
+        return out
+
+
+def analyze(
+    policy: LinearPolicy,
+    options: MeshOptions,
+    box_size: float | None = None,
+    *,
+    max_cells: int = DEFAULT_MAX_CELLS,
+    mc_episodes: int = DEFAULT_MC_EPISODES,
+    mc_max_steps: int = DEFAULT_MC_MAX_STEPS,
+    curve_box_sizes: Sequence[float] = (),
+    on_stage: Callable[[str], None] | None = None,
+    on_sweep: Callable[[int, int, int], None] | None = None,
+) -> MeshAnalysis:
+    """The whole analysis: mesh at ``box_size`` (default per task), Monte Carlo
+    (``mc_episodes`` 0: skipped), and meshes at ``curve_box_sizes`` for a plot."""
+    started = time.perf_counter()
+    options = options.validated()
+    d = check_box_size(
+        ENV_DEFAULTS[env_spec(options.env).task].box_size if box_size is None else box_size
+    )
+    sizes = [check_box_size(x, "plot box size") for x in curve_box_sizes]
+    _check_int(max_cells, "--max-cells", 1)
+    _check_int(mc_episodes, "--mc-episodes", 0)
+    _check_int(mc_max_steps, "--mc-max-steps", 1)
+    say = on_stage or (lambda _: None)
+    say("undisturbed run: section levels and seed states")
+    study = PolicyMeshStudy(policy, options)
+    say(f"mesh at box size {d:g}")
+    mesh = study.mesh(d, max_cells=max_cells, on_sweep=on_sweep)
+    mc = None
+    if mc_episodes:
+        say(f"Monte Carlo: {mc_episodes} episodes")
+        mc = study.monte_carlo(episodes=mc_episodes, max_steps=mc_max_steps)
+    curve = []
+    for x in sizes:
+        if x == d:
+            curve.append(mesh)
+            continue
+        say(f"mesh at box size {x:g} (plot)")
+        curve.append(study.mesh(x, max_cells=max_cells, on_sweep=on_sweep))
+    return MeshAnalysis(
+        options=study.options,
+        mesh=mesh,
+        monte_carlo=mc,
+        nominal=study.nominal,
+        curve=sorted(curve, key=lambda m: m.box_size),
+        wall_s=time.perf_counter() - started,
+    )

@@ -1,0 +1,150 @@
+"""``lowdim mesh-analysis``: a policy's MFPT from its reachable mesh, against Monte Carlo.
+
+Parses and checks every option before any simulation (one line ``lowdim: error: ...``, exit 2),
+then runs :func:`lowdim.analysis.analyze` and prints a table, or one JSON object with
+``--json`` (keys ``cells``, ``mfpt_mesh``, ``mfpt_monte_carlo``, ``mfpt_monte_carlo_ci`` and
+more). The section, the push model and the failure set are documented in
+:mod:`lowdim.analysis.section`; the two MFPT forms in :mod:`lowdim.analysis.markov`.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import typer
+
+from lowdim.commands._common import app, emit, exit_on_signals, fail, stderr
+
+PLOT_SUFFIXES = (".png", ".pdf", ".svg")
+
+
+def _plot_sizes(text: str, d: float) -> list[float]:
+    """``--plot-sizes``: comma-separated multiples of the box size, e.g. ``4,2,1``."""
+    try:
+        factors = [float(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        fail(
+            f"--plot-sizes must be comma-separated numbers (multiples of --box-size), got {text!r}"
+        )
+    if not factors or not all(math.isfinite(f) and f > 0 for f in factors):
+        fail(f"--plot-sizes must be positive multiples of --box-size, got {text!r}")
+    return sorted({f * d for f in factors})
+
+
+@app.command("mesh-analysis")
+def mesh_analysis(
+    policy: Path = typer.Argument(..., help="Policy .npz, lin_policy_plus.npz or run folder."),
+    env: str | None = typer.Option(None, help="Environment [the one saved with the policy]."),
+    box_size: float | None = typer.Option(
+        None,
+        help="Box size d of the mesh, in policy-normalised units [HalfCheetah 1.4, Hopper 1.0].",
+    ),
+    pushes: int = typer.Option(8, help="K: push angles, one per sector of the circle [8]."),
+    magnitude: float | None = typer.Option(
+        None, help="Push force on the torso in N [HalfCheetah 100, Hopper 100]."
+    ),
+    push_steps: int = typer.Option(
+        1, help="Control steps each push is held, from the section crossing [1]."
+    ),
+    max_cells: int = typer.Option(
+        20_000, help="Cap on mesh cells; a capped mesh's MFPT is a lower bound [20000]."
+    ),
+    mc_episodes: int = typer.Option(
+        200, help="Monte Carlo episodes, one batch; 0 skips Monte Carlo [200]."
+    ),
+    mc_max_steps: int = typer.Option(
+        2000, help="Monte Carlo censoring: section steps per episode at most [2000]."
+    ),
+    seed: int = typer.Option(0, help="Seed of the undisturbed run, push angles and Monte Carlo."),
+    threads: int | None = typer.Option(None, help="Simulation threads [all cores]."),
+    plot: Path | None = typer.Option(
+        None, "--plot", help="Write MFPT (mesh) against box size with the Monte Carlo band."
+    ),
+    plot_sizes: str = typer.Option(
+        "1,1.41,2,2.83,4",
+        help="Box sizes of the plot, as multiples of --box-size [1,1.41,2,2.83,4].",
+    ),
+    progress: bool = typer.Option(True, help="Show progress on stderr."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+) -> None:
+    """Mesh-based metastability: MFPT of the reachable mesh vs Monte Carlo (Byl & Tedrake 2009)."""
+    from lowdim.analysis import ENV_DEFAULTS, MeshOptions, check_box_size
+    from lowdim.commands.learn import _load_for_eval
+    from lowdim.envs import env_spec
+
+    # every option first, so a typo costs nothing; the policy file after (it names the env)
+    try:
+        if box_size is not None:
+            check_box_size(box_size)
+        options = MeshOptions(
+            env=env or "HalfCheetah",
+            pushes=pushes,
+            magnitude=magnitude,
+            push_steps=push_steps,
+            seed=seed,
+            threads=threads,
+        ).validated()
+        for value, what, low in (
+            (max_cells, "--max-cells", 1),
+            (mc_episodes, "--mc-episodes", 0),
+            (mc_max_steps, "--mc-max-steps", 1),
+        ):
+            if value < low:
+                raise ValueError(f"{what} must be an integer >= {low}, got {value}")
+    except ValueError as exc:
+        fail(str(exc))
+    if plot is not None:
+        if plot.suffix.lower() not in PLOT_SUFFIXES:
+            fail(f"--plot {str(plot)!r}: name a {', '.join(PLOT_SUFFIXES)} file")
+        if plot.is_dir() or not plot.parent.is_dir():
+            fail(f"--plot {str(plot)!r}: not a file in an existing folder")
+    loaded, name = _load_for_eval(policy, env)
+    options = MeshOptions(**{**options.__dict__, "env": name, "magnitude": magnitude}).validated()
+    task = env_spec(name).task
+    d = ENV_DEFAULTS[task].box_size if box_size is None else box_size
+    sizes = _plot_sizes(plot_sizes, d) if plot is not None else []
+
+    from lowdim.analysis import analyze
+
+    def stage(text: str) -> None:
+        if progress:
+            stderr.print(f"mesh-analysis: {text}")
+
+    def sweep(k: int, cells: int, frontier: int) -> None:
+        if progress:
+            stderr.print(f"  sweep {k}: {cells} cells, expanding {frontier}")
+
+    try:
+        with exit_on_signals("mesh analysis stopped, nothing was written"):
+            result = analyze(
+                loaded,
+                options,
+                d,
+                max_cells=max_cells,
+                mc_episodes=mc_episodes,
+                mc_max_steps=mc_max_steps,
+                curve_box_sizes=sizes,
+                on_stage=stage,
+                on_sweep=sweep,
+            )
+    except ValueError as exc:  # a policy that falls undisturbed, a gait with no section
+        fail(str(exc), code=1)
+    summary = result.summary()
+    if plot is not None:
+        from lowdim.analysis.figure import plot_mfpt_curve
+
+        try:
+            plot_mfpt_curve(result, plot)
+        except OSError as exc:
+            fail(str(exc))
+        summary["plot"] = str(plot)
+    if not result.mesh.complete:
+        stderr.print(
+            f"lowdim: note: the mesh reached --max-cells {max_cells}; "
+            f"{result.mesh.outside} transitions left it and count as failures, so mfpt_mesh is "
+            "a lower bound (raise --max-cells or --box-size)"
+        )
+    if not as_json:
+        summary.pop("curve", None)
+    emit(summary, as_json, title=f"lowdim mesh-analysis {policy}")
