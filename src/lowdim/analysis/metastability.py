@@ -23,6 +23,14 @@ dimension ``D``: the trade the paper's low-dimensional policies are meant to imp
 ``-1/log(lambda2)`` is the start-independent (quasi-stationary) form; it is smaller where the
 undisturbed gait is safer than the states pushes lead to.
 
+What to expect. A coarse mesh *overestimates* the MFPT: every cell restarts from its first
+state, usually one near the undisturbed gait, so the deviations that add up to a fall are
+forgotten at each step. The shipped HalfCheetah identity policy (17 observations) under the
+default pushes: Monte Carlo 42.5 [37.0, 49.1] cycles; the mesh gives 4,069 at d = 2 (2,153
+cells) and 578 at d = 1.4 (5,128 cells), converging from above while the cells grow quickly:
+the curse of dimensionality the paper's low-dimensional policies are meant to lift. A mesh
+whose MFPT is in the Monte Carlo band is the sign that the box size is small enough.
+
 Typical use (the report's "cells and MFPT at one box size" table)::
 
     from lowdim.analysis import mesh_mfpt
@@ -55,24 +63,29 @@ class EnvDefaults:
     note: str
 
 
-# Chosen by experiment on this project's 2-core machine (see the closing notes of issue 11):
-# the magnitude makes failures happen within tens to hundreds of section steps, so Monte Carlo
-# measures the MFPT in seconds; the box size gives a mesh of a few thousand cells.
+# HalfCheetah: chosen by experiment with the shipped identity policy on this project's 2-core
+# machine (issue 11's closing note). 100 N for one control step (5 N s: 0.36 m/s to the whole
+# 14 kg body) fails it in about 40 gait cycles (Monte Carlo [37, 49]), so Monte Carlo takes
+# seconds; 30 N gives about 2,000 and 300 N about 25. Box size 1.4 (normalised units) is a
+# mesh of about 5,000 cells in under a minute; its MFPT is far from converged (module docstring).
+# Hopper, Walker2d: no policy with a gait was at hand (60 ARS epochs of Hopper learn to lean and
+# fall), so the magnitude gives the same 0.36 m/s kick to the whole body in one control step
+# (dt = 0.008 s): a starting point, to be calibrated with --magnitude.
 ENV_DEFAULTS: dict[str, EnvDefaults] = {
     "HalfCheetah": EnvDefaults(
         box_size=1.4,
         magnitude=100.0,
-        note="shipped identity policy: Monte Carlo MFPT about 40 gait cycles; about 4,000 cells",
+        note="shipped identity policy: Monte Carlo MFPT about 40 gait cycles; about 5,000 cells",
     ),
     "Hopper": EnvDefaults(
-        box_size=1.0,
-        magnitude=100.0,
-        note="placeholder until measured",
+        box_size=1.4,
+        magnitude=700.0,
+        note="not calibrated: the same whole-body kick as HalfCheetah's default",
     ),
     "Walker2d": EnvDefaults(
-        box_size=1.0,
-        magnitude=100.0,
-        note="untested: no trained Walker2d policy was at hand; pick --magnitude by experiment",
+        box_size=1.4,
+        magnitude=1000.0,
+        note="not calibrated: the same whole-body kick as HalfCheetah's default",
     ),
 }
 

@@ -38,11 +38,11 @@ def mesh_analysis(
     env: str | None = typer.Option(None, help="Environment [the one saved with the policy]."),
     box_size: float | None = typer.Option(
         None,
-        help="Box size d of the mesh, in policy-normalised units [HalfCheetah 1.4, Hopper 1.0].",
+        help="Box size d of the mesh, in policy-normalised units [1.4].",
     ),
     pushes: int = typer.Option(8, help="K: push angles, one per sector of the circle [8]."),
     magnitude: float | None = typer.Option(
-        None, help="Push force on the torso in N [HalfCheetah 100, Hopper 100]."
+        None, help="Push force on the torso in N [HalfCheetah 100, Hopper 700, Walker2d 1000]."
     ),
     push_steps: int = typer.Option(
         1, help="Control steps each push is held, from the section crossing [1]."

@@ -1,0 +1,199 @@
+"""The reachable mesh against Monte Carlo on a known system, and ``lowdim mesh-analysis``.
+
+The 1-D noisy linear map ``x' = a x + w`` with failure ``|x'| > c`` is meshed by the very code
+that meshes a policy (lowdim.analysis.mesh.grow_mesh); its mesh MFPT must agree with Monte
+Carlo of the map itself within the interval. The command is checked for its refusals (before
+any simulation) and on one short real run of the shipped HalfCheetah policy.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import norm
+from typer.testing import CliRunner
+
+import lowdim.analysis as analysis
+from lowdim.analysis import StepOutcome, grow_mesh, monte_carlo
+from lowdim.analysis.mesh import OUTSIDE
+from lowdim.cli import app
+from lowdim.commands.demo import embedded_policy_path
+from lowdim.dims import BoxMesh
+from lowdim.policy import LinearPolicy, load_policy
+
+CHEETAH = embedded_policy_path()
+
+
+class NoisyLinearMap:
+    """``x' = a x + w_k`` (``w_k``: K quantiles of N(0, sigma)); fails at ``|x'| > c``."""
+
+    def __init__(self, a: float = 0.8, sigma: float = 0.3, c: float = 1.0, k: int = 16) -> None:
+        self.a, self.c, self.n_disturbances = a, c, k
+        self.w = sigma * norm.ppf((np.arange(k) + 0.5) / k)
+        self.calls = 0
+
+    def __call__(self, states: np.ndarray, disturbance: np.ndarray) -> StepOutcome:
+        self.calls += 1
+        x = self.a * states + self.w[disturbance][:, None]
+        return StepOutcome(x, x, np.abs(x[:, 0]) > self.c)
+
+
+@pytest.fixture(scope="module")
+def linear_mc():
+    return monte_carlo(
+        NoisyLinearMap(), np.zeros((1, 1)), episodes=4000, max_steps=5000,
+        rng=np.random.default_rng(0),
+    )  # fmt: skip
+
+
+def test_mesh_mfpt_of_a_noisy_linear_map_agrees_with_monte_carlo(linear_mc):
+    step = NoisyLinearMap()
+    mesh = grow_mesh(step, np.zeros((1, 1)), np.zeros((1, 1)), 0.01)
+    assert mesh.complete and mesh.cells == pytest.approx(2 * 1.0 / 0.01, abs=3)
+    low, high = linear_mc.interval
+    assert linear_mc.censored == 0 and 40 < linear_mc.mean < 80  # measurable: tens of steps
+    # from x = 0, as Monte Carlo starts: the linear-system form is the same quantity
+    assert low < mesh.summary.mfpt_linear < high
+    # one sweep per step of the map: all cells x K outcomes of a sweep are one call
+    assert step.calls == mesh.sweeps and mesh.transitions == mesh.cells * step.n_disturbances
+    # the quasi-stationary forms: 1/(1-lambda2) and -1/log(lambda2) about 1/2 step apart
+    s = mesh.summary
+    assert s.mfpt_quasi_stationary - s.mfpt_eigen == pytest.approx(0.5, abs=0.02)
+    assert s.mfpt_eigen < s.mfpt_linear  # x = 0 is the safest start
+
+
+def test_quasi_stationary_mfpt_agrees_with_monte_carlo_from_the_quasi_stationary_states():
+    # start Monte Carlo from the cells' representatives drawn by the quasi-stationary q
+    from lowdim.analysis.markov import quasi_stationary
+
+    step = NoisyLinearMap()
+    mesh = grow_mesh(step, np.zeros((1, 1)), np.zeros((1, 1)), 0.01)
+    q = quasi_stationary(mesh.transition_block())
+    rng = np.random.default_rng(5)
+    starts = mesh.rep_states[rng.choice(mesh.cells, size=4000, p=q)]
+    mc = monte_carlo(step, starts, episodes=4000, max_steps=5000, rng=rng)
+    low, high = mc.interval
+    assert low < mesh.summary.mfpt_quasi_stationary < high
+
+
+def test_coarse_meshes_are_worse_and_keys_are_the_box_mesh_keys(linear_mc):
+    errors = []
+    for d in (0.2, 0.05, 0.01):
+        mesh = grow_mesh(NoisyLinearMap(), np.zeros((1, 1)), np.zeros((1, 1)), d)
+        errors.append(abs(mesh.summary.mfpt_linear - linear_mc.mean))
+        # one representative per box: lowdim.dims' box mesh of them has exactly the cells
+        assert len(BoxMesh(mesh.rep_features, d)) == mesh.cells
+        np.testing.assert_array_equal(BoxMesh(mesh.rep_features, d).box_keys, np.sort(mesh.keys, 0))
+    assert errors[2] < errors[0]
+
+
+def test_the_cap_makes_a_lower_bound():
+    full = grow_mesh(NoisyLinearMap(), np.zeros((1, 1)), np.zeros((1, 1)), 0.02)
+    capped = grow_mesh(NoisyLinearMap(), np.zeros((1, 1)), np.zeros((1, 1)), 0.02, max_cells=30)
+    assert full.complete and not capped.complete and capped.cells == 30
+    assert capped.outside == int((capped.dst == OUTSIDE).sum()) > 0
+    assert capped.summary.mfpt_linear < full.summary.mfpt_linear
+
+
+# --- the command ---------------------------------------------------------------------------------
+
+runner = CliRunner()
+
+
+def run(*args: object):
+    return runner.invoke(app, ["mesh-analysis", *map(str, args)])
+
+
+def assert_one_line_error(result, *fragments: str, code: int = 2) -> None:
+    assert result.exit_code == code, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("lowdim: error: "), result.stderr
+    for fragment in fragments:
+        assert fragment in lines[0], lines[0]
+
+
+@pytest.fixture
+def no_simulation(monkeypatch):
+    """Any simulation makes the test fail: refusals must come before it."""
+
+    def boom(*args, **kwargs):
+        raise AssertionError("simulated although the input was bad")
+
+    monkeypatch.setattr(analysis, "analyze", boom)
+    monkeypatch.setattr(analysis.metastability, "nominal_run", boom)
+
+
+@pytest.mark.parametrize(
+    "args,fragment",
+    [
+        (["--box-size", "0"], "--box-size"),
+        (["--box-size", "-1"], "--box-size"),
+        (["--box-size", "nan"], "--box-size"),
+        (["--pushes", "0"], "--pushes"),
+        (["--magnitude", "-5"], "--magnitude"),
+        (["--magnitude", "nan"], "--magnitude"),
+        (["--magnitude", "inf"], "--magnitude"),
+        (["--push-steps", "0"], "--push-steps"),
+        (["--max-cells", "0"], "--max-cells"),
+        (["--mc-episodes", "-1"], "--mc-episodes"),
+        (["--mc-max-steps", "0"], "--mc-max-steps"),
+        (["--seed", "-1"], "--seed"),
+        (["--threads", "0"], "--threads"),
+        (["--env", "Ant"], "unknown environment"),
+        (["--env", "Hopper"], "made for HalfCheetah"),
+        (["--plot", "figure.txt"], ".png"),
+        (["--plot", "/no/such/folder/f.png"], "existing folder"),
+        (["--plot", "f.png", "--plot-sizes", "1,x"], "--plot-sizes"),
+        (["--plot", "f.png", "--plot-sizes", "1,-2"], "--plot-sizes"),
+    ],
+)
+def test_bad_input_is_one_line_before_any_simulation(no_simulation, args, fragment):
+    assert_one_line_error(run(CHEETAH, *args), fragment)
+
+
+def test_bad_policy_files_are_refused(no_simulation, tmp_path):
+    assert_one_line_error(run(tmp_path / "missing.npz", "--env", "Hopper"), "does not exist")
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"not a zip file")
+    assert_one_line_error(run(junk, "--env", "Hopper"))
+    walker = LinearPolicy.zeros(17, 6, env="Walker2d").save(tmp_path / "walker.npz")
+    assert_one_line_error(run(walker, "--env", "Hopper"), "made for Walker2d")
+
+
+def test_a_policy_that_falls_undisturbed_is_reported(tmp_path):
+    hopper = LinearPolicy.zeros(11, 3, env="Hopper").save(tmp_path / "hopper.npz")
+    r = run(hopper, "--no-progress", "--mc-episodes", "0")
+    assert_one_line_error(r, "without any push", code=1)
+
+
+def test_short_real_run_on_the_shipped_cheetah(tmp_path):
+    plot = tmp_path / "mfpt.png"
+    r = run(
+        CHEETAH, "--box-size", 4, "--magnitude", 300, "--mc-episodes", 24, "--mc-max-steps", 200,
+        "--plot", plot, "--plot-sizes", "1,2", "--threads", 2, "--json", "--no-progress",
+    )  # fmt: skip
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.stdout)
+    for key in ("cells", "mfpt_mesh", "mfpt_monte_carlo", "mfpt_linear", "lambda2", "wall_s"):
+        assert isinstance(out[key], int | float) and math.isfinite(out[key]) and out[key] > 0, key
+    low, high = out["mfpt_monte_carlo_ci"]
+    assert 0 < low <= out["mfpt_monte_carlo"] <= high < math.inf
+    assert 0 < out["lambda2"] < 1 and out["mesh_complete"] is True
+    assert out["box_size"] == 4.0 and out["magnitude"] == 300.0 and out["pushes"] == 8
+    assert [c["box_size"] for c in out["curve"]] == [4.0, 8.0]
+    assert out["section_period_steps"] == 5.0  # the shipped gait: one cycle per 5 steps
+    assert plot.stat().st_size > 10_000 and plot.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_mesh_mfpt_api_is_repeatable_and_thread_independent():
+    policy = load_policy(CHEETAH, env="HalfCheetah")
+    one = analysis.mesh_mfpt(policy, "HalfCheetah", 4.0, magnitude=300.0, threads=1)
+    two = analysis.mesh_mfpt(policy, "HalfCheetah", 4.0, magnitude=300.0, threads=2)
+    assert one == two and isinstance(one[0], int) and math.isfinite(one[1])
+    with pytest.raises(ValueError, match="--box-size"):
+        analysis.mesh_mfpt(policy, "HalfCheetah", 0.0)
+    with pytest.raises(ValueError, match="--pushes"):
+        analysis.mesh_mfpt(policy, "HalfCheetah", 1.0, pushes=0)
