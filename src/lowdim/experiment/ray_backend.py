@@ -51,7 +51,7 @@ import json
 import os
 import signal
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -165,7 +165,7 @@ def _die_once_hook(folder: Path, checkpoint_every: int, epochs: int) -> Any:
 def train_run(out: str, name: str, folder: str, *upstream: dict[str, Any]) -> dict[str, Any]:
     """One training run (a Ray task): ``lowdim train --resume`` of ``folder`` on the CPUs Ray
     assigned. ``upstream`` is the result of the run it continues from (Ray resolved the ref:
-    that run is finished). Returns what the driver records."""
+    that run is finished), whose folder is its ``--init``. Returns what the driver records."""
     import fcntl
 
     from lowdim.run import RunFolder, train
@@ -174,12 +174,10 @@ def train_run(out: str, name: str, folder: str, *upstream: dict[str, Any]) -> di
     run = RunFolder(folder)
     config = run.read_config()
     for parent in upstream:
-        # The dependency Ray enforced must be the run config.json continues from.
-        if config.init is None or Path(config.init).resolve() != Path(parent["folder"]).resolve():
-            raise RuntimeError(
-                f"{folder} continues from {config.init!r}, but its task was given "
-                f"{parent['folder']!r}; this is a bug"
-            )
+        # A run that continues another starts from the policy of the run Ray waited for (the
+        # folder config.json names, as the store is mounted now); a resumed run from its own
+        # checkpoint.
+        config = replace(config, init=parent["folder"])
     lock = Path(out) / LOCKS_DIR / f"{name}.lock"
     lock.parent.mkdir(parents=True, exist_ok=True)
     with open(lock, "a") as handle:  # the lock lasts while the file is open
