@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from lowdim.analysis import markov
 from lowdim.analysis.markov import (
@@ -92,6 +93,9 @@ def test_sparse_eigenvalue_equals_dense_on_a_large_chain(monkeypatch):
     Q = transient_block(n, src, dst, np.full(3 * n, 1 / 3))
     exact = 1 / 3 + 2 / 3 * math.cos(math.pi / (n + 1))  # tridiagonal Toeplitz spectrum
     assert leading_eigenvalue(Q) == pytest.approx(exact, rel=1e-10)
+    # the iterative solve of (I - Q) t = 1 (large chains) equals the LU one
+    lu = spla.splu((sp.identity(n, format="csc") - Q).tocsc()).solve(np.ones(n))
+    np.testing.assert_allclose(absorption_times(Q), lu, rtol=1e-9)
 
 
 def test_closed_set_that_never_fails_has_infinite_times():

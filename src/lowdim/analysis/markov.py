@@ -36,7 +36,9 @@ both forms report ``inf`` (cells that cannot reach failure get ``t = inf``, the 
 solved exactly on their own).
 
 Sizes: ``Q`` is a ``scipy.sparse`` matrix (K non-zeros per row for K disturbances). Small chains
-take the dense eigenvalues; large ones use ARPACK (``scipy.sparse.linalg.eigs``) on the shifted
+take the dense eigenvalues and an LU solve. Large ones solve the linear system by BiCGSTAB
+(checked by its residual: the LU of a mesh's chain fills in badly, minutes and gigabytes at
+44,000 cells) and take the eigenvalue from ARPACK (``scipy.sparse.linalg.eigs``) on the shifted
 matrix ``(Q + I) / 2``, whose dominant eigenvalue ``(lambda2 + 1) / 2`` is strictly largest in
 modulus even when ``Q`` is periodic (a gait cycle makes ``Q`` nearly a permutation, whose
 eigenvalues all lie on one circle, where ARPACK's "largest modulus" could return any of them).
@@ -160,8 +162,19 @@ def absorption_times(Q: sp.spmatrix | np.ndarray) -> np.ndarray:
     if len(idx):
         sub = Q[idx][:, idx]
         A = (sp.identity(len(idx), format="csc") - sub).tocsc()  # an M-matrix: non-singular
-        t[idx] = spla.splu(A).solve(np.ones(len(idx)))
+        t[idx] = _solve(A, np.ones(len(idx)))
     return t
+
+
+def _solve(A: sp.csc_matrix, b: np.ndarray) -> np.ndarray:
+    """``A x = b``: LU for small chains; BiCGSTAB for large ones, whose LU fills in (a mesh's
+    graph is no band: 44,000 cells took minutes and gigabytes), checked by its residual."""
+    n = A.shape[0]
+    if n > DENSE_EIGEN_MAX:
+        x, info = spla.bicgstab(A, b, rtol=1e-13, atol=0.0, maxiter=100 * n)
+        if info == 0 and np.linalg.norm(A @ x - b) <= 1e-10 * np.linalg.norm(b):
+            return x
+    return spla.splu(A).solve(b)
 
 
 def _reaching(backwards: sp.csr_matrix, targets: np.ndarray) -> np.ndarray:
