@@ -102,12 +102,14 @@ _POOL_THREADS: set[threading.Thread] = set()
 """The Python threads our pools run (their manager and queue feeder): no reason not to fork."""
 
 
-def _init_worker() -> None:
+def _init_worker(parent: int) -> None:
     # Ctrl-C reaches the whole process group; the training loop handles it, not the workers.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     # A worker forked while the training loop's SIGTERM handler was installed would run it.
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True).start()
+    # The parent's pid comes from the parent: os.getppid() here would name init (or a
+    # subreaper) if the parent died before this worker got this far, and it would never exit.
+    threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True).start()
 
 
 def _exit_with_parent(parent: int) -> None:
@@ -144,7 +146,10 @@ def _process_pool(workers: int) -> ProcessPoolExecutor | None:
     before = set(threading.enumerate())
     try:
         pool = ProcessPoolExecutor(
-            workers, mp_context=multiprocessing.get_context("fork"), initializer=_init_worker
+            workers,
+            mp_context=multiprocessing.get_context("fork"),
+            initializer=_init_worker,
+            initargs=(os.getpid(),),
         )
         list(pool.map(abs, range(workers)))  # fork every worker now
     except (OSError, ValueError, BrokenProcessPool):
