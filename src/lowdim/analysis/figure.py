@@ -44,6 +44,8 @@ def plot_mfpt_curve(analysis: MeshAnalysis, path: Path) -> Path:
     top.legend(fontsize="small")
     bottom.plot(d, [m.cells for m in meshes], "o-", color="tab:green")
     bottom.set_xscale("log")
+    bottom.set_xticks(d, labels=[f"{x:.3g}" for x in d])  # the box sizes meshed, not 2x10^0
+    bottom.minorticks_off()
     bottom.set_yscale("log")
     bottom.set_xlabel("box size d (policy-normalised units)")
     bottom.set_ylabel("mesh cells")

@@ -26,10 +26,12 @@ undisturbed gait is safer than the states pushes lead to.
 What to expect. A coarse mesh *overestimates* the MFPT: every cell restarts from its first
 state, usually one near the undisturbed gait, so the deviations that add up to a fall are
 forgotten at each step. The shipped HalfCheetah identity policy (17 observations) under the
-default pushes: Monte Carlo 42.5 [37.0, 49.1] cycles; the mesh gives 4,069 at d = 2 (2,153
-cells) and 578 at d = 1.4 (5,128 cells), converging from above while the cells grow quickly:
-the curse of dimensionality the paper's low-dimensional policies are meant to lift. A mesh
-whose MFPT is in the Monte Carlo band is the sign that the box size is small enough.
+default pushes: Monte Carlo 42.5 [37.0, 49.1] cycles. The mesh is erratic while the boxes are
+coarse (31 at d = 2.83 with 409 cells, 4,069 at d = 2 with 2,153), then comes down towards the
+band from above: 578 at d = 1.4 (5,128 cells, 5 s), 137 at d = 1 (44,287 cells, 39 s), while
+the cells grow about as d**-6: the curse of dimensionality that the paper's low-dimensional
+policies are meant to lift. A mesh whose MFPT is in the Monte Carlo band is the sign that the
+box size is small enough.
 
 Typical use (the report's "cells and MFPT at one box size" table)::
 
