@@ -150,6 +150,7 @@ def reproduce(
         "runs_trained": summary.runs_trained,
         "evaluations": summary.evaluations,
         "robustness_tasks": summary.robustness,
+        "mesh_analysis_tasks": summary.mesh_analysis,
         "wall_s": summary.wall_s,
         "env_steps": summary.env_steps,
         "env_steps_per_s": summary.env_steps_per_s,

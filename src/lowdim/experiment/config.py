@@ -46,6 +46,21 @@ paper's size), so a config names only what it changes. The schema::
     paper_levels = true            # also measure at the paper's Table 4 levels
     max_probes = 12                # the search stops after this many levels
 
+    [mesh_analysis]                # beyond the paper (issue 11): lowdim.analysis.mesh_mfpt of
+    enabled = false                # each baseline (identity; Hopper: madogram) and lower-mesh
+    box_sizes = [1.4]              # policy: reachable-mesh cells and MFPT at each box size
+    pushes = 8                     # K push directions (the disturbance set of the mesh)
+    magnitude = 100.0              # push force (N); leave it out for the task's default
+    max_cells = 20000              # mesh cap: a capped mesh's MFPT is a lower bound
+    monte_carlo = true             # also the Monte Carlo MFPT (and its interval) of each policy
+    mc_episodes = 200
+    mc_max_steps = 2000
+    seed = 0                       # push directions and Monte Carlo draws
+
+The mesh-analysis stage is off unless ``mesh_analysis.enabled``; a config that does not name the
+table has the same :meth:`ExperimentConfig.to_dict` (and so the same store marker) as before
+the table existed.
+
 The robustness stage needs a failure rule that can fail every env: HalfCheetah never terminates,
 so with it use ``profile.failure = "final-x"`` (the authors' rule, which Table 4 used).
 
@@ -115,6 +130,29 @@ class RobustnessSettings:
 
 
 @dataclass(frozen=True)
+class MeshAnalysisSettings:
+    """The optional mesh-analysis stage (module docstring; :mod:`lowdim.analysis`)."""
+
+    enabled: bool = False
+    box_sizes: tuple[float, ...] = (1.4,)
+    pushes: int = 8
+    magnitude: float | None = None  # None: the task's default (lowdim.analysis.ENV_DEFAULTS)
+    max_cells: int = 20_000
+    monte_carlo: bool = True
+    mc_episodes: int = 200
+    mc_max_steps: int = 2000
+    seed: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data; ``magnitude`` is left out when it is the task's default (TOML has no
+        null)."""
+        out = {**asdict(self), "box_sizes": list(self.box_sizes)}
+        if self.magnitude is None:
+            del out["magnitude"]
+        return out
+
+
+@dataclass(frozen=True)
 class ExperimentConfig:
     """One experiment (see the module docstring); build it with :func:`load_config`,
     :func:`parse_config` or :meth:`from_dict`, never by hand without :meth:`validate`."""
@@ -127,11 +165,13 @@ class ExperimentConfig:
     train: TrainSettings = field(default_factory=TrainSettings)
     evaluation: EvaluationSettings = field(default_factory=EvaluationSettings)
     robustness: RobustnessSettings = field(default_factory=RobustnessSettings)
+    mesh_analysis: MeshAnalysisSettings = field(default_factory=MeshAnalysisSettings)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data (lists, not tuples) that :meth:`from_dict` turns back into this config;
-        the profile and ARS tables list every switch and hyper-parameter."""
-        return {
+        the profile and ARS tables list every switch and hyper-parameter. ``mesh_analysis``
+        is there only when it is not the default (so older stores' markers still match)."""
+        out = {
             "envs": list(self.envs),
             "posts": list(self.posts),
             "seeds": list(self.seeds),
@@ -144,6 +184,9 @@ class ExperimentConfig:
                 "disturbances": list(self.robustness.disturbances),
             },
         }
+        if self.mesh_analysis != MeshAnalysisSettings():
+            out["mesh_analysis"] = self.mesh_analysis.to_dict()
+        return out
 
     @classmethod
     def from_dict(cls, data: Any) -> ExperimentConfig:
@@ -155,7 +198,9 @@ class ExperimentConfig:
         """This config as TOML that parses back to it (every key spelled out)."""
         data = self.to_dict()
         lines = [f"{k} = {_toml_value(data[k])}" for k in ("envs", "posts", "seeds")]
-        for section in ("profile", "ars", "train", "evaluation", "robustness"):
+        for section in ("profile", "ars", "train", "evaluation", "robustness", "mesh_analysis"):
+            if section not in data:
+                continue
             lines += ["", f"[{section}]"]
             lines += [f"{k} = {_toml_value(v)}" for k, v in data[section].items()]
         return "\n".join(lines) + "\n"
@@ -341,6 +386,14 @@ def _parse_disturbances(value: Any, key: str) -> tuple[str, ...]:
     return tuple(items)
 
 
+def _parse_box_sizes(value: Any, key: str) -> tuple[float, ...]:
+    sizes = [_float(v, f"{key} (each)", 0.0, open_low=True) for v in _list(value, key)]
+    if not sizes:
+        raise ConfigError(f"{key} is empty; give at least one box size (e.g. [1.4])")
+    _unique(sizes, key)
+    return tuple(sizes)
+
+
 def _parse(data: Any) -> ExperimentConfig:
     top = {f.name for f in fields(ExperimentConfig)}
     data = _check_keys(data, top, "")
@@ -386,6 +439,22 @@ def _parse(data: Any) -> ExperimentConfig:
             "max_probes": lambda v, k: _int(v, k, 1),
         },
     )
+    mesh_analysis = _parse_section(
+        MeshAnalysisSettings,
+        data.get("mesh_analysis", {}),
+        "mesh_analysis",
+        {
+            "enabled": _bool,
+            "box_sizes": _parse_box_sizes,
+            "pushes": lambda v, k: _int(v, k, 1),
+            "magnitude": lambda v, k: _float(v, k, 0.0),
+            "max_cells": lambda v, k: _int(v, k, 1),
+            "monte_carlo": _bool,
+            "mc_episodes": lambda v, k: _int(v, k, 1),
+            "mc_max_steps": lambda v, k: _int(v, k, 1),
+            "seed": lambda v, k: _int(v, k, 0),
+        },
+    )
     config = ExperimentConfig(
         envs=_parse_envs(data["envs"]) if "envs" in data else defaults.envs,
         posts=_parse_posts(data["posts"]) if "posts" in data else defaults.posts,
@@ -395,6 +464,7 @@ def _parse(data: Any) -> ExperimentConfig:
         train=train,
         evaluation=evaluation,
         robustness=robustness,
+        mesh_analysis=mesh_analysis,
     )
     return validate(config)
 
@@ -450,7 +520,22 @@ def validate(config: ExperimentConfig) -> ExperimentConfig:
                     f"policies, but posts does not list {base!r}; add it or set "
                     "robustness.disturbances = []"
                 )
+    if config.mesh_analysis.enabled and not any(
+        mesh_analysis_posts(config, env) for env in config.envs
+    ):
+        raise ConfigError(
+            "mesh_analysis.enabled: the stage compares each env's baseline post (identity; "
+            "Hopper: madogram) with lower-mesh, but posts lists neither; add one or set "
+            "mesh_analysis.enabled = false"
+        )
     return config
+
+
+def mesh_analysis_posts(config: ExperimentConfig, env: str) -> list[str]:
+    """The posts the mesh-analysis stage analyses on ``env``: its baseline
+    (``MESH_INIT_POST``: identity; Hopper: madogram) and lower-mesh, those in ``posts``."""
+    wanted = [config.mesh_init_post(env), "lower-mesh"]
+    return [p for p in wanted if p in config.posts]
 
 
 # ---------------------------------------------------------------------------------- loading

@@ -1,7 +1,7 @@
 """The grid of an experiment: its tasks, what each depends on, and how one task is done.
 
 :func:`build_grid` expands an :class:`~lowdim.experiment.config.ExperimentConfig` into three
-stages, as the paper ran them (Section 3.4):
+stages, as the paper ran them (Section 3.4), and an optional fourth beyond the paper:
 
 1. **train** (:class:`TrainTask`, one per env x post x seed). identity, madogram and variogram
    train from scratch for ``train.scratch_epochs``; lower-mesh and upper-mesh continue
@@ -16,6 +16,11 @@ stages, as the paper ran them (Section 3.4):
    disturbance level on the env's baseline policies (``MESH_INIT_POST[env]``, every seed) to
    about ``target`` failures, then measure every post's policies at that level (and at the
    paper's Table 4 level). It depends on every training run of its env.
+4. **mesh analysis** (:class:`MeshAnalysisTask`, only with ``mesh_analysis.enabled``; one per
+   env x seed x post in {baseline (identity; Hopper: madogram), lower-mesh} that ``posts``
+   lists): the reachable mesh of the policy under pushes, its cells and MFPT at each of
+   ``mesh_analysis.box_sizes`` (:func:`lowdim.analysis.mesh_mfpt`'s numbers), and a Monte Carlo
+   MFPT of the same pushed map. It depends on its training run.
 
 A task is done when its output is in the store (:mod:`lowdim.experiment.store`); how tasks are
 scheduled is a back end's business (:mod:`lowdim.experiment.local`,
@@ -29,7 +34,7 @@ wrote (:meth:`TrainTask.prepare`), so any process (or machine) can run it.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from importlib.resources import files
 from pathlib import Path
 from typing import Any
@@ -37,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from lowdim.experiment import store
-from lowdim.experiment.config import MESH_POSTS, ExperimentConfig
+from lowdim.experiment.config import MESH_POSTS, ExperimentConfig, mesh_analysis_posts
 from lowdim.profile import PRESETS, TABLE2_ACTION_STD, TABLE2_OBS_STD, Profile
 
 TABLE2_STEPS = 1000
@@ -430,11 +435,127 @@ class RobustnessTask:
         return {"rows": rows, "extra": extra}
 
 
+@dataclass(frozen=True)
+class MeshAnalysisTask:
+    """One policy's mesh analysis (issue 11): what ``lowdim mesh-analysis`` measures, at the
+    config's box sizes, written to ``DIR/mesh_analysis/<env>/<post>/seed<k>.json``
+    (:data:`lowdim.experiment.store.MESH_ANALYSIS_KEYS`)."""
+
+    env: str
+    post: str
+    seed: int
+
+    @property
+    def key(self) -> tuple[str, str, str, int]:
+        return ("mesh_analysis", self.env, self.post, self.seed)
+
+    @property
+    def deps(self) -> tuple[tuple[str, str, str, int], ...]:
+        return (("train", self.env, self.post, self.seed),)
+
+    @property
+    def label(self) -> str:
+        return f"{self.env} {self.post} seed {self.seed}"
+
+    def path(self, out: Path) -> Path:
+        return store.mesh_analysis_path(out, self.env, self.post, self.seed)
+
+    def done(self, out: Path) -> bool:
+        return store.read_mesh_analysis(self.path(out)) is not None
+
+    def run(self, config: ExperimentConfig, out: Path, threads: int | None = None) -> int:
+        """Analyse the run's policy and write its file; returns 0 (the analysis's simulations
+        are section steps of many states, not counted as env-steps)."""
+        return self.write(out, self.measure(config, out, threads))
+
+    def write(self, out: Path, measured: dict[str, Any]) -> int:
+        """Write what :meth:`measure` returned into the store (atomically); returns 0."""
+        from lowdim._io import atomic_write_json
+
+        atomic_write_json(self.path(out), measured["result"])
+        return 0
+
+    def measure(
+        self, config: ExperimentConfig, out: Path, threads: int | None = None
+    ) -> dict[str, Any]:
+        """Mesh the run's policy at every box size (one :class:`~lowdim.analysis.PolicyMeshStudy`,
+        so each mesh equals ``mesh_mfpt(policy, env, d, pushes=..., magnitude=...,
+        max_cells=..., seed=...)``), then Monte Carlo if enabled; writes nothing. A
+        ``ValueError`` of the analysis (a policy without an undisturbed gait) is recorded as
+        the file's ``error``; a damaged policy file still fails the task."""
+        import math
+
+        from lowdim.analysis import MeshOptions, PolicyMeshStudy
+        from lowdim.policy import load_policy
+
+        started = time.perf_counter()
+        ma = config.mesh_analysis
+        folder = store.run_dir(out, self.env, self.post, self.seed)
+        policy = load_policy(folder / "policy.npz", env=config.profile.env_id(self.env))
+        options = MeshOptions(
+            env=self.env, pushes=ma.pushes, magnitude=ma.magnitude, seed=ma.seed, threads=threads
+        )
+        result: dict[str, Any] = {
+            "task": list(self.key),
+            "env": self.env,
+            "post": self.post,
+            "seed": self.seed,
+            "pushes": ma.pushes,
+            "magnitude": ma.magnitude,
+            "max_cells": ma.max_cells,
+            "meshes": [],
+            "monte_carlo": None,
+            "error": None,
+        }
+
+        def finite(x: float) -> float | None:  # JSON has no infinity: null is infinite
+            return float(x) if math.isfinite(x) else None
+
+        try:
+            study = PolicyMeshStudy(policy, options)
+            result["magnitude"] = float(study.options.magnitude)  # type: ignore[arg-type]
+            for d in ma.box_sizes:
+                mesh = study.mesh(d, max_cells=ma.max_cells)
+                result["meshes"].append(
+                    {
+                        "box_size": float(d),
+                        "cells": int(mesh.cells),
+                        "mfpt_mesh": finite(mesh.summary.mfpt_eigen),
+                        "capped": not mesh.complete,
+                        "wall_s": float(mesh.wall_s),
+                    }
+                )
+            if ma.monte_carlo:
+                mc = study.monte_carlo(episodes=ma.mc_episodes, max_steps=ma.mc_max_steps)
+                result["monte_carlo"] = {
+                    "mean": finite(mc.mean),
+                    "ci": [finite(float(x)) for x in mc.interval],
+                    "episodes": mc.episodes,
+                    "censored": mc.censored,
+                    "max_steps": mc.max_steps,
+                    "wall_s": float(mc.wall_s),
+                }
+        except ValueError as exc:
+            result["meshes"], result["monte_carlo"] = [], None
+            result["error"] = " ".join(str(exc).split()) or type(exc).__name__
+        result["wall_s"] = time.perf_counter() - started
+        return {"result": result}
+
+
 @dataclass
 class Grid:
     train: list[TrainTask]
     evaluations: list[EvalTask]
     robustness: list[RobustnessTask]
+    mesh_analysis: list[MeshAnalysisTask] = field(default_factory=list)
+
+    def stage(self, name: str) -> list[Any]:
+        """The tasks of stage ``name`` (``evaluate``, ``robustness``, ``mesh_analysis``)."""
+        return {
+            "evaluate": self.evaluations,
+            "robustness": self.robustness,
+            "mesh_analysis": self.mesh_analysis,
+        }[name]
 
 
 def build_grid(config: ExperimentConfig) -> Grid:
@@ -465,4 +586,12 @@ def build_grid(config: ExperimentConfig) -> Grid:
         for env in config.envs
         for d in config.robustness.disturbances
     ]
-    return Grid(train, evaluations, robustness)
+    mesh_analysis = []
+    if config.mesh_analysis.enabled:
+        mesh_analysis = [
+            MeshAnalysisTask(env, post, seed)
+            for env in config.envs
+            for post in mesh_analysis_posts(config, env)
+            for seed in config.seeds
+        ]
+    return Grid(train, evaluations, robustness, mesh_analysis)

@@ -1,9 +1,11 @@
 """The local back end of ``lowdim reproduce``: run what is not finished yet, on this machine.
 
-Stages run in order (train, evaluate, robustness); inside a stage every task whose output is
-already in the store is skipped (:mod:`lowdim.experiment.grid` says when a task is done), so a
-killed reproduce continues where it stopped and, because every task is deterministic and each
-training run resumes exactly (:func:`lowdim.run.train`), ends with the results of one pass.
+Stages run in order (train, evaluate, robustness, then the optional mesh analysis); inside a stage
+every task whose output is already in the store is skipped (:mod:`lowdim.experiment.grid` says when
+a task is done), so a killed reproduce continues where it stopped and, because every task is
+deterministic and each training run resumes exactly (:func:`lowdim.run.train`), ends with the
+results of one pass.
+
 
 **Side by side.** One training run rarely fills a machine: its batch holds ``2 * directions``
 simulations, and Hopper's and Walker2d's rollouts end early and leave it half empty. So training
@@ -16,11 +18,12 @@ folder whose ``config.json`` the grid wrote; its result does not depend on how m
 checkpoints) if reproduce dies, so a restarted reproduce waits for an orphan instead of training
 the same folder twice. Each child's output goes to ``DIR/logs/<run>.log``.
 
-Evaluations and robustness tasks are small simulations whose per-step work holds Python's GIL,
-so they too run in child processes: up to one worker per core, each taking every k-th pending
-task of the stage (``python -m lowdim.experiment.local ... run-tasks``; the worker rebuilds the
-grid from the store's own marker). Their files are written whole and identical by whoever writes
+Evaluations, robustness and mesh-analysis tasks are small simulations whose per-step work holds
+Python's GIL, so they too run in child processes: up to one worker per core, each taking every k-th
+pending task of the stage (``python -m lowdim.experiment.local ... run-tasks``; the worker rebuilds
+the grid from the store's own marker). Their files are written whole and identical by whoever writes
 them, so they need no lock. A stage with one pending task runs it in this process.
+
 
 The manifest records wall time and env-steps per stage, summed over passes, and this pass's
 aggregate env-steps/s (``throughput``).
@@ -46,7 +49,9 @@ LOCKS_DIR = ".locks"
 LOGS_DIR = "logs"
 TASKS_COMMAND = "run-tasks"
 POLL_S = 0.2
-STAGES = ("train", "evaluate", "robustness")
+STAGES = ("train", "evaluate", "robustness", "mesh_analysis")
+TASK_STAGES = ("evaluate", "robustness", "mesh_analysis")
+"""Stages of :class:`~lowdim.experiment.grid.Grid` whose tasks run in worker processes."""
 
 
 class StageFailed(RuntimeError):
@@ -125,6 +130,7 @@ class Summary:
     stage_env_steps: dict[str, int] = field(default_factory=dict)
     jobs: int = 1
     threads: int = 1
+    mesh_analysis: int = 0
 
     @property
     def env_steps_per_s(self) -> float:
@@ -396,8 +402,9 @@ def _task_stage(
     display.refresh()
     steps = 0
     for i in pending:
-        content = store.read_rows_file(tasks[i].path(out)) or {}
-        steps += int(content.get("env_steps", 0) or 0)
+        if name in ("evaluate", "robustness"):  # mesh analyses count no env-steps
+            content = store.read_rows_file(tasks[i].path(out)) or {}
+            steps += int(content.get("env_steps", 0) or 0)
     return len(pending), steps
 
 
@@ -416,7 +423,7 @@ def _run_tasks(out: Path, name: str, indices: list[int], threads: int) -> None:
         raise SystemExit(f"{out} is not a reproduce store")
     config = ExperimentConfig.from_dict(marker["config"])
     grid = build_grid(config)
-    tasks = grid.evaluations if name == "evaluate" else grid.robustness
+    tasks = grid.stage(name)
     for i in indices:
         if not tasks[i].done(out):
             try:
@@ -500,7 +507,8 @@ def run_local(
                 grid, config, out, jobs, threads, display
             )
             wall["train"] = time.perf_counter() - t0
-            for name, tasks in (("evaluate", grid.evaluations), ("robustness", grid.robustness)):
+            for name in TASK_STAGES:
+                tasks = grid.stage(name)
                 t0 = time.perf_counter()
                 try:
                     counts[name], steps[name] = _task_stage(
@@ -527,6 +535,7 @@ def run_local(
         runs_trained=counts["train"],
         evaluations=len(grid.evaluations),
         robustness=len(grid.robustness),
+        mesh_analysis=len(grid.mesh_analysis),
         wall_s=wall["total"],
         env_steps=steps["total"],
         stage_wall_s={s: wall[s] for s in STAGES},

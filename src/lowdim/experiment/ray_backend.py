@@ -6,7 +6,7 @@ grid (:mod:`lowdim.experiment.grid`) that is not finished yet into one Ray task:
 - a **training run** is :func:`lowdim.run.train` with ``resume=True`` on its run folder, whose
   ``config.json`` the driver wrote (:meth:`~lowdim.experiment.grid.TrainTask.prepare`), exactly
   what ``lowdim train --resume`` does under the local back end;
-- an **evaluation** or **robustness** task measures on a worker
+- an **evaluation**, **robustness** or **mesh-analysis** task measures on a worker
   (:meth:`~lowdim.experiment.grid.EvalTask.measure`) and hands its rows back; the driver writes
   them (:meth:`~lowdim.experiment.grid.EvalTask.write`).
 
@@ -57,10 +57,11 @@ from typing import Any
 
 from lowdim.experiment import store
 from lowdim.experiment.config import ExperimentConfig
-from lowdim.experiment.grid import EvalTask, Grid, RobustnessTask, build_grid
+from lowdim.experiment.grid import EvalTask, Grid, MeshAnalysisTask, RobustnessTask, build_grid
 from lowdim.experiment.local import (
     LOCKS_DIR,
     STAGES,
+    TASK_STAGES,
     StageFailed,
     Summary,
     _Display,
@@ -204,11 +205,14 @@ def train_run(out: str, name: str, folder: str, *upstream: dict[str, Any]) -> di
 
 
 def measure_task(
-    config: ExperimentConfig, out: str, task: EvalTask | RobustnessTask, *upstream: Any
+    config: ExperimentConfig,
+    out: str,
+    task: EvalTask | RobustnessTask | MeshAnalysisTask,
+    *upstream: Any,
 ) -> dict[str, Any]:
-    """One evaluation or robustness task (a Ray task): measure on the CPUs Ray assigned and
-    return the rows for the driver to write. ``upstream``: the results of the training runs it
-    reads (Ray resolved the refs: those runs are finished)."""
+    """One evaluation, robustness or mesh-analysis task (a Ray task): measure on the CPUs Ray
+    assigned and return the rows for the driver to write. ``upstream``: the results of the
+    training runs it reads (Ray resolved the refs: those runs are finished)."""
     cpus = _assigned_cpus()
     measured = task.measure(config, Path(out), threads=cpus)
     return {**measured, **_worker_facts(cpus)}
@@ -414,6 +418,7 @@ def _run_grid(
             for name, tasks, cpus in (
                 ("evaluate", grid.evaluations, eval_cpus),
                 ("robustness", grid.robustness, k),
+                ("mesh_analysis", grid.mesh_analysis, k),
             ):
                 for task in tasks:
                     if task.done(out):
@@ -457,6 +462,7 @@ def _run_grid(
         runs_trained=this.counts["train"],
         evaluations=len(grid.evaluations),
         robustness=len(grid.robustness),
+        mesh_analysis=len(grid.mesh_analysis),
         wall_s=wall["total"],
         env_steps=steps["total"],
         stage_wall_s={s: wall[s] for s in STAGES},
@@ -478,10 +484,10 @@ def _stream(
     """Handle each task as it finishes (``ray.wait``) until none is left; removes them from
     ``pending``. The first failure raises :class:`StageFailed` (the caller cancels the rest)."""
     trainable = [t for t in grid.train if t.shipped is None]
-    totals = {"evaluate": len(grid.evaluations), "robustness": len(grid.robustness)}
+    totals = {s: len(grid.stage(s)) for s in TASK_STAGES}
     left = {s: sum(1 for stage, _ in pending.values() if stage == s) for s in STAGES}
     bars = {"train": display.add("train", total=max(sum(t.epochs for t in trainable), 1))}
-    for s in ("evaluate", "robustness"):
+    for s in TASK_STAGES:
         if totals[s]:
             bars[s] = display.add(s, total=totals[s], completed=totals[s] - left[s])
     dirty, assembled = False, time.perf_counter()
@@ -528,7 +534,7 @@ def _stream(
             completed=epochs,
             description=f"train: {len(finished_runs)} done, {running} left",
         )
-        for s in ("evaluate", "robustness"):
+        for s in TASK_STAGES:
             if s in bars:
                 display.update(bars[s], completed=totals[s] - left[s])
         display.refresh()

@@ -18,6 +18,10 @@ anything. The layout (the names below are the contract between reproduce and rep
     DIR/robustness/<env>/<disturbance>.json one robustness task's rows (metric ``failed`` of
                                             every post, seed and episode at the calibrated level
                                             and the paper's) and its ``calibration``
+    DIR/mesh_analysis/<env>/<post>/seed<k>.json
+                                            the optional mesh-analysis stage (issue 11): cells
+                                            and MFPT of one policy's reachable mesh per box size,
+                                            and its Monte Carlo MFPT (see MESH_ANALYSIS_KEYS)
     DIR/.lowdim-reproduce.json              the marker: this folder is reproduce's own store
     DIR/report/                             written by ``lowdim report`` only
 
@@ -29,6 +33,15 @@ evaluation files are named after their disturbance: ``none.json`` and ``table2.j
 fit is ``log m = -lower * log d + lower_intercept``), ``fit_min_box_size`` (the fit region is the
 box sizes from it up) and ``n_states``; mesh sizes are counted on one shared box-size axis, the
 union of every episode's Algorithm 2 search.
+
+A mesh-analysis file is a JSON object (not a rows file: its numbers are per policy, not per
+episode) with the keys :data:`MESH_ANALYSIS_KEYS`. ``meshes`` holds one entry per box size:
+``box_size``, ``cells``, ``mfpt_mesh`` (``-1/log(lambda2)`` in section steps; ``null`` when
+infinite, i.e. no failure reachable in the mesh), ``capped`` (the mesh hit ``max_cells``: its
+MFPT is then a lower bound), ``wall_s``. ``monte_carlo`` is ``null`` or ``mean``, ``ci`` (95%;
+an upper end ``null`` is infinite), ``episodes``, ``censored``, ``max_steps``, ``wall_s``.
+A policy the analysis refuses (one that does not keep a gait undisturbed) has ``error`` (the
+message) and empty ``meshes``, so one such policy does not fail the grid.
 
 A shipped run (``train.shipped_identity``) has ``config.json`` (with a ``shipped`` object: file,
 command) and ``policy.npz`` only: no metrics.csv, since it was not trained by this reproduce.
@@ -51,13 +64,28 @@ RUNS_DIR = "runs"
 EVALS_DIR = "evals"
 REPORT_DIR = "report"
 MESH_CURVES_NAME = "mesh_curves.npz"
+MESH_ANALYSIS_DIR = "mesh_analysis"
+MESH_ANALYSIS_KEYS = (
+    "task",  # ["mesh_analysis", env, post, seed]
+    "env",
+    "post",
+    "seed",
+    "pushes",
+    "magnitude",  # the push force used (N): the config's, or the task's default
+    "max_cells",
+    "meshes",  # [{"box_size", "cells", "mfpt_mesh", "capped", "wall_s"}, ...]
+    "monte_carlo",  # None or {"mean", "ci", "episodes", "censored", "max_steps", "wall_s"}
+    "error",  # None, or why the analysis refused the policy
+    "wall_s",
+)
 MANIFEST_KEYS = (
     "lowdim_version",  # str
     "config",  # the whole experiment config as a dict (ExperimentConfig.to_dict())
     "profile",  # Profile.to_dict()
     "libraries",  # {"numpy": "2.x", "mujoco": ..., "gymnasium": ..., "scipy": ..., "pandas": ...}
     "cpu",  # {"model": str, "cores": int, "machine": str}
-    "wall_s",  # {"train": float, "evaluate": float, "robustness": float, "total": float}
+    "wall_s",  # {"train": float, "evaluate": float, "robustness": float,
+    #            "mesh_analysis": float, "total": float}
     "env_steps",  # {"train": int, ...}: env-steps simulated per stage (for aggregate steps/s)
     "robustness",  # {env: {disturbance: {"level": float, "baseline_failure_rate": float,
     #                "probes": [[level, rate], ...], "target": float, "tolerance": float,
@@ -102,6 +130,31 @@ def robustness_path(out, env: str, disturbance: str):
     from pathlib import Path
 
     return Path(out) / ROBUSTNESS_DIR / env / f"{disturbance}.json"
+
+
+def mesh_analysis_path(out, env: str, post: str, seed: int):
+    """``DIR/mesh_analysis/<env>/<post>/seed<k>.json``."""
+    from pathlib import Path
+
+    return Path(out) / MESH_ANALYSIS_DIR / env / post / f"seed{seed}.json"
+
+
+def read_mesh_analysis(path) -> dict | None:
+    """The mesh-analysis file at ``path`` (a JSON object with every key of
+    :data:`MESH_ANALYSIS_KEYS`), or None when missing or not whole (the task is done again)."""
+    import json
+    from pathlib import Path
+
+    path = Path(path)
+    if path.is_symlink() or not path.is_file() or path.stat().st_size > ROWS_MAX_BYTES:
+        return None
+    try:
+        content = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
+        return None
+    if not isinstance(content, dict) or any(k not in content for k in MESH_ANALYSIS_KEYS):
+        return None
+    return content if isinstance(content["meshes"], list) else None
 
 
 def is_store(out) -> bool:
@@ -156,7 +209,7 @@ def claim_store(out, config: dict) -> bool:
                 f"{', '.join(keys) or 'its layout'}); continue it with the same config "
                 "(its manifest.json has it) or pick another --out"
             )
-    for sub in (RUNS_DIR, EVALS_DIR, ROBUSTNESS_DIR):
+    for sub in (RUNS_DIR, EVALS_DIR, ROBUSTNESS_DIR, MESH_ANALYSIS_DIR):
         path = out / sub
         if path.is_symlink() or (path.exists() and not path.is_dir()):
             raise ValueError(f"--out {str(out)!r}: {str(path)!r} is not a plain folder")
