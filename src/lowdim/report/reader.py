@@ -14,8 +14,9 @@ the row or key, and what to do:
 - the manifest must be a JSON object; its fields are read defensively (a missing or mistyped
   field is reported as unknown, not trusted).
 
-Run folders and mesh curves are optional extras for the figures: a missing or damaged one is
-left out of its figure with a note, never a failure of the whole report.
+Run folders and mesh curves are optional extras for the figures, and the mesh-analysis files
+(``DIR/mesh_analysis``, :func:`read_mesh_analyses`) for Table 5: a missing or damaged one is left
+out with a note, never a failure of the whole report.
 """
 
 from __future__ import annotations
@@ -36,11 +37,13 @@ from lowdim.experiment.store import (
     DISTURBANCES,
     EVALS_DIR,
     MANIFEST_NAME,
+    MESH_ANALYSIS_DIR,
     MESH_CURVES_NAME,
     METRICS,
     RESULT_COLUMNS,
     RESULTS_NAME,
     RUNS_DIR,
+    read_mesh_analysis,
 )
 
 MAX_RESULTS_BYTES = 512 * 2**20
@@ -320,3 +323,104 @@ def read_mesh_curves(store: Store, env: str, post: str, seed: int) -> MeshCurves
     if n_states is not None and n_states.shape != (sizes.shape[0],):
         n_states = None  # a length per episode, or nothing: the figure then infers it
     return MeshCurves(box, sizes, n_states)
+
+
+@dataclass(frozen=True)
+class MeshAnalysisRow:
+    """One policy's mesh analysis at one box size (a checked entry of a mesh-analysis file).
+
+    ``mfpt_mesh`` and the Monte Carlo numbers are ``math.inf`` where the file says infinite
+    (``null``), None where it has no Monte Carlo; ``error`` is the analysis's refusal (then
+    the numbers are None)."""
+
+    env: str
+    post: str
+    seed: int
+    box_size: float | None
+    cells: int | None
+    mfpt_mesh: float | None
+    capped: bool
+    mc_mean: float | None
+    mc_low: float | None
+    mc_high: float | None
+    pushes: int
+    magnitude: float | None
+    error: str | None
+
+
+def read_mesh_analyses(store: Store) -> list[MeshAnalysisRow] | None:
+    """Every ``mesh_analysis/<env>/<post>/seed<k>.json`` of the store as checked rows (one per
+    box size; one row with ``error`` for a refused policy), or None when the store has no
+    mesh-analysis stage. A damaged file is left out with a note in ``store.notes``."""
+    base = store.root / MESH_ANALYSIS_DIR
+    if base.is_symlink() or not base.is_dir():
+        return None
+    rows: list[MeshAnalysisRow] = []
+    for path in sorted(base.glob("*/*/seed*.json")):
+        env, post, name = path.parent.parent.name, path.parent.name, path.stem
+        match = re.fullmatch(r"seed(\d{1,9})", name)
+        where = str(path.relative_to(store.root))
+        if not (ENV_PATTERN.fullmatch(env) and post in POSTS and match):
+            store.notes.append(f"{where} left out: not a mesh-analysis file name")
+            continue
+        content = read_mesh_analysis(path)
+        try:
+            if content is None:
+                raise ValueError("not a whole mesh-analysis file")
+            rows += _mesh_analysis_rows(content, env, post, int(match.group(1)))
+        except (ValueError, TypeError, KeyError) as exc:
+            store.notes.append(f"{where} left out: {exc}")
+    return rows
+
+
+def _mesh_analysis_rows(content: dict, env: str, post: str, seed: int) -> list[MeshAnalysisRow]:
+    def number(value: Any, what: str, *, none_is: float | None = math.inf) -> float | None:
+        if value is None:
+            return none_is
+        if not _finite_number(value) or value < 0:
+            raise ValueError(f"{what} is {str(value)[:40]!r}, not a number >= 0 or null")
+        return float(value)
+
+    if content.get("env") != env or content.get("post") != post or content.get("seed") != seed:
+        raise ValueError("its env, post or seed does not match its path")
+    pushes = content.get("pushes")
+    if isinstance(pushes, bool) or not isinstance(pushes, int) or pushes < 1:
+        raise ValueError(f"pushes is {str(pushes)[:40]!r}, not an integer >= 1")
+    magnitude = number(content.get("magnitude"), "magnitude", none_is=None)
+    error = content.get("error")
+    if error is not None:
+        if not isinstance(error, str):
+            raise ValueError("error is not text")
+        text = " ".join(error.split()).replace("|", "/").replace("`", "'")[:200]
+        return [
+            MeshAnalysisRow(
+                env, post, seed, None, None, None, False, None, None, None, pushes, magnitude, text
+            )
+        ]
+    mc = content.get("monte_carlo")
+    mc_mean = mc_low = mc_high = None
+    if mc is not None:
+        if not isinstance(mc, dict) or not isinstance(mc.get("ci"), list) or len(mc["ci"]) != 2:
+            raise ValueError("monte_carlo is not {mean, ci: [low, high], ...}")
+        mc_mean = number(mc.get("mean"), "monte_carlo.mean")
+        mc_low = number(mc["ci"][0], "monte_carlo.ci[0]")
+        mc_high = number(mc["ci"][1], "monte_carlo.ci[1]")
+    out = []
+    for entry in content["meshes"]:
+        if not isinstance(entry, dict):
+            raise ValueError("a meshes entry is not an object")
+        box = number(entry.get("box_size"), "box_size", none_is=None)
+        cells = entry.get("cells")
+        if isinstance(cells, bool) or not isinstance(cells, int) or cells < 0 or box is None:
+            raise ValueError(f"a mesh entry has box_size {box!r} and cells {str(cells)[:40]!r}")
+        capped = entry.get("capped")
+        if not isinstance(capped, bool):
+            raise ValueError("capped is not true or false")
+        mfpt = number(entry.get("mfpt_mesh"), "mfpt_mesh")
+        out.append(
+            MeshAnalysisRow(
+                env, post, seed, box, cells, mfpt, capped, mc_mean, mc_low, mc_high, pushes,
+                magnitude, None,
+            )
+        )  # fmt: skip
+    return out

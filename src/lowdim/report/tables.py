@@ -17,6 +17,10 @@ bootstrap interval and the test against the baseline).
 - Table 4 (``tab:robust``): failure rates under action noise, observation noise and pushes at
   the level the manifest's robustness study calibrated (baseline near 20% failures), and at
   the paper's level where the store has it.
+- Table 5 (beyond the paper; issue 11), from ``DIR/mesh_analysis`` instead of results.csv:
+  per task, box size and post-processor (the baseline and lower-mesh), the cells of the
+  reachable mesh under pushes and its MFPT, beside the Monte Carlo MFPT, with a Welch test of
+  "lower-mesh needs fewer cells" and "lower-mesh survives longer" on the per-seed values.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ import numpy as np
 import pandas as pd
 
 from lowdim.report import paper_numbers as paper
-from lowdim.report.reader import POSTS, Store
+from lowdim.report.reader import POSTS, MeshAnalysisRow, Store, read_mesh_analyses
 from lowdim.report.stats import CellStats, Comparison, cell_stats, compare, format_p
 
 METRIC_LABELS = {
@@ -459,6 +463,222 @@ def _robust_markdown(title: str, frame: pd.DataFrame, store: Store) -> str:
     return "\n".join(lines) + "\n"
 
 
+TABLE5_COLUMNS = [
+    "table",
+    "env",
+    "box_size",
+    "post",
+    "baseline",
+    "pushes",
+    "magnitude",
+    "n_seeds",
+    "seeds",
+    "cells_mean",
+    "cells_per_seed",
+    "capped_seeds",
+    "mfpt_mesh_mean",
+    "mfpt_mesh_per_seed",
+    "mfpt_mc_mean",
+    "mfpt_mc_per_seed",
+    "mfpt_mc_ci_per_seed",
+    "errors",
+    "cells_diff_vs_baseline",
+    "cells_p_value",
+    "cells_test_note",
+    "mfpt_diff_vs_baseline",
+    "mfpt_p_value",
+    "mfpt_test_note",
+]
+MIN_SEEDS_TABLE5 = 3
+"""Seeds each group needs before Table 5 tests a difference (as the other tables' intervals)."""
+
+
+def _fmt_steps(value: float | None) -> str:
+    if value is None:
+        return "n/a"
+    return "∞" if math.isinf(value) else f"{value:.3g}" if value < 100 else f"{value:.0f}"
+
+
+def _seed_test(base: list[float], cand: list[float]) -> Comparison:
+    """Welch on per-seed values; n/a with fewer than :data:`MIN_SEEDS_TABLE5` seeds or an
+    infinite value (a mesh from which no failure is reachable)."""
+    difference = float(np.mean(cand) - np.mean(base)) if base and cand else math.nan
+    method = "Welch t-test on per-seed values"
+    if len(base) < MIN_SEEDS_TABLE5 or len(cand) < MIN_SEEDS_TABLE5:
+        return Comparison(None, None, difference, method, "n/a (needs 3+ seeds in both)")
+    if not all(math.isfinite(v) for v in base + cand):
+        return Comparison(None, None, difference, method, "n/a (an infinite MFPT)")
+    stats = [cell_stats(pd.DataFrame({"seed": range(len(v)), "value": v})) for v in (base, cand)]
+    return compare(stats[0], stats[1])
+
+
+def _claim(what: str, test: Comparison, wanted_sign: int) -> str:
+    """ "fewer cells: supported by the seeds (p = ...)" and its variants."""
+    if test.p_value is None:
+        return f"{what}: {test.note}"
+    if math.isfinite(test.difference) and np.sign(test.difference) != wanted_sign:
+        return f"{what}: no, the other way ({format_p(test.p_value)})"
+    if test.p_value < 0.05:
+        return f"{what}: supported by the seeds ({format_p(test.p_value)})"
+    return f"{what}: not supported by the seeds ({format_p(test.p_value)})"
+
+
+def table5(store: Store) -> Table | None:
+    """Table 5 from the store's mesh-analysis files, or None (with a note in ``store.notes``)
+    when the store has none."""
+    rows = read_mesh_analyses(store)
+    title = "Table 5 (beyond the paper): mesh-based metastability"
+    if not rows:
+        store.notes.append(
+            f"{title}: the store has no mesh-analysis results (set [mesh_analysis] enabled = "
+            "true in the config and run lowdim reproduce again with the same settings)"
+        )
+        return None
+    envs = list(dict.fromkeys([*store.envs, *(r.env for r in rows)]))
+    records: list[dict[str, object]] = []
+    notes: list[str] = []
+    for env in envs:
+        mine = [r for r in rows if r.env == env]
+        posts = [p for p in POSTS if any(r.post == p for r in mine)]
+        if not posts:
+            continue
+        base = baseline_post(env, posts)
+        errors = {p: [r for r in mine if r.post == p and r.error is not None] for p in posts}
+        boxes = sorted({r.box_size for r in mine if r.box_size is not None})
+        for box in boxes:
+            groups: dict[str, list[MeshAnalysisRow]] = {
+                p: sorted(
+                    (r for r in mine if r.post == p and r.box_size == box), key=lambda r: r.seed
+                )
+                for p in posts
+            }
+            for post in [base] + [p for p in posts if p != base]:
+                group = groups[post]
+                if not group and not errors[post]:
+                    continue
+                cells = [float(r.cells) for r in group]  # type: ignore[arg-type]
+                mfpt = [float(r.mfpt_mesh) for r in group]  # type: ignore[arg-type]
+                mc = [r.mc_mean for r in group if r.mc_mean is not None]
+                cells_test = mfpt_test = None
+                if post != base:
+                    base_group = groups.get(base, [])
+                    cells_test = _seed_test([float(r.cells) for r in base_group], cells)  # type: ignore[arg-type]
+                    mfpt_test = _seed_test([float(r.mfpt_mesh) for r in base_group], mfpt)  # type: ignore[arg-type]
+                first = (group or errors[post])[0]
+                records.append(
+                    {
+                        "table": "table5",
+                        "env": env,
+                        "box_size": box,
+                        "post": post,
+                        "baseline": base,
+                        "pushes": first.pushes,
+                        "magnitude": first.magnitude,
+                        "n_seeds": len(group),
+                        "seeds": " ".join(str(r.seed) for r in group),
+                        "cells_mean": float(np.mean(cells)) if cells else None,
+                        "cells_per_seed": " ".join(str(r.cells) for r in group),
+                        "capped_seeds": " ".join(str(r.seed) for r in group if r.capped),
+                        "mfpt_mesh_mean": float(np.mean(mfpt)) if mfpt else None,
+                        "mfpt_mesh_per_seed": " ".join(repr(v) for v in mfpt),
+                        "mfpt_mc_mean": float(np.mean(mc)) if mc else None,
+                        "mfpt_mc_per_seed": " ".join(repr(v) for v in mc),
+                        "mfpt_mc_ci_per_seed": " ".join(
+                            f"{r.mc_low!r}:{r.mc_high!r}" for r in group if r.mc_mean is not None
+                        ),
+                        "errors": " | ".join(f"seed {r.seed}: {r.error}" for r in errors[post]),
+                        "cells_diff_vs_baseline": None
+                        if cells_test is None
+                        else cells_test.difference,
+                        "cells_p_value": None if cells_test is None else cells_test.p_value,
+                        "cells_test_note": "baseline" if cells_test is None else cells_test.note,
+                        "mfpt_diff_vs_baseline": None
+                        if mfpt_test is None
+                        else mfpt_test.difference,
+                        "mfpt_p_value": None if mfpt_test is None else mfpt_test.p_value,
+                        "mfpt_test_note": "baseline" if mfpt_test is None else mfpt_test.note,
+                        "_group": group,
+                        "_tests": (cells_test, mfpt_test),
+                    }
+                )
+            for post in posts:
+                for r in errors[post] if box == boxes[0] else []:
+                    notes.append(f"{env} {post} seed {r.seed}: not analysed ({r.error})")
+    frame = pd.DataFrame.from_records(records, columns=[*TABLE5_COLUMNS, "_group", "_tests"])
+    markdown = _table5_markdown(title, frame, notes)
+    return Table("table5", title, frame[TABLE5_COLUMNS], markdown)
+
+
+def _table5_markdown(title: str, frame: pd.DataFrame, notes: list[str]) -> str:
+    lines = [f"### {title}", ""]
+    if frame.empty:
+        return "\n".join([*lines, "No policy could be analysed:", "", *[f"- {n}" for n in notes]])
+    first = frame.iloc[0]
+    magnitude = "" if _missing(first["magnitude"]) else f" of {float(first['magnitude']):g} N"
+    lines.append(
+        "From `mesh_analysis/` (`lowdim reproduce`'s optional stage; `lowdim.analysis`): each "
+        "policy's reachable mesh of its Poincare section under "
+        f"{int(first['pushes'])} pushes{magnitude}, with failure absorbing. *Cells*: the mesh "
+        "at the box size (normalised units); *mesh MFPT*: -1/log(lambda2) in section steps; "
+        "*Monte Carlo*: the same pushed map run without the mesh, with its exact 95% interval. "
+        "≥: the mesh hit max_cells (its MFPT is a lower bound and its cells the cap). Fewer "
+        "cells at the same box size is the low-dimensional policy's promise; a mesh MFPT far "
+        "above Monte Carlo says the boxes are still too coarse."
+    )
+    lines.append("")
+    head = [
+        "Environment",
+        "Box size",
+        "Post-processor",
+        "Cells (mean)",
+        "Cells per seed",
+        "Mesh MFPT (mean)",
+        "Mesh MFPT per seed",
+        "Monte Carlo MFPT per seed [95% CI]",
+    ]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in frame.to_dict("records"):
+        group: list[MeshAnalysisRow] = r["_group"]
+        capped = any(g.capped for g in group)
+        mark = "≥" if capped else ""
+        cells = ", ".join(f"s{g.seed}: {'≥' if g.capped else ''}{g.cells}" for g in group)
+        mfpts = ", ".join(
+            f"s{g.seed}: {'≥' if g.capped else ''}{_fmt_steps(g.mfpt_mesh)}" for g in group
+        )
+        mc = ", ".join(
+            f"s{g.seed}: {_fmt_steps(g.mc_mean)} [{_fmt_steps(g.mc_low)}, {_fmt_steps(g.mc_high)}]"
+            for g in group
+            if g.mc_mean is not None
+        )
+        post = f"{r['post']} (baseline)" if r["post"] == r["baseline"] else r["post"]
+        cells_mean = "n/a" if _missing(r["cells_mean"]) else f"{mark}{r['cells_mean']:.0f}"
+        mfpt_mean = (
+            "n/a" if _missing(r["mfpt_mesh_mean"]) else f"{mark}{_fmt_steps(r['mfpt_mesh_mean'])}"
+        )
+        lines.append(
+            f"| {r['env']} | {r['box_size']:g} | {post} | {cells_mean} | {cells or '-'} | "
+            f"{mfpt_mean} | {mfpts or '-'} | {mc or '-'} |"
+        )
+    claims = []
+    for r in frame.to_dict("records"):
+        cells_test, mfpt_test = r["_tests"]
+        if cells_test is None:
+            continue
+        claims.append(
+            f"- {r['env']}, box size {r['box_size']:g}, {r['post']} against {r['baseline']}: "
+            f"{_claim('fewer cells', cells_test, -1)}; {_claim('longer mesh MFPT', mfpt_test, 1)}"
+            f" (Welch on per-seed values)"
+        )
+    if claims:
+        lines += ["", *claims]
+    if notes:
+        lines += ["", *[f"- {n}" for n in notes]]
+    return "\n".join(lines) + "\n"
+
+
 def all_tables(store: Store) -> list[Table]:
-    """Tables 1-4 of ``store``, in the paper's order."""
-    return [table1(store), table2(store), table3(store), table4(store)]
+    """Tables 1-4 of ``store``, in the paper's order, then Table 5 when the store has the
+    mesh-analysis stage."""
+    tables = [table1(store), table2(store), table3(store), table4(store)]
+    extra = table5(store)
+    return tables + ([extra] if extra is not None else [])
