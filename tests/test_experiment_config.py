@@ -53,8 +53,9 @@ def test_presets_parse_and_round_trip(name):
     raw = tomllib.loads(preset_text(name))
     full = config.to_dict()
     assert set(raw) == set(full)
-    for section in ("ars", "train", "evaluation", "robustness"):
-        assert set(raw[section]) == set(full[section]), section
+    for section in ("ars", "train", "evaluation", "robustness", "mesh_analysis"):
+        if section in full:
+            assert set(raw[section]) == set(full[section]), section
 
 
 def test_paper_preset_is_the_papers_protocol():
@@ -124,6 +125,10 @@ BAD = [
     ('envs = ["HalfCheetah"]\nposts = ["identity"]\nprofile = "paper"', "profile.failure"),
     ("[ars]\nrollout_steps = 100\ntransient = 200", "ars.rollout_steps"),
     ("envs = [", "TOML"),
+    ("[mesh_analysis]\nenabled = true\nbox_size = 1.4", "mesh_analysis.box_size"),
+    ("[mesh_analysis]\nbox_sizes = []", "mesh_analysis.box_sizes"),
+    ("[mesh_analysis]\nmax_cells = 0", "mesh_analysis.max_cells"),
+    ('posts = ["variogram"]\n[mesh_analysis]\nenabled = true', "mesh_analysis.enabled"),
 ]
 
 
