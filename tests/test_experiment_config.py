@@ -128,7 +128,10 @@ BAD = [
     ("[mesh_analysis]\nenabled = true\nbox_size = 1.4", "mesh_analysis.box_size"),
     ("[mesh_analysis]\nbox_sizes = []", "mesh_analysis.box_sizes"),
     ("[mesh_analysis]\nmax_cells = 0", "mesh_analysis.max_cells"),
-    ('posts = ["variogram"]\n[mesh_analysis]\nenabled = true', "mesh_analysis.enabled"),
+    (
+        'posts = ["variogram"]\n[robustness]\ndisturbances = []\n[mesh_analysis]\nenabled = true',
+        "mesh_analysis.enabled",
+    ),
 ]
 
 
