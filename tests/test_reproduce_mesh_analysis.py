@@ -1,0 +1,165 @@
+"""The optional mesh-analysis stage of ``lowdim reproduce`` and the report's Table 5 (issue 11
+item 2): what the store holds is what ``lowdim.analysis.mesh_mfpt`` gives for the run's policy,
+the report tabulates exactly that, and a resumed reproduce skips finished analyses."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from lowdim.analysis import mesh_mfpt
+from lowdim.experiment import store
+from lowdim.policy import load_policy
+from lowdim.report.writer import build_report
+
+# Shipped identity policies (seeds 0, 1) keep a gait; a 1-epoch lower-mesh continuation may or
+# may not, and a refused policy is stored as an error: both paths are covered.
+TINY = """
+envs = ["HalfCheetah"]
+posts = ["identity", "lower-mesh"]
+seeds = [0, 1]
+[profile]
+name = "paper"
+failure = "final-x"
+[ars]
+directions = 2
+top = 1
+rollout_steps = 80
+transient = 20
+[train]
+scratch_epochs = 2
+mesh_epochs = 1
+shipped_identity = true
+checkpoint_every = 1
+[evaluation]
+episodes = 1
+steps = 150
+return_steps = 150
+transient = 20
+table2 = false
+[robustness]
+disturbances = []
+[mesh_analysis]
+enabled = true
+box_sizes = [1.4]
+pushes = 2
+max_cells = 50
+mc_episodes = 5
+mc_max_steps = 50
+"""
+POSTS = ("identity", "lower-mesh")
+SEEDS = (0, 1)
+
+
+def _reproduce(config: Path, out: Path) -> dict:
+    command = [sys.executable, "-m", "lowdim.cli", "reproduce", "--config", str(config)]
+    command += ["--out", str(out), "--json", "--no-progress", "--no-report"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("mesh-analysis")
+    config = root / "tiny.toml"
+    config.write_text(TINY)
+    out = root / "store"
+    summary = _reproduce(config, out)
+    return config, out, summary
+
+
+def _file(out: Path, post: str, seed: int) -> dict:
+    content = store.read_mesh_analysis(store.mesh_analysis_path(out, "HalfCheetah", post, seed))
+    assert content is not None
+    return content
+
+
+def test_stored_numbers_are_mesh_mfpt_of_the_runs_policy(tiny):
+    _, out, summary = tiny
+    assert summary["mesh_analysis_tasks"] == 4
+    analysed = 0
+    for post in POSTS:
+        for seed in SEEDS:
+            content = _file(out, post, seed)
+            assert content["task"] == ["mesh_analysis", "HalfCheetah", post, seed]
+            policy = load_policy(store.run_dir(out, "HalfCheetah", post, seed) / "policy.npz")
+            if content["error"] is not None:
+                with pytest.raises(ValueError) as refused:
+                    mesh_mfpt(policy, "HalfCheetah", 1.4, pushes=2, max_cells=50)
+                assert " ".join(str(refused.value).split()) == content["error"]
+                assert content["meshes"] == [] and content["monte_carlo"] is None
+                continue
+            analysed += 1
+            cells, mfpt = mesh_mfpt(policy, "HalfCheetah", 1.4, pushes=2, max_cells=50)
+            (mesh,) = content["meshes"]
+            assert mesh["box_size"] == 1.4 and mesh["cells"] == cells
+            assert mesh["mfpt_mesh"] == (mfpt if math.isfinite(mfpt) else None)
+            assert mesh["capped"] is (cells >= 50)
+            mc = content["monte_carlo"]
+            assert mc["episodes"] == 5 and mc["max_steps"] == 50 and len(mc["ci"]) == 2
+            assert content["magnitude"] == 100.0  # HalfCheetah's default push
+    assert analysed >= 2  # the shipped identity policies at least
+
+
+def test_report_has_table5_with_the_stored_numbers(tiny):
+    _, out, _ = tiny
+    result = build_report(out, render=False)
+    assert out / "report" / "table5.csv" in result.tables
+    frame = pd.read_csv(out / "report" / "table5.csv", keep_default_na=False)
+    index = (out / "report" / "index.md").read_text()
+    assert "Table 5 (beyond the paper): mesh-based metastability" in index
+    row = frame[frame["post"] == "identity"].iloc[0]
+    assert row["baseline"] == "identity" and row["box_size"] == 1.4
+    contents = [_file(out, "identity", s) for s in SEEDS]
+    cells = [c["meshes"][0]["cells"] for c in contents]
+    assert row["cells_per_seed"] == " ".join(str(c) for c in cells)
+    assert float(row["cells_mean"]) == pytest.approx(sum(cells) / len(cells))
+    assert f"s0: {'≥' if contents[0]['meshes'][0]['capped'] else ''}{cells[0]}" in index
+    if (frame["post"] == "lower-mesh").any():  # 2 seeds: the comparison is n/a
+        mesh_row = frame[frame["post"] == "lower-mesh"].iloc[0]
+        assert mesh_row["cells_test_note"].startswith("n/a")
+        assert "fewer cells: n/a" in index
+
+
+def test_report_without_the_stage_leaves_table5_out_with_a_note(tiny, tmp_path):
+    _, out, _ = tiny
+    copy = tmp_path / "store"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("report"))
+    shutil.rmtree(copy / store.MESH_ANALYSIS_DIR)
+    result = build_report(copy, render=False)
+    assert not (copy / "report" / "table5.csv").exists()
+    assert any(n.startswith("Table 5") for n in result.notes)
+    assert "## Left out" in (copy / "report" / "index.md").read_text()
+
+
+def test_resume_skips_finished_analyses(tiny):
+    config, out, _ = tiny
+    paths = {
+        (p, s): store.mesh_analysis_path(out, "HalfCheetah", p, s) for p in POSTS for s in SEEDS
+    }
+    before = {k: (p.stat().st_mtime_ns, p.read_text()) for k, p in paths.items()}
+    gone = ("identity", 1)
+    paths[gone].unlink()
+    _reproduce(config, out)
+    for key, path in paths.items():
+        if key == gone:  # redone: the same numbers (the analysis is deterministic)
+            assert _numbers(json.loads(path.read_text())) == _numbers(json.loads(before[key][1]))
+        else:
+            assert path.stat().st_mtime_ns == before[key][0], key  # not redone
+
+
+def _numbers(value):
+    """``value`` without its wall times."""
+    if isinstance(value, dict):
+        return {k: _numbers(v) for k, v in value.items() if k != "wall_s"}
+    if isinstance(value, list):
+        return [_numbers(v) for v in value]
+    return value
