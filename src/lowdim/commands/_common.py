@@ -99,8 +99,12 @@ def exit_on_signals(note: str) -> Iterator[None]:
     """
     try:
         previous = signal.signal(signal.SIGTERM, _raise_signalled)
-    except ValueError:
-        previous = None
+        # A job started in the background of a non-interactive shell inherits SIGINT ignored,
+        # and Python then installs no KeyboardInterrupt handler: `kill -INT` would do nothing.
+        # train stops on SIGINT whatever it inherited; so does every command using this.
+        previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
+    except ValueError:  # not the main thread
+        previous = previous_int = None
     try:
         yield
     except KeyboardInterrupt:
@@ -112,6 +116,8 @@ def exit_on_signals(note: str) -> Iterator[None]:
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+        if previous_int is not None:
+            signal.signal(signal.SIGINT, previous_int)
 
 
 def _jsonable(value: Any) -> Any:
