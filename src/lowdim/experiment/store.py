@@ -139,9 +139,10 @@ def mesh_analysis_path(out, env: str, post: str, seed: int):
     return Path(out) / MESH_ANALYSIS_DIR / env / post / f"seed{seed}.json"
 
 
-def read_mesh_analysis(path) -> dict | None:
-    """The mesh-analysis file at ``path`` (a JSON object with every key of
-    :data:`MESH_ANALYSIS_KEYS`), or None when missing or not whole (the task is done again)."""
+def _read_json_object(path) -> dict | None:
+    """The JSON object in the regular file ``path`` (at most ``ROWS_MAX_BYTES``), or None when
+    it is missing, a link, too large, unreadable or not an object: a task's file that is not
+    whole means the task is done again."""
     import json
     from pathlib import Path
 
@@ -152,7 +153,14 @@ def read_mesh_analysis(path) -> dict | None:
         content = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, ValueError, RecursionError):
         return None
-    if not isinstance(content, dict) or any(k not in content for k in MESH_ANALYSIS_KEYS):
+    return content if isinstance(content, dict) else None
+
+
+def read_mesh_analysis(path) -> dict | None:
+    """The mesh-analysis file at ``path`` (a JSON object with every key of
+    :data:`MESH_ANALYSIS_KEYS`), or None when missing or not whole (the task is done again)."""
+    content = _read_json_object(path)
+    if content is None or any(k not in content for k in MESH_ANALYSIS_KEYS):
         return None
     return content if isinstance(content["meshes"], list) else None
 
@@ -245,17 +253,8 @@ def write_rows_file(path, rows: list, extra: dict) -> None:
 def read_rows_file(path) -> dict | None:
     """The rows file at ``path``, or None when it is missing or not a whole rows file (a task
     whose file is damaged is simply done again)."""
-    import json
-    from pathlib import Path
-
-    path = Path(path)
-    if path.is_symlink() or not path.is_file() or path.stat().st_size > ROWS_MAX_BYTES:
-        return None
-    try:
-        content = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
-        return None
-    if not isinstance(content, dict) or content.get("columns") != list(RESULT_COLUMNS):
+    content = _read_json_object(path)
+    if content is None or content.get("columns") != list(RESULT_COLUMNS):
         return None
     rows = content.get("rows")
     if not isinstance(rows, list) or not all(
