@@ -459,3 +459,29 @@ def test_a_failed_atomic_write_keeps_the_old_file_and_no_temporary(tmp_path, mon
     assert "Errno" not in str(info.value)  # a message for people, not errno's repr
     assert target.read_text() == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["f.txt"]
+
+
+# --- reproduce configs: refused before any work -------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("text", "fragment"),
+    [
+        ("x = " + "[" * 50_000 + "]" * 50_000, "too deeply"),
+        (
+            'envs = ["HalfCheetah"]\nposts = ["identity"]\nseeds = [0]\n'
+            "[ars]\ndirections = 100000000\ntop = 1\n",
+            "memory",
+        ),
+        (
+            'envs = ["HalfCheetah"]\nposts = ["identity"]\nseeds = [0]\n'
+            "[evaluation]\nsteps = 100000000\nepisodes = 1000\n",
+            "memory",
+        ),
+    ],
+)
+def test_reproduce_refuses_a_hostile_config_before_writing_anything(tmp_path, text, fragment):
+    (tmp_path / "c.toml").write_text(text)
+    r = lowdim("reproduce", "--config", "c.toml", "--out", "out", cwd=tmp_path)
+    assert_refused(r, fragment)
+    assert not (tmp_path / "out").exists()

@@ -558,6 +558,8 @@ def parse_config(text: str, where: str = "the config") -> ExperimentConfig:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{where} is not valid TOML ({exc})") from None
+    except RecursionError:  # arrays nested thousands deep: no config looks like that
+        raise ConfigError(f"{where} nests arrays or tables too deeply to be a config") from None
     try:
         return _parse(data)
     except ConfigError as exc:

@@ -91,7 +91,22 @@ def parallelism(grid: Grid, jobs: int | None, threads: int | None) -> tuple[int,
 
 
 def check_ready(config: ExperimentConfig) -> None:
-    """``ValueError`` before any work when this installation cannot run ``config``."""
+    """``ValueError`` before any work when this installation cannot run ``config``, or this
+    machine cannot hold one of its epochs or evaluations in memory."""
+    from lowdim.envs import env_spec
+    from lowdim.evaluate import check_evaluation_options
+    from lowdim.run import check_epoch_fits_in_memory
+
+    ev = config.evaluation
+    for env in config.envs:
+        check_epoch_fits_in_memory(env, config.ars)
+        check_evaluation_options(
+            episodes=ev.episodes,
+            steps=ev.steps,
+            return_steps=ev.return_steps,
+            transient=ev.transient,
+            n_obs=env_spec(env).obs_dim,
+        )
     if config.robustness.disturbances:
         try:
             from lowdim.robustness import PAPER_LEVELS, calibrate, failures  # noqa: F401
