@@ -152,7 +152,7 @@ class Summary:
         return self.env_steps / self.wall_s if self.wall_s > 0 else 0.0
 
 
-class _Display:
+class GridDisplay:
     """The Rich progress display on stderr (a no-op with ``enabled=False``).
 
     It is refreshed by the scheduler, never by a thread of its own: the robustness and
@@ -185,7 +185,7 @@ class _Display:
         )
         self.runs: dict[Any, Any] = {}
 
-    def __enter__(self) -> _Display:
+    def __enter__(self) -> GridDisplay:
         self.progress.start()
         return self
 
@@ -206,11 +206,11 @@ class _Display:
             self.progress.refresh()
 
 
-def _run_name(task: TrainTask) -> str:
+def run_name(task: TrainTask) -> str:
     return f"{task.env}-{task.post}-seed{task.seed}"
 
 
-def _epochs_done(folder: Path) -> int:
+def epochs_done(folder: Path) -> int:
     """Rows of the run's metrics.csv (cheap: counts lines; the progress display only)."""
     try:
         with open(folder / "metrics.csv", "rb") as f:
@@ -244,11 +244,11 @@ class _Child:
 
     @classmethod
     def train(cls, task: TrainTask, out: Path, threads: int) -> _Child:
-        lock = out / LOCKS_DIR / f"{_run_name(task)}.lock"
+        lock = out / LOCKS_DIR / f"{run_name(task)}.lock"
         lock.parent.mkdir(parents=True, exist_ok=True)
         args = ["train", "--resume", "--out", str(task.folder(out)), "--threads", str(threads)]
         args += ["--no-progress", "--json"]
-        log = out / LOGS_DIR / f"{_run_name(task)}.log"
+        log = out / LOGS_DIR / f"{run_name(task)}.log"
         return cls(task, f"training run {task.label}", log, str(lock), args)
 
     @classmethod
@@ -287,7 +287,7 @@ class _Child:
 
 
 def _train_stage(
-    grid: Grid, config: ExperimentConfig, out: Path, jobs: int, threads: int, display: _Display
+    grid: Grid, config: ExperimentConfig, out: Path, jobs: int, threads: int, display: GridDisplay
 ) -> tuple[int, int]:
     """Train every unfinished run; returns (runs trained or installed, env-steps simulated)."""
     pending = [t for t in grid.train if not t.done(config, out)]
@@ -295,7 +295,7 @@ def _train_stage(
     trainable = [t for t in grid.train if t.shipped is None]
     before = {t.key: t.env_steps(out) for t in trainable}
     total_epochs = sum(t.epochs for t in trainable)
-    done_epochs = sum(min(t.epochs, _epochs_done(t.folder(out))) for t in trainable)
+    done_epochs = sum(min(t.epochs, epochs_done(t.folder(out))) for t in trainable)
     overall = display.add("train", total=max(total_epochs, 1), completed=done_epochs)
     running: dict[Any, tuple[_Child, Any]] = {}
     count = 0
@@ -333,7 +333,7 @@ def _train_stage(
             epochs = 0
             for t in trainable:
                 if t.key in running:
-                    done = min(t.epochs, _epochs_done(t.folder(out)))
+                    done = min(t.epochs, epochs_done(t.folder(out)))
                     display.update(running[t.key][1], completed=done)
                     epochs += done
                 elif t.key in finished:
@@ -365,7 +365,7 @@ def _task_stage(
     config: ExperimentConfig,
     out: Path,
     workers: int,
-    display: _Display,
+    display: GridDisplay,
 ) -> tuple[int, int]:
     """Run every unfinished evaluation or robustness task; returns (tasks run, env-steps).
 
@@ -448,7 +448,7 @@ def _run_tasks(out: Path, name: str, indices: list[int], threads: int) -> None:
                 raise SystemExit(1) from None
 
 
-def _manifest(
+def build_manifest(
     config: ExperimentConfig,
     out: Path,
     grid: Grid,
@@ -516,7 +516,7 @@ def run_local(
     complete = False
     workers = max(1, min(available_cores(), jobs * threads))
     try:
-        with _Display(progress) as display:
+        with GridDisplay(progress) as display:
             t0 = time.perf_counter()
             counts["train"], steps["train"] = _train_stage(
                 grid, config, out, jobs, threads, display
@@ -540,7 +540,7 @@ def run_local(
         try:
             store.assemble_results(out)
             store.write_manifest(
-                out, _manifest(config, out, grid, wall, steps, throughput, complete)
+                out, build_manifest(config, out, grid, wall, steps, throughput, complete)
             )
         finally:
             lock.close()

@@ -62,13 +62,13 @@ from lowdim.experiment.local import (
     LOCKS_DIR,
     STAGES,
     TASK_STAGES,
+    GridDisplay,
     StageFailed,
     Summary,
-    _Display,
-    _epochs_done,
-    _manifest,
-    _run_name,
+    build_manifest,
     check_ready,
+    epochs_done,
+    run_name,
     stage_width,
 )
 
@@ -394,7 +394,7 @@ def _run_grid(
     pending: dict[Any, tuple[str, Any]] = {}  # ref -> (stage, task)
     config_ref = ray.put(config)
     try:
-        with _Display(progress) as display:
+        with GridDisplay(progress) as display:
             for task in grid.train:
                 if task.done(config, out):
                     upstream[task.key] = {"folder": str(task.folder(out))}
@@ -409,7 +409,7 @@ def _run_grid(
                     raise StageFailed(f"{task.label} depends on a run that is not in the grid")
                 ref = train_remote.options(**options(k, f"train {task.label}")).remote(
                     str(out),
-                    _run_name(task),
+                    run_name(task),
                     str(task.folder(out)),
                     *(upstream[d] for d in task.deps),
                 )
@@ -443,7 +443,7 @@ def _run_grid(
         steps["total"] = sum(steps[s] for s in STAGES)
         throughput = {s: (steps[s] / wall[s] if wall[s] > 0 else 0.0) for s in (*STAGES, "total")}
         store.assemble_results(out)
-        manifest = _manifest(config, out, grid, wall, steps, throughput, complete)
+        manifest = build_manifest(config, out, grid, wall, steps, throughput, complete)
         manifest["backend"] = {
             "name": "ray",
             "cpus_per_run": k,
@@ -478,7 +478,7 @@ def _stream(
     grid: Grid,
     config: ExperimentConfig,
     out: Path,
-    display: _Display,
+    display: GridDisplay,
     this: _Pass,
 ) -> None:
     """Handle each task as it finishes (``ray.wait``) until none is left; removes them from
@@ -525,7 +525,7 @@ def _stream(
             store.assemble_results(out)  # results.csv grows as tasks finish
             dirty, assembled = False, time.perf_counter()
         epochs = sum(
-            t.epochs if t.key in finished_runs else min(t.epochs, _epochs_done(t.folder(out)))
+            t.epochs if t.key in finished_runs else min(t.epochs, epochs_done(t.folder(out)))
             for t in trainable
         )
         running = len(trainable) - len(finished_runs)
