@@ -128,6 +128,7 @@ BAD = [
     ("[mesh_analysis]\nenabled = true\nbox_size = 1.4", "mesh_analysis.box_size"),
     ("[mesh_analysis]\nbox_sizes = []", "mesh_analysis.box_sizes"),
     ("[mesh_analysis]\nmax_cells = 0", "mesh_analysis.max_cells"),
+    ("[mesh_analysis]\nsamples_per_cell = 0", "mesh_analysis.samples_per_cell"),
     (
         'posts = ["variogram"]\n[robustness]\ndisturbances = []\n[mesh_analysis]\nenabled = true',
         "mesh_analysis.enabled",
@@ -221,3 +222,13 @@ def test_config_file_errors_name_the_file(tmp_path):
     bad.write_bytes(b"\xff\xfe")
     with pytest.raises(ConfigError, match=str(Path(bad).name)):
         load_config(bad)
+
+
+def test_samples_per_cell_is_recorded_only_when_not_one():
+    # stores made before the key existed keep matching their config (samples_per_cell = 1)
+    base = parse_config(TINY + "[mesh_analysis]\nmax_cells = 50\n")
+    assert "samples_per_cell" not in base.to_dict()["mesh_analysis"]
+    four = parse_config(TINY + "[mesh_analysis]\nmax_cells = 50\nsamples_per_cell = 4\n")
+    assert four.mesh_analysis.samples_per_cell == 4
+    assert four.to_dict()["mesh_analysis"]["samples_per_cell"] == 4
+    assert parse_config(four.to_toml()) == four and four != base

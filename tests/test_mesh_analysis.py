@@ -98,6 +98,47 @@ def test_the_cap_makes_a_lower_bound():
     assert capped.summary.mfpt_linear < full.summary.mfpt_linear
 
 
+def test_several_samples_per_cell_average_their_outcomes():
+    # each row of Q is the mean over the cell's samples of where the K disturbances took them
+    d, m = 0.1, 3
+    step = NoisyLinearMap(k=8)
+    mesh = grow_mesh(step, np.zeros((1, 1)), np.zeros((1, 1)), d, samples_per_cell=m)
+    assert mesh.complete and mesh.samples_per_cell == m
+    held = mesh.n_samples
+    assert held.min() >= 1 and held.max() == m and mesh.samples == held.sum() > mesh.cells
+    assert mesh.transitions == mesh.samples * step.n_disturbances
+    # every sample lies in its own cell; the first sample is the representative
+    np.testing.assert_array_equal(
+        np.rint(mesh.sample_features / d).astype(np.int64), mesh.keys[mesh.sample_cell]
+    )
+    np.testing.assert_array_equal(
+        mesh.rep_states, mesh.sample_states[np.unique(mesh.sample_cell, return_index=True)[1]]
+    )
+    # recount Q from the map itself
+    cell_of = {tuple(key): c for c, key in enumerate(mesh.keys)}
+    expected = np.zeros((mesh.cells, mesh.cells))
+    for state, cell in zip(mesh.sample_states, mesh.sample_cell, strict=True):
+        out = step(np.repeat(state[None], 8, 0), np.arange(8))
+        for j in np.flatnonzero(~out.failed):
+            key = tuple(np.rint(out.features[j] / d).astype(np.int64))
+            expected[cell, cell_of[key]] += 1.0 / (8 * held[cell])
+    np.testing.assert_allclose(mesh.transition_block().toarray(), expected, atol=1e-15)
+
+
+def test_one_sample_per_cell_is_the_classic_mesh_and_more_still_agree(linear_mc):
+    one = grow_mesh(NoisyLinearMap(), np.zeros((1, 1)), np.zeros((1, 1)), 0.01)
+    assert one.samples == one.cells and (one.n_samples == 1).all()
+    np.testing.assert_array_equal(one.sample_cell, np.arange(one.cells))
+    low, high = linear_mc.interval
+    for m in (4, 16):
+        mesh = grow_mesh(
+            NoisyLinearMap(), np.zeros((1, 1)), np.zeros((1, 1)), 0.02, samples_per_cell=m
+        )
+        assert low < mesh.summary.mfpt_linear < high, m
+    with pytest.raises(ValueError, match="samples_per_cell"):
+        grow_mesh(NoisyLinearMap(), np.zeros((1, 1)), np.zeros((1, 1)), 0.1, samples_per_cell=0)
+
+
 # --- the command ---------------------------------------------------------------------------------
 
 runner = CliRunner()
@@ -138,6 +179,7 @@ def no_simulation(monkeypatch):
         (["--magnitude", "inf"], "--magnitude"),
         (["--push-steps", "0"], "--push-steps"),
         (["--max-cells", "0"], "--max-cells"),
+        (["--samples-per-cell", "0"], "--samples-per-cell"),
         (["--mc-episodes", "-1"], "--mc-episodes"),
         (["--mc-max-steps", "0"], "--mc-max-steps"),
         (["--seed", "-1"], "--seed"),
@@ -173,7 +215,7 @@ def test_short_real_run_on_the_shipped_cheetah(tmp_path):
     plot = tmp_path / "mfpt.png"
     r = run(
         CHEETAH, "--box-size", 4, "--magnitude", 300, "--mc-episodes", 24, "--mc-max-steps", 200,
-        "--plot", plot, "--plot-sizes", "1,2", "--threads", 2, "--json", "--no-progress",
+        "--samples-per-cell", 2, "--plot", plot, "--plot-sizes", "1,2", "--threads", 2, "--json", "--no-progress",
     )  # fmt: skip
     assert r.exit_code == 0, r.output
     out = json.loads(r.stdout)
@@ -183,6 +225,7 @@ def test_short_real_run_on_the_shipped_cheetah(tmp_path):
     assert 0 < low <= out["mfpt_monte_carlo"] <= high < math.inf
     assert 0 < out["lambda2"] < 1 and out["mesh_complete"] is True
     assert out["box_size"] == 4.0 and out["magnitude"] == 300.0 and out["pushes"] == 8
+    assert out["samples_per_cell"] == 2 and out["cells"] < out["samples"] <= 2 * out["cells"]
     assert [c["box_size"] for c in out["curve"]] == [4.0, 8.0]
     assert out["section_period_steps"] == 5.0  # the shipped gait: one cycle per 5 steps
     assert plot.stat().st_size > 10_000 and plot.read_bytes()[:4] == b"\x89PNG"

@@ -7,27 +7,35 @@ failure. The disturbance is one of ``K`` values, each with probability ``1/K``. 
 the states the map can reach with cells, and the map between cells is a Markov chain:
 
 1. Seed: the states of an undisturbed run, each put in its cell.
-2. Sweep: from every cell not yet expanded, apply each of the ``K`` disturbances to the cell's
-   *representative* (the first state that landed in it) for one step of the map. Each outcome
-   is failure, or a cell -- an existing one, or a new one whose representative it becomes.
-3. Repeat until a sweep finds no new cell (the reachable mesh is closed), or the cap.
+2. Sweep: apply each of the ``K`` disturbances, for one step of the map, to every *sample* not
+   yet expanded: a cell keeps as its samples the first ``m`` states that land in it
+   (``samples_per_cell``; the first is its *representative*). Each outcome is failure, or a
+   cell -- an existing one, or a new one -- which keeps the outcome as a sample if it has room.
+3. Repeat until a sweep finds nothing new to expand (the reachable mesh is closed), or the cap.
+
+A cell's row of the chain averages its samples: each outcome has probability ``1/(n K)`` for a
+cell with ``n <= m`` samples. With ``m = 1`` this is the classic mesh, every state moved to its
+cell's representative before each step. With more, it is the Monte Carlo form of Ulam's method
+(the cell-averaged transfer operator, sampled where the dynamics actually land), whose bias at
+a given box size is smaller: a single representative is usually the cell's earliest, most
+nominal state, so the deviations that add up to a fall are forgotten at each step.
 
 Cells are boxes of the box mesh of :mod:`lowdim.dims` (paper Section 2.1): a state's cell is
 its key ``round(feature / d)`` (element-wise, NumPy's ``rint``, exactly as
 :class:`lowdim.dims.BoxMesh` keys it), on the *features* the step map reports (for a policy:
-the normalised observation), while the representative keeps the full state the map needs to
+the normalised observation), while the samples keep the full state the map needs to
 continue (for MuJoCo: qpos and qvel). Looking a key up is one dictionary access, so growing the
 mesh is linear in the transitions, the O(n) of box meshing instead of the nearest-neighbour
 search of earlier meshes.
 
-The cap: at most ``max_cells`` cells. Once it is reached, sweeps still expand every cell already
-in the mesh, but an outcome that would open a new cell goes to an *outside* state, absorbing
-like failure: the MFPT of a capped mesh is then a lower bound (:attr:`Mesh.complete` says
-whether that happened, :attr:`Mesh.outside` how often).
+The cap: at most ``max_cells`` cells. Once it is reached, sweeps still expand every sample
+already in the mesh (and cells still gain samples), but an outcome that would open a new cell
+goes to an *outside* state, absorbing like failure: the MFPT of a capped mesh is then a lower
+bound (:attr:`Mesh.complete` says whether that happened, :attr:`Mesh.outside` how often).
 
 Nothing here knows about MuJoCo: the map is any callable ``step(states, disturbance)`` taking
 ``(n, state_dim)`` states and ``(n,)`` disturbance indices in ``[0, K)`` and returning a
-:class:`StepOutcome`. All ``cells x K`` outcomes of one sweep are one call, so a simulator can
+:class:`StepOutcome`. All ``samples x K`` outcomes of one sweep are one call, so a simulator can
 run them as one batch. The tests mesh a 1-D noisy linear map with this very code.
 """
 
@@ -81,17 +89,24 @@ def box_keys(features: np.ndarray, box_size: float) -> np.ndarray:
 
 @dataclass
 class Mesh:
-    """The reachable mesh of a step map at one box size, and its chain."""
+    """The reachable mesh of a step map at one box size, and its chain.
+
+    Each cell holds ``n_samples[c] <= samples_per_cell`` sample states, the first ones that
+    landed in it; sample ``s`` belongs to cell ``sample_cell[s]`` and ``dst[s, k]`` is where
+    disturbance ``k`` took it. With one sample per cell, samples and cells are the same.
+    """
 
     box_size: float
     n_disturbances: int
-    rep_states: np.ndarray  # (cells, state_dim): first state that landed in each cell
-    rep_features: np.ndarray  # (cells, feature_dim)
+    samples_per_cell: int
+    sample_states: np.ndarray  # (samples, state_dim)
+    sample_features: np.ndarray  # (samples, feature_dim)
+    sample_cell: np.ndarray  # (samples,) the cell of each sample
     keys: np.ndarray  # (cells, feature_dim) int64 box keys
-    dst: np.ndarray  # (cells, K) next cell per disturbance; FAIL or OUTSIDE
+    dst: np.ndarray  # (samples, K) next cell per disturbance; FAIL or OUTSIDE
     start_weights: np.ndarray  # (cells,) how many seed states fell in each cell
     sweeps: int
-    transitions: int  # step-map evaluations made (cells x K)
+    transitions: int  # step-map evaluations made (samples x K)
     wall_s: float
     complete: bool  # True: no outcome was refused by the cap
     summary: ChainSummary = field(init=False)
@@ -101,7 +116,30 @@ class Mesh:
 
     @property
     def cells(self) -> int:
-        return len(self.rep_states)
+        return len(self.keys)
+
+    @property
+    def samples(self) -> int:
+        return len(self.sample_states)
+
+    @property
+    def n_samples(self) -> np.ndarray:
+        """``(cells,)`` samples each cell holds (1 .. ``samples_per_cell``)."""
+        return np.bincount(self.sample_cell, minlength=self.cells)
+
+    @property
+    def rep_states(self) -> np.ndarray:
+        """``(cells, state_dim)``: each cell's first sample, its representative."""
+        return self.sample_states[self._first_samples()]
+
+    @property
+    def rep_features(self) -> np.ndarray:
+        return self.sample_features[self._first_samples()]
+
+    def _first_samples(self) -> np.ndarray:
+        first = np.full(self.cells, -1, dtype=np.int64)
+        first[self.sample_cell[::-1]] = np.arange(self.samples)[::-1]
+        return first
 
     @property
     def outside(self) -> int:
@@ -110,16 +148,21 @@ class Mesh:
 
     @property
     def failures(self) -> int:
-        """Outcomes that failed (cell, disturbance pairs)."""
+        """Outcomes that failed (sample, disturbance pairs)."""
         return int((self.dst == FAIL).sum())
 
     def transition_block(self) -> sp.csr_matrix:
-        """``Q``: cell-to-cell probabilities (1/K per disturbance); outside counts as failure."""
-        n, k = self.dst.shape
-        src = np.repeat(np.arange(n), k)
+        """``Q``: cell-to-cell probabilities; outside counts as failure.
+
+        A cell's row averages its samples' outcomes: ``1 / (n_samples K)`` per outcome (the
+        Monte Carlo form of Ulam's method when a cell holds several samples).
+        """
+        k = self.dst.shape[1]
+        src = np.repeat(self.sample_cell, k)
         dst = self.dst.ravel().copy()
         dst[dst == OUTSIDE] = FAIL
-        return transient_block(n, src, dst, np.full(n * k, 1.0 / k))
+        prob = np.repeat(1.0 / (k * self.n_samples[self.sample_cell]), k)
+        return transient_block(self.cells, src, dst, prob)
 
 
 def grow_mesh(
@@ -129,54 +172,69 @@ def grow_mesh(
     box_size: float,
     *,
     max_cells: int = 5000,
+    samples_per_cell: int = 1,
     on_sweep: Callable[[int, int, int], None] | None = None,
 ) -> Mesh:
     """The reachable mesh of ``step`` from the seeds (module docstring), at box size ``d``.
 
     ``seed_states``/``seed_features`` are ``(n, state_dim)``/``(n, feature_dim)``; the first
-    seed in a box becomes its representative. ``on_sweep(sweep, cells, frontier)`` is called
-    before each sweep (progress).
+    ``samples_per_cell`` states to land in a box (seeds first) become its samples, each expanded
+    under every disturbance. ``on_sweep(sweep, cells, frontier)`` is called before each sweep
+    (progress; ``frontier``: samples about to be expanded).
     """
     started = time.perf_counter()
     seed_states = np.atleast_2d(np.asarray(seed_states, dtype=np.float64))
     seed_features = np.atleast_2d(np.asarray(seed_features, dtype=np.float64))
     if len(seed_states) == 0 or len(seed_states) != len(seed_features):
         raise ValueError("give at least one seed, with one feature row per seed state")
-    if not isinstance(max_cells, int) or max_cells < 1:
+    if isinstance(max_cells, bool) or not isinstance(max_cells, int) or max_cells < 1:
         raise ValueError(f"max_cells must be a positive integer, got {max_cells!r}")
+    m = samples_per_cell
+    if isinstance(m, bool) or not isinstance(m, int) or m < 1:
+        raise ValueError(f"samples_per_cell must be a positive integer, got {m!r}")
     k = int(step.n_disturbances)
     if k < 1:
         raise ValueError(f"the step map needs at least one disturbance, got {k}")
 
     index: dict[bytes, int] = {}  # key row as bytes -> cell; one dict access per outcome
-    states: list[np.ndarray] = []
-    features: list[np.ndarray] = []
     keys: list[np.ndarray] = []
+    held: list[int] = []  # samples per cell
     weights: list[int] = []
+    states: list[np.ndarray] = []  # per sample
+    features: list[np.ndarray] = []
+    owner: list[int] = []
 
-    def add(key: np.ndarray, state: np.ndarray, feature: np.ndarray) -> int:
-        index[key.tobytes()] = len(states)
-        states.append(state)
-        features.append(feature)
-        keys.append(key)
-        weights.append(0)
-        return len(states) - 1
+    def land(key: np.ndarray, state: np.ndarray, feature: np.ndarray) -> int | None:
+        """The cell of ``key`` (opened if the cap allows; None if not); keep the state as one
+        of its samples if it has room."""
+        cell = index.get(key.tobytes())
+        if cell is None:
+            if len(keys) >= max_cells:
+                return None
+            cell = index[key.tobytes()] = len(keys)
+            keys.append(key)
+            held.append(0)
+            weights.append(0)
+        if held[cell] < m:
+            held[cell] += 1
+            states.append(state.copy())
+            features.append(feature.copy())
+            owner.append(cell)
+        return cell
 
     for key, state, feature in zip(
         box_keys(seed_features, box_size), seed_states, seed_features, strict=True
     ):
-        cell = index.get(key.tobytes())
-        if cell is None:
-            cell = add(key, state, feature) if len(states) < max_cells else None
+        cell = land(key, state, feature)
         if cell is not None:
             weights[cell] += 1
-    dst_rows: list[np.ndarray] = []  # dst of cells 0, 1, ... in order of expansion
+    dst_rows: list[np.ndarray] = []  # dst of samples 0, 1, ... in order of expansion
     frontier = np.arange(len(states))
     sweeps = transitions = 0
     complete = True
     while len(frontier):
         if on_sweep is not None:
-            on_sweep(sweeps, len(states), len(frontier))
+            on_sweep(sweeps, len(keys), len(frontier))
         sweeps += 1
         batch = np.repeat(np.asarray([states[i] for i in frontier]), k, axis=0)
         disturbance = np.tile(np.arange(k), len(frontier))
@@ -186,22 +244,22 @@ def grow_mesh(
         dst = np.full(len(batch), FAIL, dtype=np.int64)
         first_new = len(states)
         for j in np.flatnonzero(~out.failed):
-            cell = index.get(out_keys[j].tobytes())
+            cell = land(out_keys[j], out.states[j], out.features[j])
             if cell is None:
-                if len(states) >= max_cells:
-                    dst[j] = OUTSIDE
-                    complete = False
-                    continue
-                cell = add(out_keys[j], out.states[j].copy(), out.features[j].copy())
-            dst[j] = cell
+                dst[j] = OUTSIDE
+                complete = False
+            else:
+                dst[j] = cell
         dst_rows.extend(dst.reshape(len(frontier), k))
         frontier = np.arange(first_new, len(states))
     return Mesh(
         box_size=float(box_size),
         n_disturbances=k,
-        rep_states=np.asarray(states),
-        rep_features=np.asarray(features),
-        keys=np.asarray(keys),
+        samples_per_cell=m,
+        sample_states=np.asarray(states),
+        sample_features=np.asarray(features),
+        sample_cell=np.asarray(owner, dtype=np.int64),
+        keys=np.asarray(keys).reshape(len(keys), seed_features.shape[1]),
         dst=np.asarray(dst_rows, dtype=np.int64).reshape(len(states), k),
         start_weights=np.asarray(weights, dtype=np.float64),
         sweeps=sweeps,

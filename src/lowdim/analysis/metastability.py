@@ -93,6 +93,7 @@ ENV_DEFAULTS: dict[str, EnvDefaults] = {
 
 DEFAULT_PUSHES = 8
 DEFAULT_MAX_CELLS = 20_000
+DEFAULT_SAMPLES_PER_CELL = 1
 DEFAULT_MC_EPISODES = 200
 DEFAULT_MC_MAX_STEPS = 2000
 
@@ -187,6 +188,7 @@ class PolicyMeshStudy:
         box_size: float,
         *,
         max_cells: int = DEFAULT_MAX_CELLS,
+        samples_per_cell: int = DEFAULT_SAMPLES_PER_CELL,
         on_sweep: Callable[[int, int, int], None] | None = None,
     ) -> Mesh:
         return grow_mesh(
@@ -195,6 +197,7 @@ class PolicyMeshStudy:
             self.nominal.features,
             check_box_size(box_size),
             max_cells=max_cells,
+            samples_per_cell=samples_per_cell,
             on_sweep=on_sweep,
         )
 
@@ -223,6 +226,7 @@ def mesh_mfpt(
     pushes: int = DEFAULT_PUSHES,
     magnitude: float | None = None,
     max_cells: int = DEFAULT_MAX_CELLS,
+    samples_per_cell: int = DEFAULT_SAMPLES_PER_CELL,
     seed: int = 0,
     threads: int | None = None,
 ) -> tuple[int, float]:
@@ -233,7 +237,8 @@ def mesh_mfpt(
     not keep a gait undisturbed. Same arguments, same answer (bit for bit on one machine).
     """
     options = MeshOptions(env=env, pushes=pushes, magnitude=magnitude, seed=seed, threads=threads)
-    mesh = PolicyMeshStudy(policy, options).mesh(box_size, max_cells=max_cells)
+    study = PolicyMeshStudy(policy, options)
+    mesh = study.mesh(box_size, max_cells=max_cells, samples_per_cell=samples_per_cell)
     return mesh.cells, mesh.summary.mfpt_eigen
 
 
@@ -258,6 +263,8 @@ class MeshAnalysis:
             "magnitude": self.options.magnitude,
             "push_steps": self.options.push_steps,
             "cells": mesh.cells,
+            "samples_per_cell": mesh.samples_per_cell,
+            "samples": mesh.samples,
             "mfpt_mesh": s.mfpt_eigen,
             "mfpt_linear": s.mfpt_linear,
             "mfpt_quasi_stationary": s.mfpt_quasi_stationary,
@@ -295,6 +302,7 @@ def analyze(
     box_size: float | None = None,
     *,
     max_cells: int = DEFAULT_MAX_CELLS,
+    samples_per_cell: int = DEFAULT_SAMPLES_PER_CELL,
     mc_episodes: int = DEFAULT_MC_EPISODES,
     mc_max_steps: int = DEFAULT_MC_MAX_STEPS,
     curve_box_sizes: Sequence[float] = (),
@@ -310,13 +318,15 @@ def analyze(
     )
     sizes = [check_box_size(x, "plot box size") for x in curve_box_sizes]
     _check_int(max_cells, "--max-cells", 1)
+    _check_int(samples_per_cell, "--samples-per-cell", 1)
     _check_int(mc_episodes, "--mc-episodes", 0)
     _check_int(mc_max_steps, "--mc-max-steps", 1)
     say = on_stage or (lambda _: None)
     say("undisturbed run: section levels and seed states")
     study = PolicyMeshStudy(policy, options)
     say(f"mesh at box size {d:g}")
-    mesh = study.mesh(d, max_cells=max_cells, on_sweep=on_sweep)
+    grow = {"max_cells": max_cells, "samples_per_cell": samples_per_cell, "on_sweep": on_sweep}
+    mesh = study.mesh(d, **grow)
     mc = None
     if mc_episodes:
         say(f"Monte Carlo: {mc_episodes} episodes")
@@ -327,7 +337,7 @@ def analyze(
             curve.append(mesh)
             continue
         say(f"mesh at box size {x:g} (plot)")
-        curve.append(study.mesh(x, max_cells=max_cells, on_sweep=on_sweep))
+        curve.append(study.mesh(x, **grow))
     return MeshAnalysis(
         options=study.options,
         mesh=mesh,

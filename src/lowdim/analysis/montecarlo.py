@@ -1,7 +1,7 @@
 """Monte Carlo steps-to-failure of a disturbed step map: the check on the mesh's MFPT.
 
 The mesh (:mod:`lowdim.analysis.mesh`) approximates the step map ``x' = F(x, w)`` by moving
-every state to its cell's representative before the next step. Monte Carlo runs the map
+every state to one of its cell's samples before the next step. Monte Carlo runs the map
 itself: ``episodes`` copies start from given states and each step draws a fresh disturbance,
 one of the same ``K`` with probability ``1/K``, until failure. All live episodes take their
 step together, as one call of the map (one simulator batch). The difference between the two

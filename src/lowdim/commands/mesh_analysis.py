@@ -50,6 +50,11 @@ def mesh_analysis(
     max_cells: int = typer.Option(
         20_000, help="Cap on mesh cells; a capped mesh's MFPT is a lower bound [20000]."
     ),
+    samples_per_cell: int = typer.Option(
+        1,
+        help="States kept and expanded per cell; a cell's transitions average them (Ulam's "
+        "method), which shrinks a coarse mesh's bias at that many times the simulation [1].",
+    ),
     mc_episodes: int = typer.Option(
         200, help="Monte Carlo episodes, one batch; 0 skips Monte Carlo [200]."
     ),
@@ -87,6 +92,7 @@ def mesh_analysis(
         ).validated()
         for value, what, low in (
             (max_cells, "--max-cells", 1),
+            (samples_per_cell, "--samples-per-cell", 1),
             (mc_episodes, "--mc-episodes", 0),
             (mc_max_steps, "--mc-max-steps", 1),
         ):
@@ -113,7 +119,7 @@ def mesh_analysis(
 
     def sweep(k: int, cells: int, frontier: int) -> None:
         if progress:
-            stderr.print(f"  sweep {k}: {cells} cells, expanding {frontier}")
+            stderr.print(f"  sweep {k}: {cells} cells, expanding {frontier} states")
 
     try:
         with exit_on_signals("mesh analysis stopped, nothing was written"):
@@ -122,6 +128,7 @@ def mesh_analysis(
                 options,
                 d,
                 max_cells=max_cells,
+                samples_per_cell=samples_per_cell,
                 mc_episodes=mc_episodes,
                 mc_max_steps=mc_max_steps,
                 curve_box_sizes=sizes,

@@ -52,6 +52,7 @@ paper's size), so a config names only what it changes. The schema::
     pushes = 8                     # K push directions (the disturbance set of the mesh)
     magnitude = 100.0              # push force (N); leave it out for the task's default
     max_cells = 20000              # mesh cap: a capped mesh's MFPT is a lower bound
+    samples_per_cell = 1           # states expanded per cell (Ulam averaging; cost x this)
     monte_carlo = true             # also the Monte Carlo MFPT (and its interval) of each policy
     mc_episodes = 200
     mc_max_steps = 2000
@@ -138,6 +139,7 @@ class MeshAnalysisSettings:
     pushes: int = 8
     magnitude: float | None = None  # None: the task's default (lowdim.analysis.ENV_DEFAULTS)
     max_cells: int = 20_000
+    samples_per_cell: int = 1
     monte_carlo: bool = True
     mc_episodes: int = 200
     mc_max_steps: int = 2000
@@ -145,10 +147,13 @@ class MeshAnalysisSettings:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data; ``magnitude`` is left out when it is the task's default (TOML has no
-        null)."""
+        null), ``samples_per_cell`` when it is 1 (so stores made before it existed still
+        match their config)."""
         out = {**asdict(self), "box_sizes": list(self.box_sizes)}
         if self.magnitude is None:
             del out["magnitude"]
+        if self.samples_per_cell == 1:
+            del out["samples_per_cell"]
         return out
 
 
@@ -449,6 +454,7 @@ def _parse(data: Any) -> ExperimentConfig:
             "pushes": lambda v, k: _int(v, k, 1),
             "magnitude": lambda v, k: _float(v, k, 0.0),
             "max_cells": lambda v, k: _int(v, k, 1),
+            "samples_per_cell": lambda v, k: _int(v, k, 1),
             "monte_carlo": _bool,
             "mc_episodes": lambda v, k: _int(v, k, 1),
             "mc_max_steps": lambda v, k: _int(v, k, 1),

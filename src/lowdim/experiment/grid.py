@@ -480,9 +480,9 @@ class MeshAnalysisTask:
     ) -> dict[str, Any]:
         """Mesh the run's policy at every box size (one :class:`~lowdim.analysis.PolicyMeshStudy`,
         so each mesh equals ``mesh_mfpt(policy, env, d, pushes=..., magnitude=...,
-        max_cells=..., seed=...)``), then Monte Carlo if enabled; writes nothing. A
-        ``ValueError`` of the analysis (a policy without an undisturbed gait) is recorded as
-        the file's ``error``; a damaged policy file still fails the task."""
+        max_cells=..., samples_per_cell=..., seed=...)``), then Monte Carlo if enabled; writes
+        nothing. A ``ValueError`` of the analysis (a policy without an undisturbed gait) is
+        recorded as the file's ``error``; a damaged policy file still fails the task."""
         import math
 
         from lowdim.analysis import MeshOptions, PolicyMeshStudy
@@ -503,6 +503,7 @@ class MeshAnalysisTask:
             "pushes": ma.pushes,
             "magnitude": ma.magnitude,
             "max_cells": ma.max_cells,
+            "samples_per_cell": ma.samples_per_cell,
             "meshes": [],
             "monte_carlo": None,
             "error": None,
@@ -515,11 +516,12 @@ class MeshAnalysisTask:
             study = PolicyMeshStudy(policy, options)
             result["magnitude"] = float(study.options.magnitude)  # type: ignore[arg-type]
             for d in ma.box_sizes:
-                mesh = study.mesh(d, max_cells=ma.max_cells)
+                mesh = study.mesh(d, max_cells=ma.max_cells, samples_per_cell=ma.samples_per_cell)
                 result["meshes"].append(
                     {
                         "box_size": float(d),
                         "cells": int(mesh.cells),
+                        "samples": int(mesh.samples),
                         "mfpt_mesh": finite(mesh.summary.mfpt_eigen),
                         "capped": not mesh.complete,
                         "wall_s": float(mesh.wall_s),

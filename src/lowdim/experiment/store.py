@@ -36,9 +36,11 @@ union of every episode's Algorithm 2 search.
 
 A mesh-analysis file is a JSON object (not a rows file: its numbers are per policy, not per
 episode) with the keys :data:`MESH_ANALYSIS_KEYS`. ``meshes`` holds one entry per box size:
-``box_size``, ``cells``, ``mfpt_mesh`` (``-1/log(lambda2)`` in section steps; ``null`` when
-infinite, i.e. no failure reachable in the mesh), ``capped`` (the mesh hit ``max_cells``: its
-MFPT is then a lower bound), ``wall_s``. ``monte_carlo`` is ``null`` or ``mean``, ``ci`` (95%;
+``box_size``, ``cells``, ``samples`` (states expanded: ``samples_per_cell`` or fewer per cell),
+``mfpt_mesh`` (``-1/log(lambda2)`` in section steps; ``null`` when infinite, i.e. no failure
+reachable in the mesh), ``capped`` (the mesh hit ``max_cells``: its MFPT is then a lower
+bound), ``wall_s``. Files also record ``samples_per_cell`` (absent in files written before it
+existed: 1). ``monte_carlo`` is ``null`` or ``mean``, ``ci`` (95%;
 an upper end ``null`` is infinite), ``episodes``, ``censored``, ``max_steps``, ``wall_s``.
 A policy the analysis refuses (one that does not keep a gait undisturbed) has ``error`` (the
 message) and empty ``meshes``, so one such policy does not fail the grid.
