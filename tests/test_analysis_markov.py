@@ -13,6 +13,7 @@ from lowdim.analysis import markov
 from lowdim.analysis.markov import (
     FAIL,
     absorption_times,
+    cells_that_can_fail,
     leading_eigenvalue,
     mfpt_from,
     mfpt_from_eigenvalue,
@@ -106,6 +107,27 @@ def test_closed_set_that_never_fails_has_infinite_times():
     assert leading_eigenvalue(Q) == pytest.approx(1.0)
     assert mfpt_from(t, np.array([0, 0, 0, 1.0])) == 1.0
     assert mfpt_from(t, np.array([1, 0, 0, 1.0])) == math.inf
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_a_chain_that_never_fails_has_lambda2_exactly_one(seed):
+    # 10 cells, 8 equally likely moves each, no failure: a mesh whose pushes never fell it.
+    # Dense eigenvalues round lambda2 to 1 - 4e-16 for about a third of such chains, which
+    # read as an MFPT of 2e15 steps instead of infinity.
+    rng = np.random.default_rng(seed)
+    src = np.repeat(np.arange(10), 8)
+    dst = rng.integers(0, 10, size=80)
+    Q = transient_block(10, src, dst, np.full(80, 1 / 8))
+    summary = summarize_chain(Q)
+    assert summary.lambda2 == 1.0 and summary.mfpt_eigen == math.inf
+    assert summary.mfpt_linear == math.inf == summary.mfpt_quasi_stationary
+    assert not cells_that_can_fail(Q).any()
+    # the first move of every cell fails: finite again, every cell can fail
+    dst[::8] = FAIL
+    Q = transient_block(10, src, dst, np.full(80, 1 / 8))
+    assert cells_that_can_fail(Q).all()
+    fails = summarize_chain(Q)
+    assert fails.lambda2 < 1 and math.isfinite(fails.mfpt_eigen)
 
 
 def test_transient_block_refuses_bad_transitions():

@@ -215,7 +215,8 @@ def test_short_real_run_on_the_shipped_cheetah(tmp_path):
     plot = tmp_path / "mfpt.png"
     r = run(
         CHEETAH, "--box-size", 4, "--magnitude", 300, "--mc-episodes", 24, "--mc-max-steps", 200,
-        "--samples-per-cell", 2, "--plot", plot, "--plot-sizes", "1,2", "--threads", 2, "--json", "--no-progress",
+        "--samples-per-cell", 2, "--plot", plot, "--plot-sizes", "1,2", "--threads", 2, "--json",
+        "--no-progress",
     )  # fmt: skip
     assert r.exit_code == 0, r.output
     out = json.loads(r.stdout)

@@ -152,11 +152,8 @@ def absorption_times(Q: sp.spmatrix | np.ndarray) -> np.ndarray:
     """
     Q = sp.csr_matrix(Q, dtype=np.float64)
     n = Q.shape[0]
-    leak = 1.0 - np.asarray(Q.sum(axis=1)).ravel()
-    # reverse graph: BFS from a set along it finds every cell that can reach the set
     backwards = Q.T.tocsr()
-    can_fail = _reaching(backwards, np.flatnonzero(leak > 1e-12))
-    doomed_to_live = _reaching(backwards, np.flatnonzero(~can_fail))
+    doomed_to_live = _reaching(backwards, np.flatnonzero(~cells_that_can_fail(Q)))
     t = np.full(n, math.inf)
     idx = np.flatnonzero(~doomed_to_live)
     if len(idx):
@@ -164,6 +161,15 @@ def absorption_times(Q: sp.spmatrix | np.ndarray) -> np.ndarray:
         A = (sp.identity(len(idx), format="csc") - sub).tocsc()  # an M-matrix: non-singular
         t[idx] = _solve(A, np.ones(len(idx)))
     return t
+
+
+def cells_that_can_fail(Q: sp.spmatrix | np.ndarray) -> np.ndarray:
+    """``(n,)`` bool: the cells with a path to failure. The others form a closed set that never
+    fails, so ``Q`` has the eigenvalue 1 exactly when one of them exists."""
+    Q = sp.csr_matrix(Q, dtype=np.float64)
+    leak = 1.0 - np.asarray(Q.sum(axis=1)).ravel()
+    # reverse graph: BFS from a set along it finds every cell that can reach the set
+    return _reaching(Q.T.tocsr(), np.flatnonzero(leak > 1e-12))
 
 
 def _solve(A: sp.csc_matrix, b: np.ndarray) -> np.ndarray:
@@ -226,7 +232,8 @@ def summarize_chain(Q: sp.spmatrix | np.ndarray, start: np.ndarray | None = None
     """Both MFPT forms of the chain ``Q`` (start distribution ``start``: default uniform)."""
     Q = sp.csr_matrix(Q, dtype=np.float64)
     n = Q.shape[0]
-    lam = min(leading_eigenvalue(Q), 1.0)
+    # a closed never-failing set makes lambda2 exactly 1, which eigvals may round to 1 - 4e-16
+    lam = 1.0 if not cells_that_can_fail(Q).all() else min(leading_eigenvalue(Q), 1.0)
     t = absorption_times(Q)
     weights = np.ones(n) if start is None else np.asarray(start, dtype=np.float64)
     return ChainSummary(
