@@ -22,9 +22,11 @@ from lowdim.analysis.mesh import OUTSIDE
 from lowdim.cli import app
 from lowdim.commands.demo import embedded_policy_path
 from lowdim.dims import BoxMesh
+from lowdim.experiment.grid import shipped_policy
 from lowdim.policy import LinearPolicy, load_policy
 
 CHEETAH = embedded_policy_path()
+WALKER = shipped_policy("Walker2d", 0)
 
 
 class NoisyLinearMap:
@@ -241,3 +243,19 @@ def test_mesh_mfpt_api_is_repeatable_and_thread_independent():
         analysis.mesh_mfpt(policy, "HalfCheetah", 0.0)
     with pytest.raises(ValueError, match="--pushes"):
         analysis.mesh_mfpt(policy, "HalfCheetah", 1.0, pushes=0)
+
+
+def test_shipped_walker_keeps_its_gait_and_the_defaults_fail_it_in_tens_of_steps():
+    # lowdim train --env Walker2d --epochs 100 --seed 0: it walks (apex every ~24 steps) and
+    # the default push (700 N) fells it in about 40 steps: Monte Carlo is quick to measure.
+    r = run(
+        WALKER, "--box-size", 8, "--mc-episodes", 40, "--mc-max-steps", 400, "--threads", 2,
+        "--json", "--no-progress",
+    )  # fmt: skip
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.stdout)
+    assert out["env"] == "Walker2d" and out["magnitude"] == 700.0
+    assert out["samples_per_cell"] == analysis.ENV_DEFAULTS["Walker2d"].samples_per_cell
+    assert 18 <= out["section_period_steps"] <= 30 and out["seed_states"] >= 100
+    low, high = out["mfpt_monte_carlo_ci"]
+    assert out["mc_censored"] == 0 and 15 < low < out["mfpt_monte_carlo"] < high < 150

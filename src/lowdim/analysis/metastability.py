@@ -23,20 +23,29 @@ dimension ``D``: the trade the paper's low-dimensional policies are meant to imp
 ``-1/log(lambda2)`` is the start-independent (quasi-stationary) form; it is smaller where the
 undisturbed gait is safer than the states pushes lead to.
 
-What to expect. A coarse mesh *overestimates* the MFPT: every cell restarts from its first
-state, usually one near the undisturbed gait, so the deviations that add up to a fall are
-forgotten at each step. The shipped HalfCheetah identity policy (17 observations) under the
-default pushes: Monte Carlo 42.5 [37.0, 49.1] cycles. The mesh is erratic while the boxes are
-coarse (31 at d = 2.83 with 409 cells, 4,069 at d = 2 with 2,153), then comes down towards the
-band from above: 578 at d = 1.4 (5,128 cells, 5 s), 137 at d = 1 (44,287 cells, 39 s), while
-the cells grow about as d**-6: the curse of dimensionality that the paper's low-dimensional
-policies are meant to lift. A mesh whose MFPT is in the Monte Carlo band is the sign that the
-box size is small enough.
+What to expect. With one sample per cell a coarse mesh *overestimates* the MFPT: every cell
+restarts from its first state, usually one near the undisturbed gait, so the deviations that add
+up to a fall are forgotten at each step. Several samples per cell (Ulam's method,
+:mod:`lowdim.analysis.mesh`) remove most of that bias at a given box size; the rest goes with
+``d``. Measured on this project's 2-core machine (17 observations each, K = 8, default pushes;
+MFPT in section steps, cells in brackets)::
+
+    HalfCheetah, shipped identity       Monte Carlo 42.5 [37.0, 49.1]
+      1 sample per cell    d = 2: 4,069 (2,153)   d = 1.4: 578 (5,128)   d = 1: 137 (44,287)
+      16 samples per cell  d = 2.83: 95 (2,552)   d = 2: 62 (7,900; 74 s)
+    Walker2d, 100-epoch identity        Monte Carlo 41.8 [36.4, 48.2]
+      1 sample per cell    d = 2.83: 1,609 (52)   d = 2: 86 (457; 13 s)
+      8 samples per cell   d = 2.83: 240 (181)    d = 2: 53 (1,312; 151 s on one thread)
+
+Cells grow about as ``d**-6`` for HalfCheetah, the curse of dimensionality that the paper's
+low-dimensional policies are meant to lift; Walker2d's pushed states fill a smaller set (457
+cells against 2,153 at ``d = 2``). A mesh whose MFPT is in the Monte Carlo band is the sign that
+the box size is small enough.
 
 Typical use (the report's "cells and MFPT at one box size" table)::
 
     from lowdim.analysis import mesh_mfpt
-    cells, mfpt = mesh_mfpt(policy, "Hopper", box_size=1.0)
+    cells, mfpt = mesh_mfpt(policy, "Walker2d", box_size=2.0)
 """
 
 from __future__ import annotations
@@ -58,42 +67,49 @@ from lowdim.policy import LinearPolicy
 
 @dataclass(frozen=True)
 class EnvDefaults:
-    """Per task: the default box size (normalised units) and push magnitude (N), and why."""
+    """Per task: the default box size (normalised units), samples per cell and push magnitude
+    (N), and why."""
 
     box_size: float
+    samples_per_cell: int
     magnitude: float
     note: str
 
 
-# HalfCheetah: chosen by experiment with the shipped identity policy on this project's 2-core
-# machine (issue 11's closing note). 100 N for one control step (5 N s: 0.36 m/s to the whole
-# 14 kg body) fails it in about 40 gait cycles (Monte Carlo [37, 49]), so Monte Carlo takes
-# seconds; 30 N gives about 2,000 and 300 N about 25. Box size 1.4 (normalised units) is a
-# mesh of about 5,000 cells in under a minute; its MFPT is far from converged (module docstring).
-# Hopper, Walker2d: no policy with a gait was at hand (60 ARS epochs of Hopper learn to lean and
-# fall), so the magnitude gives the same 0.36 m/s kick to the whole body in one control step
-# (dt = 0.008 s): a starting point, to be calibrated with --magnitude.
+# Chosen by experiment on this project's 2-core machine (issue 11's closing notes), so that
+# Monte Carlo fails in about 40 section steps (seconds to measure) and the default mesh takes a
+# minute or two while coming within a factor of about 1.5 of it.
+# HalfCheetah (shipped identity policy): 100 N for one control step (5 N s: 0.36 m/s to the
+# whole 14 kg body); Monte Carlo 42.5 [37.0, 49.1] cycles. d = 2 with 16 samples per cell: 7,900
+# cells, MFPT 62 in 74 s (one sample per cell: 2,153 cells, 4,069; d = 1.4: 578).
+# Walker2d (`lowdim train --env Walker2d --epochs 100 --seed 0`): 700 N for one control step;
+# Monte Carlo 41.8 [36.4, 48.2] steps. d = 2 with 8 samples: 1,312 cells, MFPT 53 in 151 s on
+# one thread (one sample per cell: 457 cells, 86).
+# Hopper: no policy with a hopping gait was at hand (ARS runs of 60-300 epochs learn to stand
+# for the survival bonus), so its magnitude is Walker2d's scaled by mass: a starting point.
 ENV_DEFAULTS: dict[str, EnvDefaults] = {
     "HalfCheetah": EnvDefaults(
-        box_size=1.4,
+        box_size=2.0,
+        samples_per_cell=16,
         magnitude=100.0,
-        note="shipped identity policy: Monte Carlo MFPT about 40 gait cycles; about 5,000 cells",
+        note="shipped identity policy: Monte Carlo MFPT 42.5 gait cycles, mesh 62 (7,900 cells)",
     ),
     "Hopper": EnvDefaults(
-        box_size=1.4,
-        magnitude=700.0,
-        note="not calibrated: the same whole-body kick as HalfCheetah's default",
+        box_size=2.0,
+        samples_per_cell=8,
+        magnitude=470.0,
+        note="not calibrated: Walker2d's push scaled by mass (no hopping policy was at hand)",
     ),
     "Walker2d": EnvDefaults(
-        box_size=1.4,
-        magnitude=1000.0,
-        note="not calibrated: the same whole-body kick as HalfCheetah's default",
+        box_size=2.0,
+        samples_per_cell=8,
+        magnitude=700.0,
+        note="100-epoch identity policy: Monte Carlo MFPT 41.8 steps, mesh 53 (1,312 cells)",
     ),
 }
 
 DEFAULT_PUSHES = 8
 DEFAULT_MAX_CELLS = 20_000
-DEFAULT_SAMPLES_PER_CELL = 1
 DEFAULT_MC_EPISODES = 200
 DEFAULT_MC_MAX_STEPS = 2000
 
@@ -161,6 +177,7 @@ class PolicyMeshStudy:
                 f"{env_spec(options.env).obs_dim}"
             )
         self.policy, self.options = policy, options
+        self.defaults = ENV_DEFAULTS[env_spec(options.env).task]
         started = time.perf_counter()
         self.nominal: NominalRun = nominal_run(
             policy,
@@ -188,16 +205,20 @@ class PolicyMeshStudy:
         box_size: float,
         *,
         max_cells: int = DEFAULT_MAX_CELLS,
-        samples_per_cell: int = DEFAULT_SAMPLES_PER_CELL,
+        samples_per_cell: int | None = None,
         on_sweep: Callable[[int, int, int], None] | None = None,
     ) -> Mesh:
+        """The reachable mesh at ``box_size``; ``samples_per_cell`` ``None``: the task's
+        default (:data:`ENV_DEFAULTS`)."""
         return grow_mesh(
             self.map,
             self.nominal.states,
             self.nominal.features,
             check_box_size(box_size),
             max_cells=max_cells,
-            samples_per_cell=samples_per_cell,
+            samples_per_cell=self.defaults.samples_per_cell
+            if samples_per_cell is None
+            else samples_per_cell,
             on_sweep=on_sweep,
         )
 
@@ -226,15 +247,16 @@ def mesh_mfpt(
     pushes: int = DEFAULT_PUSHES,
     magnitude: float | None = None,
     max_cells: int = DEFAULT_MAX_CELLS,
-    samples_per_cell: int = DEFAULT_SAMPLES_PER_CELL,
+    samples_per_cell: int | None = None,
     seed: int = 0,
     threads: int | None = None,
 ) -> tuple[int, float]:
     """``(cells, mfpt_mesh)`` of ``policy`` on ``env`` at ``box_size`` (no Monte Carlo).
 
-    ``mfpt_mesh = -1 / log(lambda2)`` in section steps; ``magnitude`` ``None`` is the task's
-    default (:data:`ENV_DEFAULTS`). Raises ``ValueError`` for bad options or a policy that does
-    not keep a gait undisturbed. Same arguments, same answer (bit for bit on one machine).
+    ``mfpt_mesh = -1 / log(lambda2)`` in section steps; ``magnitude`` and ``samples_per_cell``
+    ``None`` are the task's defaults (:data:`ENV_DEFAULTS`). Raises ``ValueError`` for bad
+    options or a policy that does not keep a gait undisturbed. Same arguments, same answer (bit
+    for bit on one machine).
     """
     options = MeshOptions(env=env, pushes=pushes, magnitude=magnitude, seed=seed, threads=threads)
     study = PolicyMeshStudy(policy, options)
@@ -302,15 +324,16 @@ def analyze(
     box_size: float | None = None,
     *,
     max_cells: int = DEFAULT_MAX_CELLS,
-    samples_per_cell: int = DEFAULT_SAMPLES_PER_CELL,
+    samples_per_cell: int | None = None,
     mc_episodes: int = DEFAULT_MC_EPISODES,
     mc_max_steps: int = DEFAULT_MC_MAX_STEPS,
     curve_box_sizes: Sequence[float] = (),
     on_stage: Callable[[str], None] | None = None,
     on_sweep: Callable[[int, int, int], None] | None = None,
 ) -> MeshAnalysis:
-    """The whole analysis: mesh at ``box_size`` (default per task), Monte Carlo
-    (``mc_episodes`` 0: skipped), and meshes at ``curve_box_sizes`` for a plot."""
+    """The whole analysis: mesh at ``box_size`` (``None``, like ``samples_per_cell``: the task's
+    default), Monte Carlo (``mc_episodes`` 0: skipped), and meshes at ``curve_box_sizes`` for a
+    plot."""
     started = time.perf_counter()
     options = options.validated()
     d = check_box_size(
@@ -318,7 +341,8 @@ def analyze(
     )
     sizes = [check_box_size(x, "plot box size") for x in curve_box_sizes]
     _check_int(max_cells, "--max-cells", 1)
-    _check_int(samples_per_cell, "--samples-per-cell", 1)
+    if samples_per_cell is not None:
+        _check_int(samples_per_cell, "--samples-per-cell", 1)
     _check_int(mc_episodes, "--mc-episodes", 0)
     _check_int(mc_max_steps, "--mc-max-steps", 1)
     say = on_stage or (lambda _: None)

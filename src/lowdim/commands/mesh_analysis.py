@@ -38,11 +38,11 @@ def mesh_analysis(
     env: str | None = typer.Option(None, help="Environment [the one saved with the policy]."),
     box_size: float | None = typer.Option(
         None,
-        help="Box size d of the mesh, in policy-normalised units [1.4].",
+        help="Box size d of the mesh, in policy-normalised units [2].",
     ),
     pushes: int = typer.Option(8, help="K: push angles, one per sector of the circle [8]."),
     magnitude: float | None = typer.Option(
-        None, help="Push force on the torso in N [HalfCheetah 100, Hopper 700, Walker2d 1000]."
+        None, help="Push force on the torso in N [HalfCheetah 100, Hopper 470, Walker2d 700]."
     ),
     push_steps: int = typer.Option(
         1, help="Control steps each push is held, from the section crossing [1]."
@@ -50,10 +50,11 @@ def mesh_analysis(
     max_cells: int = typer.Option(
         20_000, help="Cap on mesh cells; a capped mesh's MFPT is a lower bound [20000]."
     ),
-    samples_per_cell: int = typer.Option(
-        1,
+    samples_per_cell: int | None = typer.Option(
+        None,
         help="States kept and expanded per cell; a cell's transitions average them (Ulam's "
-        "method), which shrinks a coarse mesh's bias at that many times the simulation [1].",
+        "method), which shrinks a coarse mesh's bias at up to that many times the simulation "
+        "[HalfCheetah 16, Hopper 8, Walker2d 8].",
     ),
     mc_episodes: int = typer.Option(
         200, help="Monte Carlo episodes, one batch; 0 skips Monte Carlo [200]."
@@ -92,7 +93,7 @@ def mesh_analysis(
         ).validated()
         for value, what, low in (
             (max_cells, "--max-cells", 1),
-            (samples_per_cell, "--samples-per-cell", 1),
+            (1 if samples_per_cell is None else samples_per_cell, "--samples-per-cell", 1),
             (mc_episodes, "--mc-episodes", 0),
             (mc_max_steps, "--mc-max-steps", 1),
         ):
