@@ -40,7 +40,11 @@ def plot_mfpt_curve(analysis: MeshAnalysis, path: Path) -> Path:
     top.set_yscale("log")
     top.set_ylabel("MFPT (section steps)")
     o = analysis.options
-    top.set_title(f"{o.env}: pushes of {o.magnitude:g} N, K = {o.pushes}")
+    m = analysis.mesh.samples_per_cell
+    top.set_title(
+        f"{o.env}: pushes of {o.magnitude:g} N, K = {o.pushes}; "
+        f"{m} sample{'s' if m > 1 else ''} per cell"
+    )
     top.legend(fontsize="small")
     bottom.plot(d, [m.cells for m in meshes], "o-", color="tab:green")
     bottom.set_xscale("log")
