@@ -93,12 +93,16 @@ def test_stored_numbers_are_mesh_mfpt_of_the_runs_policy(tiny):
             policy = load_policy(store.run_dir(out, "HalfCheetah", post, seed) / "policy.npz")
             if content["error"] is not None:
                 with pytest.raises(ValueError) as refused:
-                    mesh_mfpt(policy, "HalfCheetah", 1.4, pushes=2, max_cells=50)
+                    mesh_mfpt(
+                        policy, "HalfCheetah", 1.4, pushes=2, max_cells=50, samples_per_cell=1
+                    )
                 assert " ".join(str(refused.value).split()) == content["error"]
                 assert content["meshes"] == [] and content["monte_carlo"] is None
                 continue
             analysed += 1
-            cells, mfpt = mesh_mfpt(policy, "HalfCheetah", 1.4, pushes=2, max_cells=50)
+            cells, mfpt = mesh_mfpt(
+                policy, "HalfCheetah", 1.4, pushes=2, max_cells=50, samples_per_cell=1
+            )
             (mesh,) = content["meshes"]
             assert mesh["box_size"] == 1.4 and mesh["cells"] == cells
             assert mesh["mfpt_mesh"] == (mfpt if math.isfinite(mfpt) else None)
@@ -163,3 +167,19 @@ def _numbers(value):
     if isinstance(value, list):
         return [_numbers(v) for v in value]
     return value
+
+
+def test_table5_names_samples_per_cell_and_refuses_a_bad_one(tiny, tmp_path):
+    _, out, _ = tiny
+    copy = tmp_path / "store"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("report"))
+    for post in POSTS:
+        for seed in SEEDS:
+            path = store.mesh_analysis_path(copy, "HalfCheetah", post, seed)
+            content = json.loads(path.read_text())
+            content["samples_per_cell"] = "many" if (post, seed) == ("lower-mesh", 1) else 4
+            path.write_text(json.dumps(content))
+    result = build_report(copy, render=False)
+    index = (copy / "report" / "index.md").read_text()
+    assert "averaged over up to 4 states in it" in index
+    assert any("seed1.json left out: samples_per_cell" in n for n in result.notes), result.notes

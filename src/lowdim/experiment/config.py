@@ -52,7 +52,8 @@ paper's size), so a config names only what it changes. The schema::
     pushes = 8                     # K push directions (the disturbance set of the mesh)
     magnitude = 100.0              # push force (N); leave it out for the task's default
     max_cells = 20000              # mesh cap: a capped mesh's MFPT is a lower bound
-    samples_per_cell = 1           # states expanded per cell (Ulam averaging; cost x this)
+    samples_per_cell = 1           # states expanded per cell (Ulam averaging, cost x this);
+                                   # 1 is the classic mesh (mesh-analysis's own defaults: 8-16)
     monte_carlo = true             # also the Monte Carlo MFPT (and its interval) of each policy
     mc_episodes = 200
     mc_max_steps = 2000

@@ -346,6 +346,7 @@ class MeshAnalysisRow:
     pushes: int
     magnitude: float | None
     error: str | None
+    samples_per_cell: int = 1  # absent from files written before it existed
 
 
 def read_mesh_analyses(store: Store) -> list[MeshAnalysisRow] | None:
@@ -387,6 +388,9 @@ def _mesh_analysis_rows(content: dict, env: str, post: str, seed: int) -> list[M
     if isinstance(pushes, bool) or not isinstance(pushes, int) or pushes < 1:
         raise ValueError(f"pushes is {str(pushes)[:40]!r}, not an integer >= 1")
     magnitude = number(content.get("magnitude"), "magnitude", none_is=None)
+    samples = content.get("samples_per_cell", 1)
+    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
+        raise ValueError(f"samples_per_cell is {str(samples)[:40]!r}, not an integer >= 1")
     error = content.get("error")
     if error is not None:
         if not isinstance(error, str):
@@ -420,7 +424,7 @@ def _mesh_analysis_rows(content: dict, env: str, post: str, seed: int) -> list[M
         out.append(
             MeshAnalysisRow(
                 env, post, seed, box, cells, mfpt, capped, mc_mean, mc_low, mc_high, pushes,
-                magnitude, None,
+                magnitude, None, samples,
             )
         )  # fmt: skip
     return out

@@ -471,6 +471,7 @@ TABLE5_COLUMNS = [
     "baseline",
     "pushes",
     "magnitude",
+    "samples_per_cell",
     "n_seeds",
     "seeds",
     "cells_mean",
@@ -574,6 +575,7 @@ def table5(store: Store) -> Table | None:
                         "baseline": base,
                         "pushes": first.pushes,
                         "magnitude": first.magnitude,
+                        "samples_per_cell": first.samples_per_cell,
                         "n_seeds": len(group),
                         "seeds": " ".join(str(r.seed) for r in group),
                         "cells_mean": float(np.mean(cells)) if cells else None,
@@ -615,15 +617,17 @@ def _table5_markdown(title: str, frame: pd.DataFrame, notes: list[str]) -> str:
         return "\n".join([*lines, "No policy could be analysed:", "", *[f"- {n}" for n in notes]])
     first = frame.iloc[0]
     magnitude = "" if _missing(first["magnitude"]) else f" of {float(first['magnitude']):g} N"
+    m = int(first["samples_per_cell"])
+    samples = "" if m == 1 else f", each cell's transitions averaged over up to {m} states in it"
     lines.append(
         "From `mesh_analysis/` (`lowdim reproduce`'s optional stage; `lowdim.analysis`): each "
         "policy's reachable mesh of its Poincare section under "
         f"{int(first['pushes'])} pushes{magnitude}, with failure absorbing. *Cells*: the mesh "
-        "at the box size (normalised units); *mesh MFPT*: -1/log(lambda2) in section steps; "
-        "*Monte Carlo*: the same pushed map run without the mesh, with its exact 95% interval. "
-        "≥: the mesh hit max_cells (its MFPT is a lower bound and its cells the cap). Fewer "
-        "cells at the same box size is the low-dimensional policy's promise; a mesh MFPT far "
-        "above Monte Carlo says the boxes are still too coarse."
+        f"at the box size (normalised units){samples}; *mesh MFPT*: -1/log(lambda2) in section "
+        "steps; *Monte Carlo*: the same pushed map run without the mesh, with its exact 95% "
+        "interval. ≥: the mesh hit max_cells (its MFPT is a lower bound and its cells the "
+        "cap). Fewer cells at the same box size is the low-dimensional policy's promise; a mesh "
+        "MFPT far above Monte Carlo says the boxes are still too coarse."
     )
     lines.append("")
     head = [
