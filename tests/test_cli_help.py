@@ -62,3 +62,12 @@ def test_version_prints_the_installed_version():
     result = runner.invoke(app, ["--version"])
     assert result.exit_code == 0
     assert result.output.strip() == f"lowdim {version('lowdim')}"
+
+
+def test_tables_print_lists_and_brackets_as_they_are(capsys):
+    # Rich read "[12.07, 25.54]" as markup and printed an empty cell (mesh-analysis's interval)
+    from lowdim.commands._common import emit
+
+    emit({"mfpt_monte_carlo_ci": [12.0719, 25.5424], "folder": "[bold]runs[/bold]"}, False)
+    out = capsys.readouterr().out
+    assert "[12.0719, 25.5424]" in out and "[bold]runs[/bold]" in out

@@ -226,6 +226,9 @@ def test_short_real_run_on_the_shipped_cheetah(tmp_path):
         assert isinstance(out[key], int | float) and math.isfinite(out[key]) and out[key] > 0, key
     low, high = out["mfpt_monte_carlo_ci"]
     assert 0 < low <= out["mfpt_monte_carlo"] <= high < math.inf
+    inside = low <= out["mfpt_mesh"] <= high
+    assert out["mesh_in_monte_carlo_interval"] is inside
+    assert ("is above the Monte Carlo interval" in r.stderr or "is below" in r.stderr) != inside
     assert 0 < out["lambda2"] < 1 and out["mesh_complete"] is True
     assert out["box_size"] == 4.0 and out["magnitude"] == 300.0 and out["pushes"] == 8
     assert out["samples_per_cell"] == 2 and out["cells"] < out["samples"] <= 2 * out["cells"]

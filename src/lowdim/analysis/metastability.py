@@ -275,6 +275,13 @@ class MeshAnalysis:
     curve: list[Mesh] = field(default_factory=list)  # meshes at the plot's box sizes
     wall_s: float = 0.0
 
+    def agreement(self) -> bool | None:
+        """Whether the mesh MFPT lies in the Monte Carlo interval (None without Monte Carlo)."""
+        if self.monte_carlo is None:
+            return None
+        low, high = self.monte_carlo.interval
+        return bool(low <= self.mesh.summary.mfpt_eigen <= high)
+
     def summary(self) -> dict[str, Any]:
         """The ``--json`` object (keys ``cells``, ``mfpt_mesh``, ``mfpt_monte_carlo``, ...)."""
         s, mesh, mc = self.mesh.summary, self.mesh, self.monte_carlo
@@ -299,6 +306,7 @@ class MeshAnalysis:
             "mesh_wall_s": mesh.wall_s,
             "mfpt_monte_carlo": None if mc is None else mc.mean,
             "mfpt_monte_carlo_ci": None if mc is None else list(mc.interval),
+            "mesh_in_monte_carlo_interval": self.agreement(),
             "mc_episodes": 0 if mc is None else mc.episodes,
             "mc_censored": 0 if mc is None else mc.censored,
             "mc_max_steps": None if mc is None else mc.max_steps,

@@ -19,6 +19,7 @@ from typing import Any, NoReturn
 import typer
 from rich.console import Console
 from rich.table import Table
+from rich.text import Text
 
 app = typer.Typer(
     name="lowdim",
@@ -145,7 +146,11 @@ def emit(result: Mapping[str, Any], as_json: bool, title: str | None = None) -> 
             text = f"{value:.6g}"
         elif isinstance(value, list | tuple) and len(value) > 8:
             text = f"[{len(value)} values]"
+        elif isinstance(value, list | tuple):
+            text = "[" + ", ".join(f"{v:.6g}" if isinstance(v, float) else str(v) for v in value)
+            text += "]"
         else:
             text = str(value)
-        table.add_row(str(key), text)
+        # Text, not markup: "[12.1, 25.5]" or a path with brackets must print as it is
+        table.add_row(Text(str(key)), Text(text))
     stdout.print(table)

@@ -151,7 +151,18 @@ def mesh_analysis(
         stderr.print(
             f"lowdim: note: the mesh reached --max-cells {max_cells}; "
             f"{result.mesh.outside} transitions left it and count as failures, so mfpt_mesh is "
-            "a lower bound (raise --max-cells or --box-size)"
+            "a lower bound (raise --max-cells or --box-size)",
+            soft_wrap=True,
+        )
+    if result.agreement() is False and result.mesh.complete:
+        low, high = result.monte_carlo.interval  # type: ignore[union-attr]
+        side = "above" if result.mesh.summary.mfpt_eigen > high else "below"
+        stderr.print(
+            f"lowdim: note: the mesh MFPT {result.mesh.summary.mfpt_eigen:.4g} is {side} the Monte "
+            f"Carlo interval [{low:.4g}, {high:.4g}]: the boxes are too coarse for this gait "
+            "(a smaller --box-size or more --samples-per-cell brings it closer)",
+            soft_wrap=True,
+            markup=False,
         )
     if not as_json:
         summary.pop("curve", None)
