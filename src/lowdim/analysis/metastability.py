@@ -36,6 +36,7 @@ MFPT in section steps, cells in brackets)::
     Walker2d, 100-epoch identity        Monte Carlo 41.8 [36.4, 48.2]
       1 sample per cell    d = 2.83: 1,609 (52)   d = 2: 86 (457; 13 s)
       8 samples per cell   d = 2.83: 240 (181)    d = 2: 53 (1,312; 151 s on one thread)
+                           d = 1.4: 48.2 (7,049), inside the Monte Carlo interval
 
 Cells grow about as ``d**-6`` for HalfCheetah, the curse of dimensionality that the paper's
 low-dimensional policies are meant to lift; Walker2d's pushed states fill a smaller set (457
