@@ -130,6 +130,15 @@ def test_a_chain_that_never_fails_has_lambda2_exactly_one(seed):
     assert fails.lambda2 < 1 and math.isfinite(fails.mfpt_eigen)
 
 
+def test_a_stored_zero_is_no_transition():
+    # cell 0 only fails; cell 1 loops on itself and holds a stored zero towards cell 0
+    Q = sp.csr_matrix((np.array([0.0, 1.0]), (np.array([1, 1]), np.array([0, 1]))), shape=(2, 2))
+    assert Q.nnz == 2
+    assert list(cells_that_can_fail(Q)) == [True, False]
+    summary = summarize_chain(Q, np.array([1.0, 0.0]))
+    assert summary.mfpt_linear == 1.0 and summary.lambda2 == 1.0
+
+
 def test_transient_block_refuses_bad_transitions():
     with pytest.raises(ValueError, match="sums to"):
         transient_block(1, np.array([0, 0]), np.array([0, 0]), np.array([0.6, 0.6]))

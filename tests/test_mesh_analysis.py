@@ -248,6 +248,30 @@ def test_mesh_mfpt_api_is_repeatable_and_thread_independent():
         analysis.mesh_mfpt(policy, "HalfCheetah", 1.0, pushes=0)
 
 
+@pytest.mark.parametrize(
+    "kwargs,fragment",
+    [
+        ({"box_size": 0.0}, "--box-size"),
+        ({"max_cells": 0}, "--max-cells"),
+        ({"samples_per_cell": 0}, "--samples-per-cell"),
+        ({"samples_per_cell": True}, "--samples-per-cell"),
+        ({"samples_per_cell": 2.0}, "--samples-per-cell"),
+    ],
+)
+def test_mesh_mfpt_refuses_bad_settings_before_simulating(no_simulation, kwargs, fragment):
+    policy = load_policy(CHEETAH, env="HalfCheetah")
+    with pytest.raises(ValueError, match=fragment):
+        analysis.mesh_mfpt(policy, "HalfCheetah", **{"box_size": 2.0, **kwargs})
+
+
+def test_numpy_integers_are_integers():
+    mesh = grow_mesh(
+        NoisyLinearMap(), np.zeros((1, 1)), np.zeros((1, 1)), 0.1,
+        max_cells=np.int64(100), samples_per_cell=np.int64(2),
+    )  # fmt: skip
+    assert mesh.samples_per_cell == 2 and type(mesh.samples_per_cell) is int
+
+
 def test_shipped_walker_keeps_its_gait_and_the_defaults_fail_it_in_tens_of_steps():
     # lowdim train --env Walker2d --epochs 100 --seed 0: it walks (apex every ~24 steps) and
     # the default push (700 N) fells it in about 40 steps: Monte Carlo is quick to measure.

@@ -178,8 +178,22 @@ def test_table5_names_samples_per_cell_and_refuses_a_bad_one(tiny, tmp_path):
             path = store.mesh_analysis_path(copy, "HalfCheetah", post, seed)
             content = json.loads(path.read_text())
             content["samples_per_cell"] = "many" if (post, seed) == ("lower-mesh", 1) else 4
+            if (post, seed) == ("identity", 1):  # a store resumed after a default changed
+                content["magnitude"] = 70.0
             path.write_text(json.dumps(content))
     result = build_report(copy, render=False)
     index = (copy / "report" / "index.md").read_text()
     assert "averaged over up to 4 states in it" in index
     assert any("seed1.json left out: samples_per_cell" in n for n in result.notes), result.notes
+    assert "HalfCheetah: the files mix push magnitudes (N) (70, 100)" in index
+
+
+def test_a_refused_policy_keeps_its_samples_per_cell():
+    from lowdim.report.reader import _mesh_analysis_rows
+
+    content = {
+        "env": "Walker2d", "post": "identity", "seed": 0, "pushes": 8, "magnitude": 700.0,
+        "samples_per_cell": 8, "error": "falls", "meshes": [], "monte_carlo": None,
+    }  # fmt: skip
+    (row,) = _mesh_analysis_rows(content, "Walker2d", "identity", 0)
+    assert row.error == "falls" and row.samples_per_cell == 8

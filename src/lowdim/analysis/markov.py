@@ -151,6 +151,7 @@ def absorption_times(Q: sp.spmatrix | np.ndarray) -> np.ndarray:
     solved exactly there, where ``I - Q`` is non-singular.
     """
     Q = sp.csr_matrix(Q, dtype=np.float64)
+    Q.eliminate_zeros()  # a stored zero is no edge
     n = Q.shape[0]
     backwards = Q.T.tocsr()
     doomed_to_live = _reaching(backwards, np.flatnonzero(~cells_that_can_fail(Q)))
@@ -167,6 +168,7 @@ def cells_that_can_fail(Q: sp.spmatrix | np.ndarray) -> np.ndarray:
     """``(n,)`` bool: the cells with a path to failure. The others form a closed set that never
     fails, so ``Q`` has the eigenvalue 1 exactly when one of them exists."""
     Q = sp.csr_matrix(Q, dtype=np.float64)
+    Q.eliminate_zeros()  # a stored zero is no edge
     leak = 1.0 - np.asarray(Q.sum(axis=1)).ravel()
     # reverse graph: BFS from a set along it finds every cell that can reach the set
     return _reaching(Q.T.tocsr(), np.flatnonzero(leak > 1e-12))

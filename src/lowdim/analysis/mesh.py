@@ -45,6 +45,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from numbers import Integral
 from typing import Protocol
 
 import numpy as np
@@ -137,9 +138,7 @@ class Mesh:
         return self.sample_features[self._first_samples()]
 
     def _first_samples(self) -> np.ndarray:
-        first = np.full(self.cells, -1, dtype=np.int64)
-        first[self.sample_cell[::-1]] = np.arange(self.samples)[::-1]
-        return first
+        return np.unique(self.sample_cell, return_index=True)[1]  # every cell has a sample
 
     @property
     def outside(self) -> int:
@@ -187,11 +186,12 @@ def grow_mesh(
     seed_features = np.atleast_2d(np.asarray(seed_features, dtype=np.float64))
     if len(seed_states) == 0 or len(seed_states) != len(seed_features):
         raise ValueError("give at least one seed, with one feature row per seed state")
-    if isinstance(max_cells, bool) or not isinstance(max_cells, int) or max_cells < 1:
+    if isinstance(max_cells, bool) or not isinstance(max_cells, Integral) or max_cells < 1:
         raise ValueError(f"max_cells must be a positive integer, got {max_cells!r}")
     m = samples_per_cell
-    if isinstance(m, bool) or not isinstance(m, int) or m < 1:
+    if isinstance(m, bool) or not isinstance(m, Integral) or m < 1:
         raise ValueError(f"samples_per_cell must be a positive integer, got {m!r}")
+    max_cells, m = int(max_cells), int(m)
     k = int(step.n_disturbances)
     if k < 1:
         raise ValueError(f"the step map needs at least one disturbance, got {k}")

@@ -43,10 +43,11 @@ low-dimensional policies are meant to lift; Walker2d's pushed states fill a smal
 cells against 2,153 at ``d = 2``). A mesh whose MFPT is in the Monte Carlo band is the sign that
 the box size is small enough.
 
-Typical use (the report's "cells and MFPT at one box size" table)::
+Typical use (the numbers of the report's Table 5, which passes the config's settings; left
+out, ``magnitude`` and ``samples_per_cell`` are the task's defaults)::
 
     from lowdim.analysis import mesh_mfpt
-    cells, mfpt = mesh_mfpt(policy, "Walker2d", box_size=2.0)
+    cells, mfpt = mesh_mfpt(policy, "Walker2d", box_size=1.4, samples_per_cell=1)
 """
 
 from __future__ import annotations
@@ -150,6 +151,13 @@ class MeshOptions:
 def _check_int(value: Any, what: str, low: int) -> None:
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
         raise ValueError(f"{what} must be an integer >= {low}, got {value!r}")
+
+
+def _check_mesh_settings(box_size: Any, max_cells: Any, samples_per_cell: Any) -> float:
+    _check_int(max_cells, "--max-cells", 1)
+    if samples_per_cell is not None:
+        _check_int(samples_per_cell, "--samples-per-cell", 1)
+    return check_box_size(box_size)
 
 
 def check_box_size(box_size: Any, what: str = "--box-size") -> float:
@@ -260,6 +268,7 @@ def mesh_mfpt(
     for bit on one machine).
     """
     options = MeshOptions(env=env, pushes=pushes, magnitude=magnitude, seed=seed, threads=threads)
+    box_size = _check_mesh_settings(box_size, max_cells, samples_per_cell)  # before simulating
     study = PolicyMeshStudy(policy, options)
     mesh = study.mesh(box_size, max_cells=max_cells, samples_per_cell=samples_per_cell)
     return mesh.cells, mesh.summary.mfpt_eigen
@@ -349,9 +358,7 @@ def analyze(
         ENV_DEFAULTS[env_spec(options.env).task].box_size if box_size is None else box_size
     )
     sizes = [check_box_size(x, "plot box size") for x in curve_box_sizes]
-    _check_int(max_cells, "--max-cells", 1)
-    if samples_per_cell is not None:
-        _check_int(samples_per_cell, "--samples-per-cell", 1)
+    _check_mesh_settings(d, max_cells, samples_per_cell)
     _check_int(mc_episodes, "--mc-episodes", 0)
     _check_int(mc_max_steps, "--mc-max-steps", 1)
     say = on_stage or (lambda _: None)

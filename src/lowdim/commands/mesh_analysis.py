@@ -13,6 +13,7 @@ import math
 from pathlib import Path
 
 import typer
+from rich.markup import escape
 
 from lowdim.commands._common import app, emit, exit_on_signals, fail, stderr
 
@@ -160,10 +161,11 @@ def mesh_analysis(
         stderr.print(
             f"lowdim: note: the mesh MFPT {result.mesh.summary.mfpt_eigen:.4g} is {side} the Monte "
             f"Carlo interval [{low:.4g}, {high:.4g}]: the boxes are too coarse for this gait "
-            "(a smaller --box-size or more --samples-per-cell brings it closer)",
+            "(a smaller --box-size or more --samples-per-cell usually brings it closer; a 95% "
+            "interval also misses 1 time in 20)",
             soft_wrap=True,
             markup=False,
         )
     if not as_json:
         summary.pop("curve", None)
-    emit(summary, as_json, title=f"lowdim mesh-analysis {policy}")
+    emit(summary, as_json, title=f"lowdim mesh-analysis {escape(str(policy))}")

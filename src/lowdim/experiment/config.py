@@ -46,9 +46,10 @@ paper's size), so a config names only what it changes. The schema::
     paper_levels = true            # also measure at the paper's Table 4 levels
     max_probes = 12                # the search stops after this many levels
 
-    [mesh_analysis]                # beyond the paper (issue 11): lowdim.analysis.mesh_mfpt of
-    enabled = false                # each baseline (identity; Hopper: madogram) and lower-mesh
-    box_sizes = [1.4]              # policy: reachable-mesh cells and MFPT at each box size
+    [mesh_analysis]                # beyond the paper (issue 11): lowdim.analysis.mesh_mfpt
+    enabled = false                # (these settings, not its defaults) of each baseline
+    box_sizes = [1.4]              # (identity; Hopper: madogram) and lower-mesh policy:
+                                   # reachable-mesh cells and MFPT at each box size
     pushes = 8                     # K push directions (the disturbance set of the mesh)
     magnitude = 100.0              # push force (N); leave it out for the task's default
     max_cells = 20000              # mesh cap: a capped mesh's MFPT is a lower bound

@@ -19,7 +19,8 @@ stages, as the paper ran them (Section 3.4), and an optional fourth beyond the p
 4. **mesh analysis** (:class:`MeshAnalysisTask`, only with ``mesh_analysis.enabled``; one per
    env x seed x post in {baseline (identity; Hopper: madogram), lower-mesh} that ``posts``
    lists): the reachable mesh of the policy under pushes, its cells and MFPT at each of
-   ``mesh_analysis.box_sizes`` (:func:`lowdim.analysis.mesh_mfpt`'s numbers), and a Monte Carlo
+   ``mesh_analysis.box_sizes`` (:func:`lowdim.analysis.mesh_mfpt`'s numbers with the config's
+   ``samples_per_cell``, 1 unless given), and a Monte Carlo
    MFPT of the same pushed map. It depends on its training run.
 
 A task is done when its output is in the store (:mod:`lowdim.experiment.store`); how tasks are

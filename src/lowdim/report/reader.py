@@ -398,9 +398,10 @@ def _mesh_analysis_rows(content: dict, env: str, post: str, seed: int) -> list[M
         text = " ".join(error.split()).replace("|", "/").replace("`", "'")[:200]
         return [
             MeshAnalysisRow(
-                env, post, seed, None, None, None, False, None, None, None, pushes, magnitude, text
+                env, post, seed, None, None, None, False, None, None, None, pushes, magnitude,
+                text, samples,
             )
-        ]
+        ]  # fmt: skip
     mc = content.get("monte_carlo")
     mc_mean = mc_low = mc_high = None
     if mc is not None:

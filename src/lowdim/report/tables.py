@@ -544,6 +544,13 @@ def table5(store: Store) -> Table | None:
         if not posts:
             continue
         base = baseline_post(env, posts)
+        for what, values in (
+            ("push magnitudes (N)", {r.magnitude for r in mine}),
+            ("samples per cell", {r.samples_per_cell for r in mine}),
+        ):
+            if len(values) > 1:  # e.g. a store resumed after a default changed
+                shown = ", ".join(f"{v:g}" for v in sorted(v for v in values if v is not None))
+                notes.append(f"{env}: the files mix {what} ({shown}); the rows pool them")
         errors = {p: [r for r in mine if r.post == p and r.error is not None] for p in posts}
         boxes = sorted({r.box_size for r in mine if r.box_size is not None})
         for box in boxes:
