@@ -129,6 +129,8 @@ BAD = [
     ("[mesh_analysis]\nbox_sizes = []", "mesh_analysis.box_sizes"),
     ("[mesh_analysis]\nmax_cells = 0", "mesh_analysis.max_cells"),
     ("[mesh_analysis]\nsamples_per_cell = 0", "mesh_analysis.samples_per_cell"),
+    ('[mesh_analysis]\nsection = "apex"', "mesh_analysis.section"),
+    ("[mesh_analysis]\nsection_steps = 0", "mesh_analysis.section_steps"),
     (
         'posts = ["variogram"]\n[robustness]\ndisturbances = []\n[mesh_analysis]\nenabled = true',
         "mesh_analysis.enabled",
@@ -224,7 +226,7 @@ def test_config_file_errors_name_the_file(tmp_path):
         load_config(bad)
 
 
-def test_samples_per_cell_is_recorded_only_when_not_one():
+def test_new_mesh_settings_are_recorded_only_when_not_their_defaults():
     # stores made before the key existed keep matching their config (samples_per_cell = 1)
     base = parse_config(TINY + "[mesh_analysis]\nmax_cells = 50\n")
     assert "samples_per_cell" not in base.to_dict()["mesh_analysis"]
@@ -232,3 +234,7 @@ def test_samples_per_cell_is_recorded_only_when_not_one():
     assert four.mesh_analysis.samples_per_cell == 4
     assert four.to_dict()["mesh_analysis"]["samples_per_cell"] == 4
     assert parse_config(four.to_toml()) == four and four != base
+    timed = parse_config(TINY + '[mesh_analysis]\nsection = "time"\nsection_steps = 24\n')
+    assert (timed.mesh_analysis.section, timed.mesh_analysis.section_steps) == ("time", 24)
+    assert parse_config(timed.to_toml()) == timed
+    assert "section" not in base.to_dict()["mesh_analysis"]

@@ -188,6 +188,10 @@ def no_simulation(monkeypatch):
         (["--threads", "0"], "--threads"),
         (["--env", "Ant"], "unknown environment"),
         (["--env", "Hopper"], "made for HalfCheetah"),
+        (["--section", "apex"], "--section"),
+        (["--section", "time", "--section-steps", "0"], "--section-steps"),
+        (["--section", "time", "--section-steps", "401"], "at most 400"),
+        (["--section", "time", "--section-steps", "5", "--push-steps", "6"], "--push-steps"),
         (["--plot", "figure.txt"], ".png"),
         (["--plot", "/no/such/folder/f.png"], "existing folder"),
         (["--plot", "f.png", "--plot-sizes", "1,x"], "--plot-sizes"),
@@ -286,3 +290,38 @@ def test_shipped_walker_keeps_its_gait_and_the_defaults_fail_it_in_tens_of_steps
     assert 18 <= out["section_period_steps"] <= 30 and out["seed_states"] >= 100
     low, high = out["mfpt_monte_carlo_ci"]
     assert out["mc_censored"] == 0 and 15 < low < out["mfpt_monte_carlo"] < high < 150
+
+
+@pytest.mark.parametrize(("env", "every"), [("HalfCheetah", 5), ("Walker2d", 24)])
+def test_time_section_is_the_closed_loop_sampled_every_k_steps(env, every):
+    # the states are the undisturbed run every k control steps after the transient, and the
+    # unpushed map takes each to the next (restarted from qpos, qvel: equal to rounding)
+    from lowdim.analysis.section import PushedSectionMap, nominal_run, push_angles, time_section
+
+    policy = load_policy(shipped_policy(env, 0))
+    nominal = nominal_run(policy, env, seed=0, rule=time_section(env, every))
+    per_episode = (1000 - 200) // every + 1
+    assert nominal.states.shape == (4 * per_episode, 18) and nominal.period == every
+    step = PushedSectionMap(
+        policy, env, nominal.rule, push_angles(2, np.random.default_rng(0)), 0.0, period=every
+    )
+    first = np.arange(per_episode - 1)  # episode 0, each state but its last
+    out = step(nominal.states[first], np.zeros(len(first), dtype=np.int64))
+    assert not out.failed.any()
+    np.testing.assert_allclose(out.states, nominal.states[first + 1], rtol=0, atol=1e-9)
+    assert step.env_steps == every * len(first)  # exactly k control steps per section step
+
+
+def test_a_policy_without_a_gait_is_pointed_to_the_time_section(tmp_path):
+    # a HalfCheetah policy that holds still never crosses its thigh section
+    still = LinearPolicy.zeros(17, 6, env="HalfCheetah").save(tmp_path / "still.npz")
+    r = run(still, "--no-progress", "--mc-episodes", "0")
+    assert_one_line_error(r, "--section time", code=1)
+    r = run(
+        still, "--section", "time", "--section-steps", 10, "--box-size", 4,
+        "--mc-episodes", 10, "--mc-max-steps", 50, "--json", "--no-progress",
+    )  # fmt: skip
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.stdout)
+    assert out["section"] == "time: every 10 control steps" and out["section_period_steps"] == 10
+    assert out["cells"] >= 1 and out["mc_episodes"] == 10

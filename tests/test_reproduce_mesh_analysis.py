@@ -197,3 +197,23 @@ def test_a_refused_policy_keeps_its_samples_per_cell():
     }  # fmt: skip
     (row,) = _mesh_analysis_rows(content, "Walker2d", "identity", 0)
     assert row.error == "falls" and row.samples_per_cell == 8
+
+
+def test_the_stage_meshes_on_a_time_section_when_asked(tiny, tmp_path):
+    # the measured file equals mesh_mfpt with section="time" on the run's policy
+    from lowdim.experiment.config import parse_config
+    from lowdim.experiment.grid import MeshAnalysisTask
+
+    config_path, out, _ = tiny
+    timed = '[mesh_analysis]\nsection = "time"\nsection_steps = 10\n'
+    text = config_path.read_text().replace("[mesh_analysis]\n", timed)
+    config = parse_config(text)
+    measured = MeshAnalysisTask("HalfCheetah", "identity", 0).measure(config, out)["result"]
+    assert measured["section"] == "time 10" and measured["error"] is None
+    policy = load_policy(store.run_dir(out, "HalfCheetah", "identity", 0) / "policy.npz")
+    cells, mfpt = mesh_mfpt(
+        policy, "HalfCheetah", 1.4, pushes=2, max_cells=50, samples_per_cell=1,
+        section="time", section_steps=10,
+    )  # fmt: skip
+    assert measured["meshes"][0]["cells"] == cells
+    assert measured["meshes"][0]["mfpt_mesh"] == (mfpt if math.isfinite(mfpt) else None)

@@ -62,7 +62,14 @@ import numpy as np
 
 from lowdim.analysis.mesh import Mesh, grow_mesh
 from lowdim.analysis.montecarlo import MonteCarlo, monte_carlo
-from lowdim.analysis.section import NominalRun, PushedSectionMap, nominal_run, push_angles
+from lowdim.analysis.section import (
+    NOMINAL_TRANSIENT,
+    NominalRun,
+    PushedSectionMap,
+    nominal_run,
+    push_angles,
+    time_section,
+)
 from lowdim.envs import canonical_env_name, env_spec
 from lowdim.policy import LinearPolicy
 
@@ -114,6 +121,8 @@ DEFAULT_PUSHES = 8
 DEFAULT_MAX_CELLS = 20_000
 DEFAULT_MC_EPISODES = 200
 DEFAULT_MC_MAX_STEPS = 2000
+SECTION_KINDS = ("gait", "time")
+DEFAULT_SECTION_STEPS = 20
 
 
 @dataclass(frozen=True)
@@ -128,6 +137,8 @@ class MeshOptions:
     threads: int | None = None
     nominal_episodes: int = 4
     nominal_steps: int = 1000
+    section: str = "gait"  # the task's Poincare section, or "time": every section_steps steps
+    section_steps: int = DEFAULT_SECTION_STEPS  # used by section "time" only
 
     def validated(self) -> MeshOptions:
         """A copy with the environment's canonical name and magnitude; ``ValueError`` naming
@@ -145,6 +156,17 @@ class MeshOptions:
         _check_int(self.nominal_steps, "nominal_steps", 300)
         if self.threads is not None:
             _check_int(self.threads, "--threads", 1)
+        if self.section not in SECTION_KINDS:
+            raise ValueError(f"--section must be gait or time, got {self.section!r}")
+        _check_int(self.section_steps, "--section-steps", 1)
+        room = (self.nominal_steps - NOMINAL_TRANSIENT) // 2  # 3 section states per episode
+        if self.section == "time" and self.section_steps > room:
+            raise ValueError(f"--section-steps must be at most {room}, got {self.section_steps}")
+        if self.section == "time" and self.push_steps > self.section_steps:
+            raise ValueError(
+                f"--push-steps {self.push_steps} is longer than the section step "
+                f"(--section-steps {self.section_steps}); a push is released within its step"
+            )
         return MeshOptions(**{**self.__dict__, "env": env, "magnitude": magnitude})
 
 
@@ -186,7 +208,8 @@ class PolicyMeshStudy:
                 f"{env_spec(options.env).obs_dim}"
             )
         self.policy, self.options = policy, options
-        self.defaults = ENV_DEFAULTS[env_spec(options.env).task]
+        self.task = env_spec(options.env).task
+        self.defaults = ENV_DEFAULTS[self.task]
         started = time.perf_counter()
         self.nominal: NominalRun = nominal_run(
             policy,
@@ -195,6 +218,9 @@ class PolicyMeshStudy:
             episodes=options.nominal_episodes,
             steps=options.nominal_steps,
             nthread=options.threads,
+            rule=time_section(self.task, options.section_steps)
+            if options.section == "time"
+            else None,
         )
         self.angles = push_angles(options.pushes, np.random.default_rng([options.seed, 1]))
         self.map = PushedSectionMap(
@@ -259,6 +285,8 @@ def mesh_mfpt(
     samples_per_cell: int | None = None,
     seed: int = 0,
     threads: int | None = None,
+    section: str = "gait",
+    section_steps: int = DEFAULT_SECTION_STEPS,
 ) -> tuple[int, float]:
     """``(cells, mfpt_mesh)`` of ``policy`` on ``env`` at ``box_size`` (no Monte Carlo).
 
@@ -267,7 +295,15 @@ def mesh_mfpt(
     options or a policy that does not keep a gait undisturbed. Same arguments, same answer (bit
     for bit on one machine).
     """
-    options = MeshOptions(env=env, pushes=pushes, magnitude=magnitude, seed=seed, threads=threads)
+    options = MeshOptions(
+        env=env,
+        pushes=pushes,
+        magnitude=magnitude,
+        seed=seed,
+        threads=threads,
+        section=section,
+        section_steps=section_steps,
+    ).validated()
     box_size = _check_mesh_settings(box_size, max_cells, samples_per_cell)  # before simulating
     study = PolicyMeshStudy(policy, options)
     mesh = study.mesh(box_size, max_cells=max_cells, samples_per_cell=samples_per_cell)

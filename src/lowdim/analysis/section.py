@@ -20,6 +20,11 @@ loop sampled there):
 Every rule also waits half the undisturbed run's median period before it may fire again, so a
 push that jiggles the signal across its level does not make a crossing of its own.
 
+A *time section* (:func:`time_section`, ``--section time``) instead samples the closed loop every
+``steps`` control steps: a stroboscopic map that any policy has, including one that stands
+still, which has no hop or stride to section (a lower-mesh policy may end up there). Its MFPT is
+in units of ``steps`` control steps.
+
 The disturbance (the push model of :mod:`lowdim.envs.disturbances`): at the start of each
 section step the torso is pushed with a force of ``magnitude`` newtons at an angle in the x-z
 plane, held for ``push_steps`` control steps (default 1: an impulse of ``magnitude * dt``), then
@@ -69,9 +74,12 @@ class SectionRule:
     gate: int | None = None  # the crossing counts only while state[gate] > gate_level
     gate_level: float | None = None
     flip_angle: float | None = None  # failure when |qpos[2]| exceeds it (HalfCheetah)
+    every: int | None = None  # a time section: every ``every`` control steps, no signal
 
     def resolved(self, nominal: np.ndarray) -> SectionRule:
         """Levels left open, filled in with the means of the undisturbed ``(n, state)`` run."""
+        if self.every is not None:
+            return self
         level = self.level
         if level is None:  # the level is on sign * state[signal], like value()
             level = float(self.value(nominal).mean())
@@ -108,6 +116,24 @@ SECTIONS: dict[str, SectionRule] = {
 }
 
 
+NOMINAL_TRANSIENT = 200
+"""Control steps of an undisturbed episode left out before its section states are taken."""
+
+
+def time_section(task: str, steps: int) -> SectionRule:
+    """The stroboscopic section of ``task``: every ``steps`` control steps (module docstring);
+    failure as for the task's own section."""
+    if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 1:
+        raise ValueError(f"--section-steps must be an integer >= 1, got {steps!r}")
+    return SectionRule(
+        f"time: every {int(steps)} control steps",
+        signal=0,
+        level=0.0,
+        flip_angle=SECTIONS[task].flip_angle,
+        every=int(steps),
+    )
+
+
 def push_angles(k: int, rng: np.random.Generator) -> np.ndarray:
     """``k`` push angles, one uniform in each sector ``[2 pi j / k, 2 pi (j + 1) / k)``."""
     return 2.0 * np.pi * (np.arange(k) + rng.random(k)) / k
@@ -139,15 +165,24 @@ def nominal_run(
     seed: int,
     episodes: int = 4,
     steps: int = 1000,
-    transient: int = 200,
+    transient: int = NOMINAL_TRANSIENT,
     nthread: int | None = None,
+    rule: SectionRule | None = None,
 ) -> NominalRun:
     """Undisturbed episodes from Gymnasium's reset noise; crossings after ``transient`` steps.
 
-    Raises ``ValueError`` when the gait does not cross the section at least 3 times per episode
-    after the transient (nothing to mesh), or when every episode terminated.
+    ``rule``: the section (default the task's, :data:`SECTIONS`). Raises ``ValueError`` when the
+    gait does not cross the section at least 3 times per episode after the transient (nothing
+    to mesh), or when every episode terminated.
     """
     task = env_spec(env_name).task
+    rule = SECTIONS[task] if rule is None else rule
+    if rule.every is not None and steps - transient < 2 * rule.every:
+        raise ValueError(
+            f"--section-steps {rule.every} leaves fewer than 3 section states in the "
+            f"{steps - transient} undisturbed steps after the transient; use at most "
+            f"{(steps - transient) // 2}"
+        )
     env = BatchEnv(env_name, episodes, nthread=nthread)
     env.reset(np.random.default_rng(seed))
     nq = env.model.nq
@@ -164,7 +199,9 @@ def nominal_run(
             "undisturbed episodes; mesh analysis needs a policy that keeps its gait"
         )
     kept = record[transient:, alive]  # (T, alive episodes, state)
-    rule = SECTIONS[task].resolved(kept.reshape(-1, kept.shape[-1]))
+    if rule.every is not None:
+        return _time_section_states(policy, env, rule, kept, int((~alive).sum()))
+    rule = rule.resolved(kept.reshape(-1, kept.shape[-1]))
     value = rule.value(kept.reshape(-1, kept.shape[-1])).reshape(kept.shape[:2])
     crossing = (value[:-1] < rule.level) & (value[1:] >= rule.level)
     if rule.gate is not None:
@@ -174,7 +211,8 @@ def nominal_run(
     if per_episode.min() < 3:
         raise ValueError(
             f"the undisturbed gait crosses the {task} section ({rule.description}) fewer than 3 "
-            f"times in {steps - transient} steps; it does not look periodic enough to mesh"
+            f"times in {steps - transient} steps; it does not look periodic enough to mesh "
+            "(--section time meshes any policy every --section-steps control steps)"
         )
     gaps = np.concatenate([np.diff(np.sort(times[which == e])) for e in range(kept.shape[1])])
     period = float(np.median(gaps))
@@ -187,6 +225,22 @@ def nominal_run(
         features=_features(policy, env, states),
         period=period,
         terminated=int((~alive).sum()),
+    )
+
+
+def _time_section_states(
+    policy: LinearPolicy, env: BatchEnv, rule: SectionRule, kept: np.ndarray, terminated: int
+) -> NominalRun:
+    """The undisturbed states every ``rule.every`` steps from the end of the transient."""
+    every = int(rule.every)  # type: ignore[arg-type]
+    picked = kept[::every]  # (crossings per episode, episodes, state)
+    states = picked.transpose(1, 0, 2).reshape(-1, kept.shape[-1])  # episode by episode
+    return NominalRun(
+        rule=rule,
+        states=states,
+        features=_features(policy, env, states),
+        period=float(every),
+        terminated=terminated,
     )
 
 
@@ -222,6 +276,8 @@ class PushedSectionMap:
         self.magnitude, self.push_steps = float(magnitude), int(push_steps)
         self.max_section_steps = max(math.ceil(4 * period), 2)
         self.min_section_steps = max(1, int(period // 2))
+        if rule.every is not None:  # a time section: the next state is exactly every steps on
+            self.max_section_steps = self.min_section_steps = int(rule.every)
         self.nthread, self.max_batch = nthread, int(max_batch)
         self.env: BatchEnv | None = None
         self.env_steps = 0  # control steps simulated, summed over simulations
@@ -278,7 +334,10 @@ class PushedSectionMap:
             fail_now = running & env._terminated
             if rule.flip_angle is not None:
                 fail_now |= running & (np.abs(env._qpos[:, 2]) > rule.flip_angle)
-            cross_now = running & ~fail_now & (previous < rule.level) & (value >= rule.level)
+            if rule.every is not None:
+                cross_now = running & ~fail_now & (t == rule.every)
+            else:
+                cross_now = running & ~fail_now & (previous < rule.level) & (value >= rule.level)
             if rule.gate is not None:
                 cross_now &= now[:, rule.gate] > rule.gate_level
             if t < self.min_section_steps:

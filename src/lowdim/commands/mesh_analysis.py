@@ -45,6 +45,15 @@ def mesh_analysis(
     magnitude: float | None = typer.Option(
         None, help="Push force on the torso in N [HalfCheetah 100, Hopper 470, Walker2d 700]."
     ),
+    section: str = typer.Option(
+        "gait",
+        help="gait: the task's Poincare section (Hopper/Walker2d apex, HalfCheetah thigh phase); "
+        "time: every --section-steps control steps, for any policy (one that stands still "
+        "too) [gait].",
+    ),
+    section_steps: int = typer.Option(
+        20, help="Control steps per section step with --section time [20]."
+    ),
     push_steps: int = typer.Option(
         1, help="Control steps each push is held, from the section crossing [1]."
     ),
@@ -89,6 +98,8 @@ def mesh_analysis(
             pushes=pushes,
             magnitude=magnitude,
             push_steps=push_steps,
+            section=section,
+            section_steps=section_steps,
             seed=seed,
             threads=threads,
         ).validated()

@@ -55,6 +55,8 @@ paper's size), so a config names only what it changes. The schema::
     max_cells = 20000              # mesh cap: a capped mesh's MFPT is a lower bound
     samples_per_cell = 1           # states expanded per cell (Ulam averaging, cost x this);
                                    # 1 is the classic mesh (mesh-analysis's own defaults: 8-16)
+    section = "gait"               # the task's Poincare section; "time": every section_steps
+    section_steps = 20             # control steps (any policy, one that stands still too)
     monte_carlo = true             # also the Monte Carlo MFPT (and its interval) of each policy
     mc_episodes = 200
     mc_max_steps = 2000
@@ -142,6 +144,8 @@ class MeshAnalysisSettings:
     magnitude: float | None = None  # None: the task's default (lowdim.analysis.ENV_DEFAULTS)
     max_cells: int = 20_000
     samples_per_cell: int = 1
+    section: str = "gait"
+    section_steps: int = 20
     monte_carlo: bool = True
     mc_episodes: int = 200
     mc_max_steps: int = 2000
@@ -154,8 +158,9 @@ class MeshAnalysisSettings:
         out = {**asdict(self), "box_sizes": list(self.box_sizes)}
         if self.magnitude is None:
             del out["magnitude"]
-        if self.samples_per_cell == 1:
-            del out["samples_per_cell"]
+        for key, default in (("samples_per_cell", 1), ("section", "gait"), ("section_steps", 20)):
+            if out[key] == default:  # stores made before the key existed still match
+                del out[key]
         return out
 
 
@@ -393,6 +398,12 @@ def _parse_disturbances(value: Any, key: str) -> tuple[str, ...]:
     return tuple(items)
 
 
+def _parse_section_kind(value: Any, key: str) -> str:
+    if value not in ("gait", "time"):
+        raise ConfigError(f'{key} must be "gait" or "time", got {str(value)[:40]!r}')
+    return value
+
+
 def _parse_box_sizes(value: Any, key: str) -> tuple[float, ...]:
     sizes = [_float(v, f"{key} (each)", 0.0, open_low=True) for v in _list(value, key)]
     if not sizes:
@@ -457,6 +468,8 @@ def _parse(data: Any) -> ExperimentConfig:
             "magnitude": lambda v, k: _float(v, k, 0.0),
             "max_cells": lambda v, k: _int(v, k, 1),
             "samples_per_cell": lambda v, k: _int(v, k, 1),
+            "section": _parse_section_kind,
+            "section_steps": lambda v, k: _int(v, k, 1),
             "monte_carlo": _bool,
             "mc_episodes": lambda v, k: _int(v, k, 1),
             "mc_max_steps": lambda v, k: _int(v, k, 1),

@@ -494,7 +494,13 @@ class MeshAnalysisTask:
         folder = store.run_dir(out, self.env, self.post, self.seed)
         policy = load_policy(folder / "policy.npz", env=config.profile.env_id(self.env))
         options = MeshOptions(
-            env=self.env, pushes=ma.pushes, magnitude=ma.magnitude, seed=ma.seed, threads=threads
+            env=self.env,
+            pushes=ma.pushes,
+            magnitude=ma.magnitude,
+            seed=ma.seed,
+            threads=threads,
+            section=ma.section,
+            section_steps=ma.section_steps,
         )
         result: dict[str, Any] = {
             "task": list(self.key),
@@ -505,6 +511,7 @@ class MeshAnalysisTask:
             "magnitude": ma.magnitude,
             "max_cells": ma.max_cells,
             "samples_per_cell": ma.samples_per_cell,
+            "section": ma.section if ma.section == "gait" else f"time {ma.section_steps}",
             "meshes": [],
             "monte_carlo": None,
             "error": None,
