@@ -32,7 +32,7 @@ MFPT in section steps, cells in brackets)::
 
     HalfCheetah, shipped identity       Monte Carlo 42.5 [37.0, 49.1]
       1 sample per cell    d = 2: 4,069 (2,153)   d = 1.4: 578 (5,128)   d = 1: 137 (44,287)
-      16 samples per cell  d = 2.83: 95 (2,552)   d = 2: 62 (7,900; 74 s)
+      16 samples per cell  d = 2.83: 95 (2,552)   d = 2: 62 (7,900; 74 s)   d = 1.4: 74 (25,436)
     Walker2d, 100-epoch identity        Monte Carlo 41.8 [36.4, 48.2]
       1 sample per cell    d = 2.83: 1,609 (52)   d = 2: 86 (457; 13 s)
       8 samples per cell   d = 2.83: 240 (181)    d = 2: 53 (1,312; 151 s on one thread)
