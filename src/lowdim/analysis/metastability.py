@@ -94,8 +94,8 @@ class EnvDefaults:
 # Walker2d (`lowdim train --env Walker2d --epochs 100 --seed 0`): 700 N for one control step;
 # Monte Carlo 41.8 [36.4, 48.2] steps. d = 2 with 8 samples: 1,312 cells, MFPT 53 in 151 s on
 # one thread (one sample per cell: 457 cells, 86).
-# Hopper: no policy with a hopping gait was at hand (ARS runs of 60 and 80 epochs learned to
-# stand for the survival bonus), so its magnitude is Walker2d's scaled by mass: a starting point.
+# Hopper: no policy with a hopping gait was at hand (ARS runs of 60-100 epochs learned to stand
+# for the survival bonus), so its magnitude is Walker2d's scaled by mass: a starting point.
 ENV_DEFAULTS: dict[str, EnvDefaults] = {
     "HalfCheetah": EnvDefaults(
         box_size=2.0,
