@@ -110,7 +110,13 @@ def test_stored_numbers_are_mesh_mfpt_of_the_runs_policy(tiny):
             mc = content["monte_carlo"]
             assert mc["episodes"] == 5 and mc["max_steps"] == 50 and len(mc["ci"]) == 2
             assert content["magnitude"] == 100.0  # HalfCheetah's default push
+            # the undisturbed run (4 x 1000 steps) and at least one section step per seed state
+            assert content["env_steps"] > 4000
     assert analysed >= 2  # the shipped identity policies at least
+    manifest = json.loads((out / store.MANIFEST_NAME).read_text())
+    assert manifest["env_steps"]["mesh_analysis"] == sum(
+        _file(out, p, s)["env_steps"] for p in POSTS for s in SEEDS
+    )
 
 
 def test_report_has_table5_with_the_stored_numbers(tiny):

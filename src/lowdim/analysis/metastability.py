@@ -235,6 +235,13 @@ class PolicyMeshStudy:
         )
         self.nominal_wall_s = time.perf_counter() - started
 
+    @property
+    def env_steps(self) -> int:
+        """Control steps simulated so far (summed over simulations): the undisturbed run and
+        every section step of the meshes and Monte Carlo."""
+        nominal = self.options.nominal_episodes * self.options.nominal_steps
+        return int(nominal + self.map.env_steps)
+
     def mesh(
         self,
         box_size: float,

@@ -470,11 +470,12 @@ class MeshAnalysisTask:
         return self.write(out, self.measure(config, out, threads))
 
     def write(self, out: Path, measured: dict[str, Any]) -> int:
-        """Write what :meth:`measure` returned into the store (atomically); returns 0."""
+        """Write what :meth:`measure` returned into the store (atomically); returns its
+        env-steps."""
         from lowdim._io import atomic_write_json
 
         atomic_write_json(self.path(out), measured["result"])
-        return 0
+        return int(measured["result"]["env_steps"])
 
     def measure(
         self, config: ExperimentConfig, out: Path, threads: int | None = None
@@ -520,6 +521,7 @@ class MeshAnalysisTask:
         def finite(x: float) -> float | None:  # JSON has no infinity: null is infinite
             return float(x) if math.isfinite(x) else None
 
+        study = None
         try:
             study = PolicyMeshStudy(policy, options)
             result["magnitude"] = float(study.options.magnitude)  # type: ignore[arg-type]
@@ -548,6 +550,9 @@ class MeshAnalysisTask:
         except ValueError as exc:
             result["meshes"], result["monte_carlo"] = [], None
             result["error"] = " ".join(str(exc).split()) or type(exc).__name__
+        # control steps simulated: the undisturbed run, then every section step of the meshes
+        # and of Monte Carlo (one env-step per simulation per control step)
+        result["env_steps"] = 0 if study is None else study.env_steps
         result["wall_s"] = time.perf_counter() - started
         return {"result": result}
 

@@ -417,9 +417,12 @@ def _task_stage(
     display.refresh()
     steps = 0
     for i in pending:
-        if name in ("evaluate", "robustness"):  # mesh analyses count no env-steps
+        if name in ("evaluate", "robustness"):
             content = store.read_rows_file(tasks[i].path(out)) or {}
-            steps += int(content.get("env_steps", 0) or 0)
+        else:  # a mesh analysis: its JSON file (env_steps absent in files from before it)
+            content = store.read_mesh_analysis(tasks[i].path(out)) or {}
+        value = content.get("env_steps", 0)
+        steps += value if isinstance(value, int) and not isinstance(value, bool) else 0
     return len(pending), steps
 
 

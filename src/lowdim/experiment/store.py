@@ -40,7 +40,8 @@ episode) with the keys :data:`MESH_ANALYSIS_KEYS`. ``meshes`` holds one entry pe
 ``mfpt_mesh`` (``-1/log(lambda2)`` in section steps; ``null`` when infinite, i.e. no failure
 reachable in the mesh), ``capped`` (the mesh hit ``max_cells``: its MFPT is then a lower
 bound), ``wall_s``. Files also record ``samples_per_cell`` (absent in files written before it
-existed: 1). ``monte_carlo`` is ``null`` or ``mean``, ``ci`` (95%;
+existed: 1), ``section`` and ``env_steps`` (control steps simulated, the undisturbed run's
+included). ``monte_carlo`` is ``null`` or ``mean``, ``ci`` (95%;
 an upper end ``null`` is infinite), ``episodes``, ``censored``, ``max_steps``, ``wall_s``.
 A policy the analysis refuses (one that does not keep a gait undisturbed) has ``error`` (the
 message) and empty ``meshes``, so one such policy does not fail the grid.
