@@ -6,6 +6,7 @@ walking the whole command tree catches any text that the help renderer swallows.
 
 from __future__ import annotations
 
+import itertools
 import re
 from importlib.metadata import version
 
@@ -71,3 +72,15 @@ def test_tables_print_lists_and_brackets_as_they_are(capsys):
     emit({"mfpt_monte_carlo_ci": [12.0719, 25.5424], "folder": "[bold]runs[/bold]"}, False)
     out = capsys.readouterr().out
     assert "[12.0719, 25.5424]" in out and "[bold]runs[/bold]" in out
+
+
+@pytest.mark.parametrize(
+    "path,command", COMMANDS, ids=[" ".join(p) or "lowdim" for p, _ in COMMANDS]
+)
+def test_no_default_is_shown_twice(path, command):
+    # help that already ends in "[value]." must not get typer's "[default: value]" as well
+    result = runner.invoke(app, [*path, "--help"], env={"COLUMNS": "200", "TERMINAL_WIDTH": "200"})
+    lines = [_words(line) for line in result.output.splitlines()]
+    for before, line in itertools.pairwise(lines):
+        if line.startswith("[default:"):
+            assert not re.search(r"\[[^\]]+\]\.?$", before), f"lowdim {' '.join(path)}: {before}"

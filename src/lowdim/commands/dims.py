@@ -163,6 +163,7 @@ def dim_command(
     profile: str = typer.Option(
         "paper",
         "--profile",
+        show_default=False,
         help="paper (the paper's equations) or authors (their code: mesh d0 1e-6, L1 variation "
         "norm) [paper].",
     ),

@@ -300,7 +300,7 @@ def evaluate(
     keep_stepping: bool = typer.Option(
         True, help="Keep stepping after termination, as the authors' long rollouts did."
     ),
-    profile: str = typer.Option("paper", help=PROFILE_HELP),
+    profile: str = typer.Option("paper", show_default=False, help=PROFILE_HELP),
     d0: float | None = typer.Option(
         None, help="First box size of the mesh dimensions [1e-2; 1e-6 with --profile authors]."
     ),

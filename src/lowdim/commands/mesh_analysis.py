@@ -41,24 +41,31 @@ def mesh_analysis(
         None,
         help="Box size d of the mesh, in policy-normalised units [2].",
     ),
-    pushes: int = typer.Option(8, help="K: push angles, one per sector of the circle [8]."),
+    pushes: int = typer.Option(
+        8, show_default=False, help="K: push angles, one per sector of the circle [8]."
+    ),
     magnitude: float | None = typer.Option(
         None, help="Push force on the torso in N [HalfCheetah 100, Hopper 470, Walker2d 700]."
     ),
     section: str = typer.Option(
         "gait",
+        show_default=False,
         help="gait: the task's Poincare section (Hopper/Walker2d apex, HalfCheetah thigh phase); "
         "time: every --section-steps control steps, for any policy (one that stands still "
         "too) [gait].",
     ),
     section_steps: int = typer.Option(
-        20, help="Control steps per section step with --section time [20]."
+        20, show_default=False, help="Control steps per section step with --section time [20]."
     ),
     push_steps: int = typer.Option(
-        1, help="Control steps each push is held, from the section crossing [1]."
+        1,
+        show_default=False,
+        help="Control steps each push is held, from the section crossing [1].",
     ),
     max_cells: int = typer.Option(
-        20_000, help="Cap on mesh cells; a capped mesh's MFPT is a lower bound [20000]."
+        20_000,
+        show_default=False,
+        help="Cap on mesh cells; a capped mesh's MFPT is a lower bound [20000].",
     ),
     samples_per_cell: int | None = typer.Option(
         None,
@@ -67,18 +74,23 @@ def mesh_analysis(
         "[HalfCheetah 16, Hopper 8, Walker2d 8].",
     ),
     mc_episodes: int = typer.Option(
-        200, help="Monte Carlo episodes, one batch; 0 skips Monte Carlo [200]."
+        200, show_default=False, help="Monte Carlo episodes, one batch; 0 skips Monte Carlo [200]."
     ),
     mc_max_steps: int = typer.Option(
-        2000, help="Monte Carlo censoring: section steps per episode at most [2000]."
+        2000,
+        show_default=False,
+        help="Monte Carlo censoring: section steps per episode at most [2000].",
     ),
-    seed: int = typer.Option(0, help="Seed of the undisturbed run, push angles and Monte Carlo."),
+    seed: int = typer.Option(
+        0, show_default=False, help="Seed of the undisturbed run, push angles and Monte Carlo [0]."
+    ),
     threads: int | None = typer.Option(None, help="Simulation threads [all cores]."),
     plot: Path | None = typer.Option(
         None, "--plot", help="Write MFPT (mesh) against box size with the Monte Carlo band."
     ),
     plot_sizes: str = typer.Option(
         "1,1.41,2,2.83,4",
+        show_default=False,
         help="Box sizes of the plot, as multiples of --box-size [1,1.41,2,2.83,4].",
     ),
     progress: bool = typer.Option(True, help="Show progress on stderr."),
