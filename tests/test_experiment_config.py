@@ -131,6 +131,7 @@ BAD = [
     ("[mesh_analysis]\nsamples_per_cell = 0", "mesh_analysis.samples_per_cell"),
     ('[mesh_analysis]\nsection = "apex"', "mesh_analysis.section"),
     ("[mesh_analysis]\nsection_steps = 0", "mesh_analysis.section_steps"),
+    ('[mesh_analysis]\nsection = "time"\nsection_steps = 401', "mesh_analysis.section_steps"),
     (
         'posts = ["variogram"]\n[robustness]\ndisturbances = []\n[mesh_analysis]\nenabled = true',
         "mesh_analysis.enabled",
@@ -238,3 +239,13 @@ def test_new_mesh_settings_are_recorded_only_when_not_their_defaults():
     assert (timed.mesh_analysis.section, timed.mesh_analysis.section_steps) == ("time", 24)
     assert parse_config(timed.to_toml()) == timed
     assert "section" not in base.to_dict()["mesh_analysis"]
+    # section_steps means nothing on a gait section: not recorded there
+    gait = parse_config(TINY + "[mesh_analysis]\nsection_steps = 30\n")
+    assert gait == parse_config(TINY) and "mesh_analysis" not in gait.to_dict()
+    # the config's bound is the analysis's
+    from lowdim.analysis import MeshOptions
+    from lowdim.experiment.config import MAX_SECTION_STEPS
+
+    MeshOptions(env="Walker2d", section="time", section_steps=MAX_SECTION_STEPS).validated()
+    with pytest.raises(ValueError, match="at most"):
+        MeshOptions(env="Walker2d", section="time", section_steps=MAX_SECTION_STEPS + 1).validated()

@@ -325,3 +325,14 @@ def test_a_policy_without_a_gait_is_pointed_to_the_time_section(tmp_path):
     out = json.loads(r.stdout)
     assert out["section"] == "time: every 10 control steps" and out["section_period_steps"] == 10
     assert out["cells"] >= 1 and out["mc_episodes"] == 10
+
+
+def test_a_cheetah_that_flips_undisturbed_is_refused(tmp_path):
+    # HalfCheetah never terminates: a policy that goes over without any push (a random linear
+    # policy does, in all 4 episodes) has nothing to mesh, on either section
+    policy = LinearPolicy.zeros(17, 6, env="HalfCheetah")
+    policy.W[:] = np.random.default_rng(0).normal(0.0, 1.0, policy.W.shape)
+    path = policy.save(tmp_path / "flips.npz")
+    for extra in ([], ["--section", "time", "--section-steps", 10]):
+        r = run(path, "--no-progress", "--mc-episodes", "0", *extra)
+        assert_one_line_error(r, "without any push", code=1)

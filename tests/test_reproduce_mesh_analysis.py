@@ -223,3 +223,21 @@ def test_the_stage_meshes_on_a_time_section_when_asked(tiny, tmp_path):
     )  # fmt: skip
     assert measured["meshes"][0]["cells"] == cells
     assert measured["meshes"][0]["mfpt_mesh"] == (mfpt if math.isfinite(mfpt) else None)
+
+
+def test_table5_says_the_unit_of_a_time_section_and_notes_mixed_sections(tiny, tmp_path):
+    _, out, _ = tiny
+    copy = tmp_path / "store"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("report"))
+    sections = {("identity", 0): "time 10", ("identity", 1): "time 10",
+                ("lower-mesh", 0): "gait", ("lower-mesh", 1): "apex"}  # fmt: skip
+    for (post, seed), section in sections.items():
+        path = store.mesh_analysis_path(copy, "HalfCheetah", post, seed)
+        content = json.loads(path.read_text())
+        content["section"] = section
+        path.write_text(json.dumps(content))
+    result = build_report(copy, render=False)
+    index = (copy / "report" / "index.md").read_text()
+    assert "in section steps of 10 control steps (a time section)" in index
+    assert "HalfCheetah: the files mix sections (gait, time 10)" in index
+    assert any("seed1.json left out: section is 'apex'" in n for n in result.notes), result.notes

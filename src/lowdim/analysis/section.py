@@ -192,10 +192,12 @@ def nominal_run(
     for t in range(steps):
         _, _, terminated = env.step(policy.act(env._obs))
         alive &= ~terminated
+        if rule.flip_angle is not None:  # HalfCheetah never terminates; going over is failure
+            alive &= np.abs(env._qpos[:, 2]) <= rule.flip_angle
         record[t + 1] = np.hstack([env._qpos, env._qvel])
     if not alive.any():
         raise ValueError(
-            f"the policy terminates within {steps} steps without any push in all {episodes} "
+            f"the policy fails within {steps} steps without any push in all {episodes} "
             "undisturbed episodes; mesh analysis needs a policy that keeps its gait"
         )
     kept = record[transient:, alive]  # (T, alive episodes, state)

@@ -78,7 +78,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from importlib.resources import files
 from pathlib import Path
 from typing import Any
@@ -404,6 +404,18 @@ def _parse_section_kind(value: Any, key: str) -> str:
     return value
 
 
+MAX_SECTION_STEPS = 400
+"""The longest time-section step: 3 section states in each undisturbed episode's 800 steps
+after the transient (``lowdim.analysis.MeshOptions`` checks the same)."""
+
+
+def _parse_section_steps(value: Any, key: str) -> int:
+    steps = _int(value, key, 1)
+    if steps > MAX_SECTION_STEPS:
+        raise ConfigError(f"{key} must be at most {MAX_SECTION_STEPS}, got {steps}")
+    return steps
+
+
 def _parse_box_sizes(value: Any, key: str) -> tuple[float, ...]:
     sizes = [_float(v, f"{key} (each)", 0.0, open_low=True) for v in _list(value, key)]
     if not sizes:
@@ -469,13 +481,15 @@ def _parse(data: Any) -> ExperimentConfig:
             "max_cells": lambda v, k: _int(v, k, 1),
             "samples_per_cell": lambda v, k: _int(v, k, 1),
             "section": _parse_section_kind,
-            "section_steps": lambda v, k: _int(v, k, 1),
+            "section_steps": _parse_section_steps,
             "monte_carlo": _bool,
             "mc_episodes": lambda v, k: _int(v, k, 1),
             "mc_max_steps": lambda v, k: _int(v, k, 1),
             "seed": lambda v, k: _int(v, k, 0),
         },
     )
+    if mesh_analysis.section != "time":  # section_steps means nothing on a gait section
+        mesh_analysis = replace(mesh_analysis, section_steps=MeshAnalysisSettings.section_steps)
     config = ExperimentConfig(
         envs=_parse_envs(data["envs"]) if "envs" in data else defaults.envs,
         posts=_parse_posts(data["posts"]) if "posts" in data else defaults.posts,

@@ -465,8 +465,8 @@ class MeshAnalysisTask:
         return store.read_mesh_analysis(self.path(out)) is not None
 
     def run(self, config: ExperimentConfig, out: Path, threads: int | None = None) -> int:
-        """Analyse the run's policy and write its file; returns 0 (the analysis's simulations
-        are section steps of many states, not counted as env-steps)."""
+        """Analyse the run's policy and write its file; returns its env-steps (control steps
+        simulated, summed over simulations)."""
         return self.write(out, self.measure(config, out, threads))
 
     def write(self, out: Path, measured: dict[str, Any]) -> int:
@@ -552,7 +552,8 @@ class MeshAnalysisTask:
             result["error"] = " ".join(str(exc).split()) or type(exc).__name__
         # control steps simulated: the undisturbed run, then every section step of the meshes
         # and of Monte Carlo (one env-step per simulation per control step)
-        result["env_steps"] = 0 if study is None else study.env_steps
+        refused = options.nominal_episodes * options.nominal_steps  # the undisturbed run ran
+        result["env_steps"] = refused if study is None else study.env_steps
         result["wall_s"] = time.perf_counter() - started
         return {"result": result}
 

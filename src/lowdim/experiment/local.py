@@ -422,7 +422,10 @@ def _task_stage(
         else:  # a mesh analysis: its JSON file (env_steps absent in files from before it)
             content = store.read_mesh_analysis(tasks[i].path(out)) or {}
         value = content.get("env_steps", 0)
-        steps += value if isinstance(value, int) and not isinstance(value, bool) else 0
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        if isinstance(value, int) and not isinstance(value, bool) and 0 <= value < 10**15:
+            steps += value
     return len(pending), steps
 
 

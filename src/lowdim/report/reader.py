@@ -347,6 +347,7 @@ class MeshAnalysisRow:
     magnitude: float | None
     error: str | None
     samples_per_cell: int = 1  # absent from files written before it existed
+    section: str = "gait"  # or "time K" (every K control steps); absent before it existed
 
 
 def read_mesh_analyses(store: Store) -> list[MeshAnalysisRow] | None:
@@ -391,6 +392,11 @@ def _mesh_analysis_rows(content: dict, env: str, post: str, seed: int) -> list[M
     samples = content.get("samples_per_cell", 1)
     if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
         raise ValueError(f"samples_per_cell is {str(samples)[:40]!r}, not an integer >= 1")
+    section = content.get("section", "gait")
+    if not (
+        section == "gait" or (isinstance(section, str) and re.fullmatch(r"time \d{1,6}", section))
+    ):
+        raise ValueError(f"section is {str(section)[:40]!r}, not gait or time K")
     error = content.get("error")
     if error is not None:
         if not isinstance(error, str):
@@ -399,7 +405,7 @@ def _mesh_analysis_rows(content: dict, env: str, post: str, seed: int) -> list[M
         return [
             MeshAnalysisRow(
                 env, post, seed, None, None, None, False, None, None, None, pushes, magnitude,
-                text, samples,
+                text, samples, section,
             )
         ]  # fmt: skip
     mc = content.get("monte_carlo")
@@ -425,7 +431,7 @@ def _mesh_analysis_rows(content: dict, env: str, post: str, seed: int) -> list[M
         out.append(
             MeshAnalysisRow(
                 env, post, seed, box, cells, mfpt, capped, mc_mean, mc_low, mc_high, pushes,
-                magnitude, None, samples,
+                magnitude, None, samples, section,
             )
         )  # fmt: skip
     return out

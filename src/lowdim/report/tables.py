@@ -472,6 +472,7 @@ TABLE5_COLUMNS = [
     "pushes",
     "magnitude",
     "samples_per_cell",
+    "section",
     "n_seeds",
     "seeds",
     "cells_mean",
@@ -547,9 +548,11 @@ def table5(store: Store) -> Table | None:
         for what, values in (
             ("push magnitudes (N)", {r.magnitude for r in mine}),
             ("samples per cell", {r.samples_per_cell for r in mine}),
+            ("sections", {r.section for r in mine}),
         ):
             if len(values) > 1:  # e.g. a store resumed after a default changed
-                shown = ", ".join(f"{v:g}" for v in sorted(v for v in values if v is not None))
+                known = sorted(v for v in values if v is not None)
+                shown = ", ".join(v if isinstance(v, str) else f"{v:g}" for v in known)
                 notes.append(f"{env}: the files mix {what} ({shown}); the rows pool them")
         errors = {p: [r for r in mine if r.post == p and r.error is not None] for p in posts}
         boxes = sorted({r.box_size for r in mine if r.box_size is not None})
@@ -583,6 +586,7 @@ def table5(store: Store) -> Table | None:
                         "pushes": first.pushes,
                         "magnitude": first.magnitude,
                         "samples_per_cell": first.samples_per_cell,
+                        "section": first.section,
                         "n_seeds": len(group),
                         "seeds": " ".join(str(r.seed) for r in group),
                         "cells_mean": float(np.mean(cells)) if cells else None,
@@ -625,13 +629,17 @@ def _table5_markdown(title: str, frame: pd.DataFrame, notes: list[str]) -> str:
     first = frame.iloc[0]
     magnitude = "" if _missing(first["magnitude"]) else f" of {float(first['magnitude']):g} N"
     m = int(first["samples_per_cell"])
+    section = str(first["section"])
+    unit = "section steps"
+    if section.startswith("time "):
+        unit = f"section steps of {section.split()[1]} control steps (a time section)"
     samples = "" if m == 1 else f", each cell's transitions averaged over up to {m} states in it"
     lines.append(
         "From `mesh_analysis/` (`lowdim reproduce`'s optional stage; `lowdim.analysis`): each "
         "policy's reachable mesh of its Poincare section under "
         f"{int(first['pushes'])} pushes{magnitude}, with failure absorbing. *Cells*: the mesh "
-        f"at the box size (normalised units){samples}; *mesh MFPT*: -1/log(lambda2) in section "
-        "steps; *Monte Carlo*: the same pushed map run without the mesh, with its exact 95% "
+        f"at the box size (normalised units){samples}; *mesh MFPT*: -1/log(lambda2) in {unit}; "
+        "*Monte Carlo*: the same pushed map run without the mesh, with its exact 95% "
         "interval. ≥: the mesh hit max_cells (its MFPT is a lower bound and its cells the "
         "cap). Fewer cells at the same box size is the low-dimensional policy's promise; a mesh "
         "MFPT far above Monte Carlo says the boxes are still too coarse."
