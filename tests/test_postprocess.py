@@ -224,3 +224,46 @@ def test_workers_exit_when_their_parent_is_killed(tmp_path):
             break
         time.sleep(0.1)
     assert not any(_alive(p) for p in workers)
+
+
+WORKER_INHERITS_GARBAGE = """
+import gc, sys
+import numpy as np
+from lowdim import postprocess
+from lowdim.envs import BatchEnv
+
+class Collecting(postprocess.PostProcessor):
+    name = "collecting"
+
+    def dimension(self, states, terminated):
+        gc.collect()  # what any allocation in a worker may trigger
+        return 1.0
+
+env = BatchEnv("HalfCheetah", 8, nthread=2)  # owns MuJoCo's thread pool
+env.reset(np.random.default_rng(0))
+env.step(np.zeros((8, 6)))
+env.cycle = env  # garbage that only the cyclic collector frees
+del env
+states = np.zeros((4, 300, 17))
+out = Collecting()(np.ones(4), states, np.full(4, 300), np.zeros(4, bool), threads=2)
+assert list(out.dims) == [1.0] * 4
+pool = postprocess._PROCESS_POOLS[2]
+assert list(pool.map(abs, range(8))) == list(range(8))  # BrokenProcessPool if a worker died
+print("workers alive")
+"""
+
+
+def test_a_worker_never_frees_a_native_thread_pool_it_inherited(tmp_path):
+    # A forked dimension worker that collected a dropped BatchEnv ran MuJoCo's pool destructor
+    # on threads that do not exist in the child: it aborted ("thread::join failed") or hung the
+    # whole training (seen once in a full test run). Run in a child with a timeout: a hang fails.
+    import subprocess
+    import sys
+
+    script = tmp_path / "inherit.py"
+    script.write_text(WORKER_INHERITS_GARBAGE)
+    done = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0 and "workers alive" in done.stdout, done.stderr[-2000:]
+    assert "libc++abi" not in done.stderr, done.stderr[-2000:]

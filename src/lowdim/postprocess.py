@@ -31,6 +31,7 @@ states, so the result never depends on the number or kind of workers.
 
 from __future__ import annotations
 
+import gc
 import itertools
 import multiprocessing
 import os
@@ -144,6 +145,12 @@ def _process_pool(workers: int) -> ProcessPoolExecutor | None:
     if not _fork_is_safe():
         return None
     before = set(threading.enumerate())
+    # A worker must never free what it inherited: garbage that owns a native thread pool
+    # (MuJoCo's, e.g. a dropped BatchEnv) would have its destructor join threads that do not
+    # exist in the child, which hangs or aborts the worker. So garbage is freed here, where its
+    # threads live, and whatever the parent holds is frozen out of the workers' collections.
+    gc.collect()
+    gc.freeze()
     try:
         pool = ProcessPoolExecutor(
             workers,
@@ -155,6 +162,7 @@ def _process_pool(workers: int) -> ProcessPoolExecutor | None:
     except (OSError, ValueError, BrokenProcessPool):
         return None
     finally:
+        gc.unfreeze()  # the parent collects as before
         _POOL_THREADS.update(set(threading.enumerate()) - before)
     _PROCESS_POOLS[workers] = pool
     return pool
