@@ -129,6 +129,7 @@ BAD = [
     ("[mesh_analysis]\nbox_sizes = []", "mesh_analysis.box_sizes"),
     ("[mesh_analysis]\nmax_cells = 0", "mesh_analysis.max_cells"),
     ("[mesh_analysis]\nsamples_per_cell = 0", "mesh_analysis.samples_per_cell"),
+    ("[mesh_analysis]\nsamples_per_cell = 1025", "mesh_analysis.samples_per_cell"),
     ('[mesh_analysis]\nsection = "apex"', "mesh_analysis.section"),
     ("[mesh_analysis]\nsection_steps = 0", "mesh_analysis.section_steps"),
     ('[mesh_analysis]\nsection = "time"\nsection_steps = 401', "mesh_analysis.section_steps"),
@@ -242,9 +243,11 @@ def test_new_mesh_settings_are_recorded_only_when_not_their_defaults():
     # section_steps means nothing on a gait section: not recorded there
     gait = parse_config(TINY + "[mesh_analysis]\nsection_steps = 30\n")
     assert gait == parse_config(TINY) and "mesh_analysis" not in gait.to_dict()
-    # the config's bound is the analysis's
-    from lowdim.analysis import MeshOptions
-    from lowdim.experiment.config import MAX_SECTION_STEPS
+    # the config's bounds are the analysis's
+    from lowdim.analysis import MeshOptions, mesh
+    from lowdim.experiment.config import MAX_SAMPLES_PER_CELL, MAX_SECTION_STEPS
+
+    assert MAX_SAMPLES_PER_CELL == mesh.MAX_SAMPLES_PER_CELL
 
     MeshOptions(env="Walker2d", section="time", section_steps=MAX_SECTION_STEPS).validated()
     with pytest.raises(ValueError, match="at most"):

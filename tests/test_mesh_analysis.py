@@ -182,6 +182,7 @@ def no_simulation(monkeypatch):
         (["--push-steps", "0"], "--push-steps"),
         (["--max-cells", "0"], "--max-cells"),
         (["--samples-per-cell", "0"], "--samples-per-cell"),
+        (["--samples-per-cell", "1025"], "at most 1024"),
         (["--mc-episodes", "-1"], "--mc-episodes"),
         (["--mc-max-steps", "0"], "--mc-max-steps"),
         (["--seed", "-1"], "--seed"),
@@ -260,6 +261,7 @@ def test_mesh_mfpt_api_is_repeatable_and_thread_independent():
         ({"samples_per_cell": 0}, "--samples-per-cell"),
         ({"samples_per_cell": True}, "--samples-per-cell"),
         ({"samples_per_cell": 2.0}, "--samples-per-cell"),
+        ({"samples_per_cell": 10**9}, "at most 1024"),
     ],
 )
 def test_mesh_mfpt_refuses_bad_settings_before_simulating(no_simulation, kwargs, fragment):

@@ -56,6 +56,10 @@ from lowdim.analysis.markov import FAIL, ChainSummary, summarize_chain, transien
 OUTSIDE = -2
 """Destination index of an outcome that left a capped mesh (counted as failure)."""
 
+MAX_SAMPLES_PER_CELL = 1024
+"""The most samples a cell may keep: the states expanded grow up to ``max_cells`` times this, so
+an unbounded value would let one option ask for unbounded memory and time."""
+
 
 @dataclass
 class StepOutcome:
@@ -189,8 +193,10 @@ def grow_mesh(
     if isinstance(max_cells, bool) or not isinstance(max_cells, Integral) or max_cells < 1:
         raise ValueError(f"max_cells must be a positive integer, got {max_cells!r}")
     m = samples_per_cell
-    if isinstance(m, bool) or not isinstance(m, Integral) or m < 1:
-        raise ValueError(f"samples_per_cell must be a positive integer, got {m!r}")
+    if isinstance(m, bool) or not isinstance(m, Integral) or not 1 <= m <= MAX_SAMPLES_PER_CELL:
+        raise ValueError(
+            f"samples_per_cell must be an integer from 1 to {MAX_SAMPLES_PER_CELL}, got {m!r}"
+        )
     max_cells, m = int(max_cells), int(m)
     k = int(step.n_disturbances)
     if k < 1:

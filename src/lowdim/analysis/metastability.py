@@ -60,7 +60,7 @@ from typing import Any
 
 import numpy as np
 
-from lowdim.analysis.mesh import Mesh, grow_mesh
+from lowdim.analysis.mesh import MAX_SAMPLES_PER_CELL, Mesh, grow_mesh
 from lowdim.analysis.montecarlo import MonteCarlo, monte_carlo
 from lowdim.analysis.section import (
     NOMINAL_TRANSIENT,
@@ -179,6 +179,10 @@ def _check_mesh_settings(box_size: Any, max_cells: Any, samples_per_cell: Any) -
     _check_int(max_cells, "--max-cells", 1)
     if samples_per_cell is not None:
         _check_int(samples_per_cell, "--samples-per-cell", 1)
+        if samples_per_cell > MAX_SAMPLES_PER_CELL:
+            raise ValueError(
+                f"--samples-per-cell must be at most {MAX_SAMPLES_PER_CELL}, got {samples_per_cell}"
+            )
     return check_box_size(box_size)
 
 

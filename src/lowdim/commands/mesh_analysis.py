@@ -71,7 +71,7 @@ def mesh_analysis(
         None,
         help="States kept and expanded per cell; a cell's transitions average them (Ulam's "
         "method), which shrinks a coarse mesh's bias at up to that many times the simulation "
-        "[HalfCheetah 16, Hopper 8, Walker2d 8].",
+        "[HalfCheetah 16, Hopper 8, Walker2d 8; at most 1024].",
     ),
     mc_episodes: int = typer.Option(
         200, show_default=False, help="Monte Carlo episodes, one batch; 0 skips Monte Carlo [200]."
@@ -98,6 +98,7 @@ def mesh_analysis(
 ) -> None:
     """Mesh-based metastability: MFPT of the reachable mesh vs Monte Carlo (Byl & Tedrake 2009)."""
     from lowdim.analysis import ENV_DEFAULTS, MeshOptions, check_box_size
+    from lowdim.analysis.mesh import MAX_SAMPLES_PER_CELL
     from lowdim.commands.learn import _load_for_eval
     from lowdim.envs import env_spec
 
@@ -123,6 +124,10 @@ def mesh_analysis(
         ):
             if value < low:
                 raise ValueError(f"{what} must be an integer >= {low}, got {value}")
+        if samples_per_cell is not None and samples_per_cell > MAX_SAMPLES_PER_CELL:
+            raise ValueError(
+                f"--samples-per-cell must be at most {MAX_SAMPLES_PER_CELL}, got {samples_per_cell}"
+            )
     except ValueError as exc:
         fail(str(exc))
     if plot is not None:

@@ -404,6 +404,17 @@ def _parse_section_kind(value: Any, key: str) -> str:
     return value
 
 
+MAX_SAMPLES_PER_CELL = 1024
+"""As ``lowdim.analysis.mesh.MAX_SAMPLES_PER_CELL`` (not imported: it would load MuJoCo)."""
+
+
+def _parse_samples_per_cell(value: Any, key: str) -> int:
+    m = _int(value, key, 1)
+    if m > MAX_SAMPLES_PER_CELL:
+        raise ConfigError(f"{key} must be at most {MAX_SAMPLES_PER_CELL}, got {m}")
+    return m
+
+
 MAX_SECTION_STEPS = 400
 """The longest time-section step: 3 section states in each undisturbed episode's 800 steps
 after the transient (``lowdim.analysis.MeshOptions`` checks the same)."""
@@ -479,7 +490,7 @@ def _parse(data: Any) -> ExperimentConfig:
             "pushes": lambda v, k: _int(v, k, 1),
             "magnitude": lambda v, k: _float(v, k, 0.0),
             "max_cells": lambda v, k: _int(v, k, 1),
-            "samples_per_cell": lambda v, k: _int(v, k, 1),
+            "samples_per_cell": _parse_samples_per_cell,
             "section": _parse_section_kind,
             "section_steps": _parse_section_steps,
             "monte_carlo": _bool,
