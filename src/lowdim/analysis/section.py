@@ -92,22 +92,21 @@ class SectionRule:
         return self.sign * states[:, self.signal]
 
 
+def _apex(nq: int) -> SectionRule:
+    """The apex section of a hopper or walker whose qvel starts at state column ``nq``."""
+    return SectionRule(
+        "apex: torso vertical velocity qvel[1] turns non-positive above the mean torso height",
+        signal=nq + 1,
+        sign=-1.0,
+        level=0.0,
+        gate=1,
+    )
+
+
 # state columns: qpos then qvel; Hopper nq = 6, Walker2d and HalfCheetah nq = 9
 SECTIONS: dict[str, SectionRule] = {
-    "Hopper": SectionRule(
-        "apex: torso vertical velocity qvel[1] turns non-positive above the mean torso height",
-        signal=6 + 1,
-        sign=-1.0,
-        level=0.0,
-        gate=1,
-    ),
-    "Walker2d": SectionRule(
-        "apex: torso vertical velocity qvel[1] turns non-positive above the mean torso height",
-        signal=9 + 1,
-        sign=-1.0,
-        level=0.0,
-        gate=1,
-    ),
+    "Hopper": _apex(6),
+    "Walker2d": _apex(9),
     "HalfCheetah": SectionRule(
         "gait phase: back thigh angle qpos[3] crosses its undisturbed mean upwards",
         signal=3,
