@@ -174,17 +174,10 @@ def is_store(out) -> bool:
 
 
 def read_marker(out) -> dict | None:
-    import json
     from pathlib import Path
 
-    marker = Path(out) / MARKER_NAME
-    if marker.is_symlink() or not marker.is_file() or marker.stat().st_size > ROWS_MAX_BYTES:
-        return None
-    try:
-        content = json.loads(marker.read_text())
-    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
-        return None
-    if isinstance(content, dict) and content.get("written_by") == "lowdim reproduce":
+    content = _read_json_object(Path(out) / MARKER_NAME)
+    if content is not None and content.get("written_by") == "lowdim reproduce":
         return content
     return None
 
