@@ -328,6 +328,18 @@ BAD_FIELDS = {
         r"std must be finite and positive",
     ),
     "std_huge": (dict(count=None, m2=None, std=np.full(N_OBS, 1e300)), r"std\*\*2 overflows"),
+    # Known members are checked even where the loader would not use them (no m2: count unused;
+    # no count: m2 unused; both present: std unused).
+    "count_array_without_m2": (dict(count=np.ones(3), m2=None), r"count has shape \(3,\)"),
+    "count_text_without_m2": (dict(count=np.array("ten"), m2=None), r"count is not a numeric"),
+    "m2_shape_without_count": (dict(m2=np.ones(3), count=None), r"m2 has shape \(3,\)"),
+    "m2_negative_without_count": (dict(m2=-np.ones(N_OBS), count=None), r"m2 .* must be >= 0"),
+    "std_floor_without_stats": (
+        dict(std_floor=np.array(-1.0), count=None, m2=None),
+        r"std_floor is -1.0; expected a positive",
+    ),
+    "std_nan_beside_stats": (dict(std=np.full(N_OBS, np.nan)), r"NaN or infinite values in std"),
+    "std_shape_beside_stats": (dict(std=np.ones(3)), r"std has shape \(3,\)"),
 }
 
 

@@ -474,18 +474,34 @@ def test_push_hold_switch_equals_a_held_push(cheetah):
 
 
 def test_failure_rule_follows_the_profile_under_a_disturbance(cheetah):
-    kw = dict(push=Push(50.0, 0.2), **EVAL)
-    paper = evaluate_policy(cheetah, "HalfCheetah", **kw)
-    final_x = evaluate_policy(
-        cheetah, "HalfCheetah", profile=Profile("paper", failure="final-x"), **kw
-    )
-    # the same rollouts, two rules: one of the two pushed cheetahs ends below 0.85 x the
-    # undisturbed mean final x, none terminates (HalfCheetah cannot)
-    np.testing.assert_array_equal(paper.final_x, final_x.final_x)
-    expected = paper.final_x < 0.85 * paper.reference_final_x
-    assert expected.tolist() == [False, True]
-    assert paper.failure_rate == paper.summary()["failure_rate_termination"] == 0.0
-    assert final_x.failure_rate == final_x.summary()["failure_rate_authors"] == 0.5
+    """Both profiles judge the same rollouts. The final-x rule is checked as a relation on
+    those rollouts at every level, and pinned only where the margin is wide: a 1 mN push
+    (final x a few % off the undisturbed runs', far above 0.85 of it) fails nothing, 500 N on
+    half the steps (the cheetah tumbles: under half of it) fails everything. Which of two
+    moderately (50 N) pushed cheetahs ends below 0.85 is chaos decided by the last bits of
+    floating point, so that case asserts the relation only."""
+    undisturbed = evaluate_policy(cheetah, "HalfCheetah", **EVAL)
+    cases = ((Push(1e-3, 0.2), False), (Push(50.0, 0.2), None), (Push(500.0, 0.5), True))
+    for push, all_fail in cases:
+        kw = dict(push=push, **EVAL)
+        paper = evaluate_policy(cheetah, "HalfCheetah", **kw)
+        final_x = evaluate_policy(
+            cheetah, "HalfCheetah", profile=Profile("paper", failure="final-x"), **kw
+        )
+        # the same rollouts, two rules; none terminates (HalfCheetah cannot)
+        np.testing.assert_array_equal(paper.final_x, final_x.final_x)
+        assert paper.failure_rate == paper.summary()["failure_rate_termination"] == 0.0
+        # the reference: the undisturbed runs' mean final x, from the same starts
+        assert final_x.reference_final_x == float(np.mean(undisturbed.final_x))
+        failed = final_x.final_x < 0.85 * final_x.reference_final_x
+        np.testing.assert_array_equal(final_x.failed_authors, failed)
+        assert final_x.failure_rate == final_x.summary()["failure_rate_authors"] == failed.mean()
+        assert paper.summary()["failure_rate_authors"] == failed.mean()  # reported beside
+        ratio = final_x.final_x / final_x.reference_final_x
+        if all_fail is True:
+            assert (ratio < 0.5).all() and final_x.failure_rate == 1.0, ratio
+        elif all_fail is False:
+            assert (ratio > 0.9).all() and final_x.failure_rate == 0.0, ratio
     authors = evaluate_policy(cheetah, "HalfCheetah", profile="authors", **kw)
     assert authors.summary()["failure_rule"] == "final-x"
     assert authors.failure_rate == authors.summary()["failure_rate_authors"]

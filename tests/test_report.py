@@ -374,6 +374,25 @@ def test_rendered_overlay(tmp_path: Path) -> None:
     )
 
 
+@pytest.mark.skipif(not _rendering_works(), reason="no headless OpenGL (MUJOCO_GL=egl) here")
+def test_rendered_overlay_of_a_relative_store(tmp_path: Path, monkeypatch) -> None:
+    """The render child runs in the report folder: a store named relative to the caller's
+    folder (the demo's ``--out demo-output``) must still find its policies."""
+    from lowdim.policy import LinearPolicy
+
+    root = make_store(tmp_path / "out")
+    for post in POSTS:
+        policy = LinearPolicy.zeros(17, 6, env=ENV)
+        policy.b[:] = 0.5 if post == "identity" else -0.5
+        policy.save(root / "runs" / ENV / post / "seed0" / "policy.npz")
+    monkeypatch.chdir(tmp_path)
+    result = CliRunner().invoke(app, ["report", "out", "--json"])
+    assert result.exit_code == 0, result.output
+    data = json.loads(result.stdout)
+    assert data["rendered"] is True, data
+    assert (root / "report" / f"rollout_{ENV}.png").read_bytes()[:4] == b"\x89PNG"
+
+
 def test_mesh_figure_fits_equal_mesh_dimension(tmp_path: Path) -> None:
     """Curves saved as reproduce saves them (box sizes: the union of every episode's search)
     give back each episode's own Algorithm 2 result."""

@@ -336,19 +336,21 @@ def load_policy(
         b = _vector(data, "b", n_act, path) if "b" in keys else np.zeros(n_act)
         saved_env = _env_name(data, path) if "env" in keys else ""
         mean = _vector(data, "mean", n_obs, path)
-        if "m2" in keys and "count" in keys:
-            floor = (
-                _scalar(data, "std_floor", path, positive=True)
-                if "std_floor" in keys
-                else DEFAULT_STD_FLOOR
-            )
-            count = _scalar(data, "count", path, positive=False)
-            m2 = _vector(data, "m2", n_obs, path)
-            if (m2 < 0).any():
-                raise ValueError(f"policy {str(path)!r}: m2 (sums of squares) must be >= 0")
+        std = _vector(data, "std", n_obs, path)
+        # Every known member is checked whether or not it is used: a malformed one means the
+        # file is not what it claims to be.
+        floor = (
+            _scalar(data, "std_floor", path, positive=True)
+            if "std_floor" in keys
+            else DEFAULT_STD_FLOOR
+        )
+        count = _scalar(data, "count", path, positive=False) if "count" in keys else None
+        m2 = _vector(data, "m2", n_obs, path) if "m2" in keys else None
+        if m2 is not None and (m2 < 0).any():
+            raise ValueError(f"policy {str(path)!r}: m2 (sums of squares) must be >= 0")
+        if m2 is not None and count is not None:
             stats = RunningStats(n_obs, floor, count, mean, m2)
         else:
-            std = _vector(data, "std", n_obs, path)
             stats = _stats_from_mean_std(mean, std, IMPORTED_STATE_COUNT)
     elif keys == {"arr_0"}:
         # Reference ARS: np.savez(path, np.asarray([M, mean, std], dtype=object)), read by the

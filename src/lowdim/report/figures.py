@@ -55,6 +55,20 @@ def _pyplot():
     return plt
 
 
+SUPTITLE_POINTS = 11
+
+
+def _suptitle(fig, text: str) -> None:
+    """A figure title wrapped to the figure's width: a line longer than a one-task figure is
+    wide would be cut at both edges (constrained layout makes room above, never beside)."""
+    import textwrap
+
+    width_pt = fig.get_figwidth() * 72
+    chars = max(20, int(width_pt / (0.6 * SUPTITLE_POINTS)))  # a DejaVu Sans letter: ~0.55 em
+    lines = [textwrap.fill(line, chars) for line in text.splitlines()]
+    fig.suptitle("\n".join(lines), fontsize=SUPTITLE_POINTS)
+
+
 def _save(fig, path: Path) -> Path:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
@@ -135,9 +149,10 @@ def learning_curves(store: Store, path: Path) -> Path | None:
             ax.set_ylabel(f"epoch mean {label}")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
-    fig.suptitle(
+    _suptitle(
+        fig,
         "Learning curves: mean over seeds, band = 95% t-interval over seeds\n"
-        "(continued runs start at the epoch where their parent run stopped)"
+        "(continued runs start at the epoch where their parent run stopped)",
     )
     return _save(fig, path)
 
@@ -230,9 +245,10 @@ def mesh_sizes(store: Store, path: Path) -> Path | None:
         ax.set_ylabel("mesh size m (boxes)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    fig.suptitle(
+    _suptitle(
+        fig,
         "Mesh size over box size; dotted: start of the fit region (m < 0.8 n);\n"
-        "the last segment (into the one-box mesh) is left out of the upper fit"
+        "the last segment (into the one-box mesh) is left out of the upper fit",
     )
     return _save(fig, path)
 
@@ -290,7 +306,7 @@ def failure_rates(store: Store, table4: Table, path: Path) -> Path | None:
     interval = "95% bootstrap CI over seeds"
     if used_wilson:
         interval += " (Wilson interval over rollouts where seeds are too few)"
-    fig.suptitle(f"Failure rates at the calibrated level; dotted: 20% target\nbars: {interval}")
+    _suptitle(fig, f"Failure rates at the calibrated level; dotted: 20% target\nbars: {interval}")
     return _save(fig, path)
 
 
@@ -323,5 +339,5 @@ def return_vs_lower(store: Store, path: Path) -> Path | None:
         ax.set_title(env)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle("Return against lower mesh dimension: one point per seed and post-processor")
+    _suptitle(fig, "Return against lower mesh dimension: one point per seed and post-processor")
     return _save(fig, path)

@@ -118,10 +118,12 @@ def render_overlay(
     for backend in backends:
         fd, tmp = tempfile.mkstemp(prefix=".render.", suffix=".npz", dir=report_dir)
         os.close(fd)
+        # The child runs in report_dir, so every path it is handed is absolute (a relative
+        # one would name a file relative to the wrong folder).
         request = {
             "env": env,
-            "out": tmp,
-            "policies": {k: str(v) for k, v in policies.items()},
+            "out": os.path.abspath(tmp),
+            "policies": {k: os.path.abspath(v) for k, v in policies.items()},
         }
         child_env = dict(os.environ, MUJOCO_GL=backend)
         if backend == "osmesa":
@@ -159,7 +161,7 @@ def render_overlay(
 def _compose(env: str, seed: int, images: dict[str, np.ndarray]) -> bytes:
     import io
 
-    from lowdim.report.figures import _pyplot
+    from lowdim.report.figures import _pyplot, _suptitle
 
     plt = _pyplot()
     labels = [k for k in images if not k.endswith("__frames")]
@@ -169,7 +171,7 @@ def _compose(env: str, seed: int, images: dict[str, np.ndarray]) -> bytes:
         frames = int(images[label + "__frames"])
         ax.set_title(f"{label}: {frames} frames (every {EVERY}th step)")
         ax.axis("off")
-    fig.suptitle(f"{env}, seed {seed}: every {EVERY}th frame of a {STEPS}-step rollout overlaid")
+    _suptitle(fig, f"{env}, seed {seed}: every {EVERY}th frame of a {STEPS}-step rollout overlaid")
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
     plt.close(fig)

@@ -1,0 +1,63 @@
+"""``pytest --fp-jitter``: start every simulation ~1e-12 (relative) away from where it was asked.
+
+A test that passes on one CPU and fails on another usually pins an outcome that the last bits of
+floating point decide (a chaotic rollout's return, which of two pushed runs falls). Such a test
+also fails when the initial states move by about one rounding error, which is what this does,
+here, on this CPU. The perturbation is a pure function of the state it is given, so two
+implementations started from the same state (lowdim against Gymnasium) are perturbed alike.
+
+It lives in the tests, not in lowdim: ``tests/conftest.py`` installs it in the test process,
+and child processes (the CLI run as a subprocess, worker pools) get it through this file, which
+Python imports at start-up as ``sitecustomize`` when this folder is on ``PYTHONPATH`` and
+``LOWDIM_TEST_FP_JITTER=1`` is set.
+"""
+
+from __future__ import annotations
+
+import os
+
+RELATIVE = 1e-12
+ENV_VAR = "LOWDIM_TEST_FP_JITTER"
+
+
+def perturb(values):
+    """``values + 1e-12 * max(|values|, 1) * (+1, -1, +1, ...)`` along the last axis."""
+    import numpy as np
+
+    values = np.asarray(values, dtype=np.float64)
+    sign = np.where(np.arange(values.shape[-1]) % 2 == 0, 1.0, -1.0)
+    return values + RELATIVE * np.maximum(np.abs(values), 1.0) * sign
+
+
+def install(gymnasium: bool = True) -> None:
+    """Perturb the states that start lowdim's (and Gymnasium's) simulations (idempotent)."""
+    from lowdim.envs.batch_env import BatchEnv
+
+    if not getattr(BatchEnv._start, "_fp_jitter", False):
+        start = BatchEnv._start
+
+        def jittered_start(self, qpos, qvel):
+            return start(self, perturb(qpos), perturb(qvel))
+
+        jittered_start._fp_jitter = True  # type: ignore[attr-defined]
+        BatchEnv._start = jittered_start
+    if not gymnasium:
+        return
+    try:
+        from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
+    except ImportError:  # gymnasium without its MuJoCo extra: nothing of it to perturb
+        return
+    if not getattr(MujocoEnv.set_state, "_fp_jitter", False):
+        set_state = MujocoEnv.set_state
+
+        def jittered_set_state(self, qpos, qvel):
+            return set_state(self, perturb(qpos), perturb(qvel))
+
+        jittered_set_state._fp_jitter = True  # type: ignore[attr-defined]
+        MujocoEnv.set_state = jittered_set_state
+
+
+if os.environ.get(ENV_VAR) == "1":
+    # A child process: lowdim's commands never step Gymnasium's envs, and importing it would
+    # slow every child down.
+    install(gymnasium=False)
