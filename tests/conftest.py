@@ -12,7 +12,10 @@ simulator differently opts out with ``@pytest.mark.fp_exact``.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import importlib.util
+import json
 import os
 from pathlib import Path
 
@@ -58,6 +61,11 @@ def pytest_addoption(parser: pytest.Parser) -> None:
         help="perturb every simulation's initial state by ~1e-12 relative (this process and "
         "its children): a test that fails under it depends on this CPU's rounding",
     )
+    parser.addoption(
+        "--fp-jitter-pattern",
+        default="0xA5A",
+        help="the 12 low mantissa bits --fp-jitter writes (another value: another perturbation)",
+    )
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -70,6 +78,7 @@ def pytest_configure(config: pytest.Config) -> None:
         "under --fp-jitter",
     )
     if config.getoption("--fp-jitter"):
+        os.environ["LOWDIM_TEST_FP_JITTER_PATTERN"] = config.getoption("--fp-jitter-pattern")
         jitter = _jitter_module()
         os.environ[jitter.ENV_VAR] = "1"
         path = os.environ.get("PYTHONPATH")
@@ -106,3 +115,41 @@ def _fp_jitter(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch):
         pass
     jitter.install()
     yield
+
+
+# --- shared end-to-end runs: made once per test run, even across pytest-xdist workers -----------
+
+
+@contextlib.contextmanager
+def _exclusive(lock: Path):
+    with lock.open("a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _shared_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A folder every xdist worker of this run sees (the workers' base temp's parent)."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
+@pytest.fixture(scope="session")
+def tiny_reproduce(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, dict]:
+    """``(config, store, summary)``: one uninterrupted ``lowdim reproduce`` of
+    ``test_reproduce.TINY`` (HalfCheetah, identity + lower-mesh, 2 seeds, 2 + 2 epochs), the
+    reference that the kill/resume tests and the Ray back end are compared with. Tests read it;
+    a test that must change a store copies the config and runs its own."""
+    from test_reproduce import TINY, _run
+
+    root = _shared_root(tmp_path_factory) / "tiny-reproduce"
+    with _exclusive(_shared_root(tmp_path_factory) / "tiny-reproduce.lock"):
+        config, out, done = root / "tiny.toml", root / "one-pass", root / "summary.json"
+        if not done.is_file():
+            root.mkdir(exist_ok=True)
+            config.write_text(TINY)
+            summary = _run(config, out)
+            done.write_text(json.dumps(summary))
+    return config, out, json.loads(done.read_text())

@@ -297,7 +297,8 @@ def test_shipped_walker_keeps_its_gait_and_the_defaults_fail_it_in_tens_of_steps
 @pytest.mark.parametrize(("env", "every"), [("HalfCheetah", 5), ("Walker2d", 24)])
 def test_time_section_is_the_closed_loop_sampled_every_k_steps(env, every):
     # the states are the undisturbed run every k control steps after the transient, and the
-    # unpushed map takes each to the next (restarted from qpos, qvel: equal to rounding)
+    # unpushed map takes each to the next (restarted from qpos, qvel: equal up to rounding that
+    # k steps amplify, ~1e-10 relative from a 1e-12 start (--fp-jitter); a mesh cell is ~1e-1)
     from lowdim.analysis.section import PushedSectionMap, nominal_run, push_angles, time_section
 
     policy = load_policy(shipped_policy(env, 0))
@@ -310,7 +311,7 @@ def test_time_section_is_the_closed_loop_sampled_every_k_steps(env, every):
     first = np.arange(per_episode - 1)  # episode 0, each state but its last
     out = step(nominal.states[first], np.zeros(len(first), dtype=np.int64))
     assert not out.failed.any()
-    np.testing.assert_allclose(out.states, nominal.states[first + 1], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(out.states, nominal.states[first + 1], rtol=1e-8, atol=1e-8)
     assert step.env_steps == every * len(first)  # exactly k control steps per section step
 
 

@@ -19,7 +19,7 @@ import pytest
 from lowdim.experiment import store
 from lowdim.experiment.config import parse_config
 from lowdim.run import TIMING_FIELDS
-from test_reproduce import TINY, _command, _run, _wait_for
+from test_reproduce import TINY, _command, _wait_for
 
 # The tiny grid of tests/test_reproduce.py: HalfCheetah, identity + lower-mesh, seeds 0 and 1,
 # 2 + 2 epochs, 2 directions, evaluation 2 x 150 steps, one robustness disturbance.
@@ -38,13 +38,9 @@ def ray_cluster():
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory):
-    """The tiny config and one pass of it on the local back end."""
-    root = tmp_path_factory.mktemp("ray-backend")
-    config = root / "tiny.toml"
-    config.write_text(TINY)
-    out = root / "local"
-    _run(config, out)
+def reference(tiny_reproduce):
+    """The tiny config and one pass of it on the local back end (tests/conftest.py)."""
+    config, out, _ = tiny_reproduce
     return config, out
 
 

@@ -431,3 +431,25 @@ def test_continued_runs_follow_their_parent(tmp_path: Path) -> None:
     store = load_store(root)
     assert _parent_last_epoch(store, root / "runs" / ENV / "identity" / "seed0") is None
     assert _parent_last_epoch(store, root / "runs" / ENV / "lower-mesh" / "seed0") == 3
+
+
+def test_every_figure_title_fits_inside_its_figure(tmp_path: Path, monkeypatch) -> None:
+    """A one-task store gives the narrowest figures: no title may run past an edge."""
+    from lowdim.report import figures
+
+    root = make_store(tmp_path / "out")
+    checked = []
+    save = figures._save
+
+    def checking_save(fig, path):
+        renderer = fig.canvas.get_renderer()
+        fig.canvas.draw()
+        box = fig._suptitle.get_window_extent(renderer)
+        assert box.x0 >= 0 and box.x1 <= fig.bbox.width, (path.name, box, fig.bbox)
+        assert box.y1 <= fig.bbox.height, (path.name, box)
+        checked.append(path.name)
+        return save(fig, path)
+
+    monkeypatch.setattr(figures, "_save", checking_save)
+    write_report(root, render=False)
+    assert set(checked) == set(FIGURE_FILES)

@@ -71,14 +71,9 @@ def _run(config: Path, out: Path) -> dict:
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    """The tiny config and one uninterrupted pass of it."""
-    root = tmp_path_factory.mktemp("reproduce")
-    config = root / "tiny.toml"
-    config.write_text(TINY)
-    out = root / "one-pass"
-    summary = _run(config, out)
-    return config, out, summary
+def tiny(tiny_reproduce):
+    """The tiny config and one uninterrupted pass of it (made once: tests/conftest.py)."""
+    return tiny_reproduce
 
 
 def _results(out: Path) -> pd.DataFrame:

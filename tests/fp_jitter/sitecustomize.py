@@ -16,17 +16,30 @@ from __future__ import annotations
 
 import os
 
-RELATIVE = 1e-12
 ENV_VAR = "LOWDIM_TEST_FP_JITTER"
 
 
+LOW_BITS = 12
+"""The lowest 12 of float64's 52 mantissa bits: a change of at most 2**-40 ~ 9e-13 relative."""
+PATTERN_VAR = "LOWDIM_TEST_FP_JITTER_PATTERN"
+PATTERN = int(os.environ.get(PATTERN_VAR, "0xA5A"), 0) & ((1 << LOW_BITS) - 1)
+"""The bits written; ``--fp-jitter-pattern`` picks others (another perturbation, same size)."""
+
+
 def perturb(values):
-    """``values + 1e-12 * max(|values|, 1) * (+1, -1, +1, ...)`` along the last axis."""
+    """``values`` with the lowest :data:`LOW_BITS` mantissa bits set to a fixed pattern.
+
+    Idempotent (a state read back from a perturbed simulation and started again, as the
+    Gymnasium comparisons do, is not perturbed twice) and a pure function of the value, so two
+    implementations handed the same state start from the same perturbed state.
+    """
     import numpy as np
 
-    values = np.asarray(values, dtype=np.float64)
-    sign = np.where(np.arange(values.shape[-1]) % 2 == 0, 1.0, -1.0)
-    return values + RELATIVE * np.maximum(np.abs(values), 1.0) * sign
+    values = np.array(values, dtype=np.float64)  # a C-contiguous copy
+    mask = np.uint64((1 << LOW_BITS) - 1)
+    bits = values.view(np.uint64)
+    jittered = ((bits & ~mask) | np.uint64(PATTERN)).view(np.float64)
+    return np.where(np.isfinite(values), jittered, values)
 
 
 def install(gymnasium: bool = True) -> None:

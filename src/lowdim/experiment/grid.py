@@ -64,6 +64,13 @@ def shipped_policy(env: str, seed: int) -> Path | None:
     return path if path.is_file() else None
 
 
+def shipped_metrics(policy: Path) -> Path | None:
+    """The ``metrics.csv`` of the training run that made a shipped policy, or None (shipped
+    beside it as ``<name>.metrics.csv``), so the learning curves show its epochs too."""
+    path = Path(policy).with_suffix(".metrics.csv")
+    return path if path.is_file() else None
+
+
 def _trains_like_paper(profile: Profile) -> bool:
     return all(getattr(profile, s) == PRESETS["paper"][s] for s in TRAINING_SWITCHES)
 
@@ -133,7 +140,9 @@ class TrainTask:
         store.check_run_config(folder, wanted)
         if self.shipped is not None:
             command = SHIPPED_COMMAND.format(env=self.env, seed=self.seed)
-            store.install_shipped_run(folder, wanted, self.shipped, command)
+            store.install_shipped_run(
+                folder, wanted, self.shipped, command, shipped_metrics(self.shipped)
+            )
             return
         from lowdim.run import RunFolder
 
@@ -142,7 +151,10 @@ class TrainTask:
             run.write_config(wanted)
 
     def env_steps(self, out: Path) -> int:
-        """Env-steps its metrics record (0 for a shipped run: nothing was simulated here)."""
+        """Env-steps its metrics record (0 for a shipped run: nothing was simulated here,
+        though it ships the metrics of the run that made it)."""
+        if self.shipped is not None:
+            return 0
         return store.run_timesteps(self.folder(out))
 
 

@@ -369,18 +369,28 @@ def run_timesteps(folder) -> int:
     return int(rows[-1]["timesteps"]) if rows else 0
 
 
-def install_shipped_run(folder, config, policy_file, command: str) -> None:
-    """A run folder holding a policy shipped with the package: ``policy.npz`` (a byte copy)
-    and a ``config.json`` whose ``shipped`` says where it came from and which command made it
-    (no metrics.csv or checkpoint: it was not trained here)."""
+def install_shipped_run(folder, config, policy_file, command: str, metrics_file=None) -> None:
+    """A run folder holding a policy shipped with the package: ``policy.npz`` (a byte copy),
+    the ``metrics.csv`` of the run that made it where one is shipped (``metrics_file``; its
+    learning curve), and a ``config.json`` whose ``shipped`` says where it came from and which
+    command made it (no checkpoint: it was not trained here)."""
     from pathlib import Path
 
     from lowdim._io import atomic_write_bytes, atomic_write_json
     from lowdim.policy import load_policy
+    from lowdim.run import RunFolder
 
     folder = Path(folder)
     load_policy(policy_file, env=config.env)  # checked like any policy
     atomic_write_bytes(folder / "policy.npz", Path(policy_file).read_bytes())
+    if metrics_file is not None:
+        atomic_write_bytes(folder / "metrics.csv", Path(metrics_file).read_bytes())
+        rows = RunFolder(folder).read_metrics()  # checked like any run's metrics
+        if len(rows) != config.epochs:
+            (folder / "metrics.csv").unlink()
+            raise ValueError(
+                f"shipped {Path(metrics_file).name} holds {len(rows)} epochs, not {config.epochs}"
+            )
     atomic_write_json(
         folder / "config.json",
         {

@@ -109,6 +109,7 @@ def _parent_last_epoch(store: Store, run: Path) -> int | None:
 def learning_curves(store: Store, path: Path) -> Path | None:
     folders = run_folders(store)
     curves: dict[tuple[str, str], dict[int, pd.DataFrame]] = {}
+    handovers: dict[str, set[int]] = {}  # env -> epochs after which continued runs start
     for (env, post, seed), run in folders.items():
         metrics = read_metrics(run)
         if metrics is None or metrics.empty or "return_mean" not in metrics:
@@ -117,6 +118,7 @@ def learning_curves(store: Store, path: Path) -> Path | None:
         if parent_last is not None:  # the first continued epoch follows the parent's last
             offset = parent_last - int(metrics["epoch"].min()) + 1
             metrics = metrics.assign(epoch=metrics["epoch"] + offset)
+            handovers.setdefault(env, set()).add(parent_last)
         curves.setdefault((env, post), {})[seed] = metrics.set_index("epoch")
     if not curves:
         store.notes.append("learning curves: no run folder with a readable metrics.csv")
@@ -144,6 +146,8 @@ def learning_curves(store: Store, path: Path) -> Path | None:
                 n = values.shape[1]
                 ax.plot(x, mean, color=color, label=f"{post} ({n} seed{'s' * (n != 1)})")
                 ax.fill_between(x, low, high, color=color, alpha=0.2, linewidth=0)
+            for epoch in sorted(handovers.get(env, ())):
+                ax.axvline(epoch + 0.5, color="0.4", ls=":", lw=0.8)
             ax.set_title(f"{env}: {label}")
             ax.set_xlabel("epoch")
             ax.set_ylabel(f"epoch mean {label}")
@@ -152,7 +156,7 @@ def learning_curves(store: Store, path: Path) -> Path | None:
     _suptitle(
         fig,
         "Learning curves: mean over seeds, band = 95% t-interval over seeds\n"
-        "(continued runs start at the epoch where their parent run stopped)",
+        "(continued runs start at the epoch where their parent run stopped, dotted line)",
     )
     return _save(fig, path)
 
