@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: demo test lint clean
+.PHONY: demo test test-jitter lint clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -15,8 +15,17 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/lowdim reproduce --preset demo --out demo-output
 
+# One pytest-xdist worker per core; a file's tests stay on one worker (module fixtures once).
+TEST_ARGS := -q -n logical --dist loadfile
+
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest $(TEST_ARGS)
+
+# The simulation-level tests again, every initial state ~1e-12 off (tests/conftest.py): a test
+# that fails here pins an outcome that rounding decides, and would fail on another CPU.
+test-jitter: $(STAMP)
+	$(BIN)/python -m pytest $(TEST_ARGS) -m simulation --fp-jitter --fp-jitter-pattern 0xA5A
+	$(BIN)/python -m pytest $(TEST_ARGS) -m simulation --fp-jitter --fp-jitter-pattern 0x123
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

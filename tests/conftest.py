@@ -117,6 +117,38 @@ def _fp_jitter(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch):
     yield
 
 
+# --- shared fixtures ------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def cli():
+    """``cli(*args)``: ``lowdim *args`` in this process (Typer's runner), every arg as text."""
+    from typer.testing import CliRunner
+
+    from lowdim.cli import app
+
+    runner = CliRunner()
+    return lambda *args: runner.invoke(app, [str(a) for a in args])
+
+
+@pytest.fixture(scope="session")
+def shipped_cheetah():
+    """The shipped HalfCheetah identity policy of seed 0 (a gait: it runs ~110 m in 400 steps)."""
+    from lowdim.experiment.grid import shipped_policy
+    from lowdim.policy import load_policy
+
+    return load_policy(shipped_policy("HalfCheetah", 0), env="HalfCheetah")
+
+
+@pytest.fixture(scope="session")
+def shipped_walker():
+    """The shipped Walker2d identity policy of seed 0 (walks without falling)."""
+    from lowdim.experiment.grid import shipped_policy
+    from lowdim.policy import load_policy
+
+    return load_policy(shipped_policy("Walker2d", 0), env="Walker2d")
+
+
 # --- shared end-to-end runs: made once per test run, even across pytest-xdist workers -----------
 
 

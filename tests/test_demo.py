@@ -20,6 +20,24 @@ def test_shipped_identity_policies_are_working_halfcheetah_policies(seed):
     assert mean_return(policy, DEMO_ENV, episodes=2, steps=1000, seed=0) > 2500
 
 
+@pytest.mark.parametrize("seed", DEMO_SEEDS)
+def test_shipped_identity_policies_carry_their_training_record(seed, tmp_path):
+    """Each ships the metrics.csv of the 100-epoch run that made it: the demo's learning
+    curves show identity's epochs before lower-mesh continues."""
+    import shutil
+
+    from lowdim.experiment.grid import shipped_metrics
+    from lowdim.run import RunFolder
+
+    metrics = shipped_metrics(embedded_policy_path(seed))
+    assert metrics is not None
+    shutil.copy(metrics, tmp_path / "metrics.csv")
+    rows = RunFolder(tmp_path).read_metrics()  # the run module's own table, checked
+    assert [row["epoch"] for row in rows] == list(range(1, 101))
+    assert rows[-1]["timesteps"] == 100 * 2 * 50 * 1000  # 100 epochs of 2 N rollouts
+    assert rows[-1]["return_mean"] > rows[0]["return_mean"]
+
+
 def test_the_demo_preset_uses_every_shipped_policy():
     config = load_preset("demo")
     assert tuple(config.envs) == (DEMO_ENV,)

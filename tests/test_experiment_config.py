@@ -200,6 +200,16 @@ def test_shipped_identity_policy_is_installed_not_trained(tmp_path):
     assert "lowdim train --env HalfCheetah" in saved["shipped"]["command"]
     assert saved["epochs"] == 100 and saved["ars"]["directions"] == 50
     assert identity[0].done(config, tmp_path)
+    # It carries the training record of the run that made it (the learning curves), but
+    # simulated nothing here.
+    from lowdim.experiment.grid import shipped_metrics
+    from lowdim.run import RunFolder
+
+    assert (folder / "metrics.csv").read_bytes() == shipped_metrics(
+        identity[0].shipped
+    ).read_bytes()
+    assert len(RunFolder(folder).read_metrics()) == 100
+    assert identity[0].env_steps(tmp_path) == 0
     # The authors' profile trains differently: the paper-profile policy does not stand in.
     authors = ExperimentConfig.from_dict({**config.to_dict(), "profile": "authors"})
     assert all(t.shipped is None for t in build_grid(authors).train)

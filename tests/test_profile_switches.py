@@ -392,8 +392,8 @@ def test_train_with_the_authors_profile_records_it_and_resumes_exactly(tmp_path)
 
 
 @pytest.fixture(scope="module")
-def cheetah() -> LinearPolicy:
-    return load_policy(embedded_policy_path())
+def cheetah(shipped_cheetah) -> LinearPolicy:
+    return shipped_cheetah
 
 
 def normalized_trajectories(policy, evaluation):

@@ -357,27 +357,9 @@ def _rendering_works() -> bool:
 
 
 @pytest.mark.skipif(not _rendering_works(), reason="no headless OpenGL (MUJOCO_GL=egl) here")
-def test_rendered_overlay(tmp_path: Path) -> None:
-    from lowdim.policy import LinearPolicy
-
-    root = make_store(tmp_path / "out")
-    for post in POSTS:
-        policy = LinearPolicy.zeros(17, 6, env=ENV)
-        policy.b[:] = 0.5 if post == "identity" else -0.5
-        policy.save(root / "runs" / ENV / post / "seed0" / "policy.npz")
-    result = build_report(root)
-    assert result.rendered, result.render_note
-    image = root / "report" / f"rollout_{ENV}.png"
-    assert image.is_file() and image.read_bytes()[:4] == b"\x89PNG"
-    assert (
-        "Rendered rollouts: rendered with MUJOCO_GL=" in (root / "report" / "index.md").read_text()
-    )
-
-
-@pytest.mark.skipif(not _rendering_works(), reason="no headless OpenGL (MUJOCO_GL=egl) here")
 def test_rendered_overlay_of_a_relative_store(tmp_path: Path, monkeypatch) -> None:
-    """The render child runs in the report folder: a store named relative to the caller's
-    folder (the demo's ``--out demo-output``) must still find its policies."""
+    """The overlay is rendered, also for a store named relative to the caller's folder (the
+    demo's ``--out demo-output``), though the render child runs in the report folder."""
     from lowdim.policy import LinearPolicy
 
     root = make_store(tmp_path / "out")
@@ -391,6 +373,8 @@ def test_rendered_overlay_of_a_relative_store(tmp_path: Path, monkeypatch) -> No
     data = json.loads(result.stdout)
     assert data["rendered"] is True, data
     assert (root / "report" / f"rollout_{ENV}.png").read_bytes()[:4] == b"\x89PNG"
+    index = (root / "report" / "index.md").read_text()
+    assert "Rendered rollouts: rendered with MUJOCO_GL=" in index
 
 
 def test_mesh_figure_fits_equal_mesh_dimension(tmp_path: Path) -> None:
