@@ -280,7 +280,9 @@ def test_numpy_integers_are_integers():
 
 def test_shipped_walker_keeps_its_gait_and_the_defaults_fail_it_in_tens_of_steps():
     # lowdim train --env Walker2d --epochs 100 --seed 0: it walks (apex every ~24 steps) and
-    # the default push (700 N) fells it in about 40 steps: Monte Carlo is quick to measure.
+    # the default push (700 N) fells it in tens of section steps: Monte Carlo is quick to
+    # measure. Rounding moves the numbers (56 [41, 78] on one machine, longest run 182), so
+    # the bounds are wide: 2.5x around the interval, the cap over twice the longest run.
     r = run(
         WALKER, "--box-size", 8, "--mc-episodes", 40, "--mc-max-steps", 400, "--threads", 2,
         "--json", "--no-progress",

@@ -27,7 +27,8 @@ PATTERN = int(os.environ.get(PATTERN_VAR, "0xA5A"), 0) & ((1 << LOW_BITS) - 1)
 
 
 def perturb(values):
-    """``values`` with the lowest :data:`LOW_BITS` mantissa bits set to a fixed pattern.
+    """``values`` with the lowest :data:`LOW_BITS` mantissa bits set to a fixed pattern (and
+    values under 2**-40, zeros among them, moved to 2**-40 with that pattern).
 
     Idempotent (a state read back from a perturbed simulation and started again, as the
     Gymnasium comparisons do, is not perturbed twice) and a pure function of the value, so two
@@ -39,6 +40,12 @@ def perturb(values):
     mask = np.uint64((1 << LOW_BITS) - 1)
     bits = values.view(np.uint64)
     jittered = ((bits & ~mask) | np.uint64(PATTERN)).view(np.float64)
+    # Zeros (a state at rest) and values below 2**-40 move to +-2**-40 with the pattern's low
+    # bits: an absolute change of ~1e-12, and a fixed point of the rule above.
+    floor = np.float64(2.0**-40)
+    floor = np.array([floor]).view(np.uint64)[0] | np.uint64(PATTERN)
+    floor = np.array([floor]).view(np.float64)[0]
+    jittered = np.where(np.abs(values) < 2.0**-40, np.copysign(floor, values), jittered)
     return np.where(np.isfinite(values), jittered, values)
 
 
