@@ -11,6 +11,17 @@ not ``mkstemp``'s private ``0o600``: results are meant to be shared.
 Write failures (disk full, permission denied, read-only file system, a path under a file) raise
 :class:`WriteError`, an ``OSError`` whose message names the path and what to do, so a command
 reports it in one line.
+
+**Nothing through a link.** A results store or a report folder is a folder people download and
+share (a tarball keeps symbolic links), so nothing lowdim writes or reads in a folder it owns may
+go through a link it did not make: :func:`check_inside` walks a path below such a folder (its
+``root``) and refuses, with :class:`UnsafePathError` naming the path, a symbolic link, a FIFO, a
+device or a socket in place of one of its folders or files; :func:`safe_dir` makes folders that
+way and :func:`check_tree` checks a whole folder lowdim owns. Every atomic write creates its
+temporary file with ``O_EXCL | O_NOFOLLOW`` in the folder it opened (its ``root=`` chain checked
+first when given) and refuses to replace a link or special file; :func:`open_regular` opens an
+existing or new file with ``O_NOFOLLOW | O_NONBLOCK`` (a FIFO cannot block it) and checks with
+``fstat`` that it is a regular file.
 """
 
 from __future__ import annotations
@@ -21,6 +32,8 @@ import io
 import json
 import os
 import re
+import secrets
+import stat
 import tempfile
 import threading
 from collections.abc import Iterable, Iterator, Mapping
@@ -31,8 +44,8 @@ from typing import Any
 import numpy as np
 
 TEMPORARY_PATTERN = r"\.{name}\.[A-Za-z0-9_]{{8}}\.tmp"
-"""``re`` pattern (formatted with the escaped file name) of this module's temporary files;
-``tempfile.mkstemp`` draws 8 characters from letters, digits and ``_``."""
+"""``re`` pattern (formatted with the escaped file name) of this module's temporary files: 8
+random characters from letters, digits and ``_`` (as ``tempfile.mkstemp`` draws them)."""
 
 _HINTS = {
     errno.ENOSPC: "free some disk space or pick another folder",
@@ -78,56 +91,320 @@ def current_umask() -> int:
     return mask
 
 
-def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
+class UnsafePathError(WriteError, ValueError):
+    """A path lowdim refuses to read or write: a symbolic link, FIFO, device or socket where a
+    file or folder of its own belongs, or a path that leads out of the folder it owns. Both an
+    ``OSError`` (:class:`WriteError`: commands report write failures in one line) and a
+    ``ValueError`` (bad input), so every command's existing error handling reports it."""
+
+
+_WHAT = {
+    stat.S_IFLNK: "a symbolic link",
+    stat.S_IFIFO: "a FIFO",
+    stat.S_IFCHR: "a character device",
+    stat.S_IFBLK: "a block device",
+    stat.S_IFSOCK: "a socket",
+    stat.S_IFDIR: "a folder",
+    stat.S_IFREG: "a file",
+}
+
+
+def _what(mode: int) -> str:
+    return _WHAT.get(stat.S_IFMT(mode), "a special file")
+
+
+def unsafe_path(path: str | os.PathLike[str], what: str, want: str = "a file") -> UnsafePathError:
+    """The one-line refusal of ``path``, which is ``what`` where lowdim keeps ``want``."""
+    return UnsafePathError(
+        f"refusing {str(path)!r}: it is {what} where lowdim keeps {want} of its own; lowdim never "
+        "reads or writes through links or special files (move it away)"
+    )
+
+
+def _relative_parts(root: Path, path: Path) -> tuple[str, ...]:
+    try:
+        rel = path.relative_to(root)
+    except ValueError:
+        raise unsafe_path(path, f"outside {str(root)!r}", "a path") from None
+    if any(part in ("..", "") for part in rel.parts) or rel.is_absolute():
+        raise unsafe_path(path, f"a path that leads out of {str(root)!r}", "a path")
+    return rel.parts
+
+
+def check_inside(
+    root: str | os.PathLike[str], path: str | os.PathLike[str], *, kind: str = "file"
+) -> Path:
+    """Check that ``path`` (``root`` joined with names) stays inside ``root`` with no link or
+    special file on the way: every existing folder below ``root`` is a real folder, and
+    ``path`` itself is absent or a regular file (``kind="file"``) or a real folder
+    (``kind="dir"``). ``root`` itself may be anything that is a folder (the user named it).
+    Returns ``path``; raises :class:`UnsafePathError` naming the first offending path."""
+    root, path = Path(root), Path(path)
+    parts = _relative_parts(root, path)
+    current = root
+    for i, part in enumerate(parts):
+        current = current / part
+        try:
+            mode = os.lstat(current).st_mode
+        except FileNotFoundError:
+            return path  # nothing below it exists either
+        except NotADirectoryError:
+            raise unsafe_path(current.parent, "a file", "a folder") from None
+        except OSError as exc:
+            raise UnsafePathError(
+                f"cannot check {str(current)!r} ({exc.strerror or exc}); lowdim checks every "
+                "path of its own for links before it uses it"
+            ) from None
+        last = i == len(parts) - 1
+        want_dir = not last or kind == "dir"
+        if want_dir and not stat.S_ISDIR(mode):
+            raise unsafe_path(current, _what(mode), "a folder")
+        if not want_dir and not stat.S_ISREG(mode):
+            raise unsafe_path(current, _what(mode), "a file")
+    return path
+
+
+def safe_dir(root: str | os.PathLike[str], path: str | os.PathLike[str]) -> Path:
+    """Make the folder ``path`` below ``root`` (``root`` itself must exist), one level at a time,
+    each level checked to be a real folder (not a link) once it exists. Returns ``path``;
+    :class:`UnsafePathError` as :func:`check_inside`, :class:`WriteError` when a level cannot
+    be made."""
+    root, path = Path(root), Path(path)
+    current = root
+    for part in _relative_parts(root, path):
+        current = current / part
+        try:
+            os.mkdir(current)  # never follows a link: an existing link is FileExistsError
+        except FileExistsError:
+            pass
+        except OSError as exc:
+            raise _write_error(exc, current) from exc
+        try:
+            mode = os.lstat(current).st_mode
+        except OSError as exc:
+            raise _write_error(exc, current) from exc
+        if not stat.S_ISDIR(mode):
+            raise unsafe_path(current, _what(mode), "a folder")
+    return path
+
+
+def check_tree(root: str | os.PathLike[str], path: str | os.PathLike[str]) -> Path:
+    """Check the folder ``path`` below ``root`` and everything in it (when it exists): only real
+    folders and regular files, no link, FIFO, device or socket anywhere. For the folders lowdim
+    owns whole (a store's ``runs/``, ``evals/``, ``report/``, ...). Returns ``path``."""
+    path = check_inside(root, path, kind="dir")
+    if not os.path.lexists(path):
+        return path
+    stack = [path]
+    while stack:
+        folder = stack.pop()
+        try:
+            entries = list(os.scandir(folder))
+        except OSError as exc:
+            raise UnsafePathError(
+                f"cannot read the folder {str(folder)!r} ({exc.strerror or exc}); lowdim checks "
+                "every folder of its own for links before it uses it"
+            ) from None
+        for entry in entries:
+            try:
+                mode = entry.stat(follow_symlinks=False).st_mode
+            except OSError:
+                continue  # vanished meanwhile
+            if stat.S_ISDIR(mode):
+                stack.append(Path(entry.path))
+            elif not stat.S_ISREG(mode):
+                raise unsafe_path(entry.path, _what(mode), "a file or folder")
+    return path
+
+
+_O_NOFOLLOW = getattr(os, "O_NOFOLLOW", 0)
+_O_NONBLOCK = getattr(os, "O_NONBLOCK", 0)
+_O_CLOEXEC = getattr(os, "O_CLOEXEC", 0)
+_O_DIRECTORY = getattr(os, "O_DIRECTORY", 0)
+
+
+def open_regular(
+    path: str | os.PathLike[str],
+    flags: int = os.O_RDONLY,
+    *,
+    root: str | os.PathLike[str] | None = None,
+) -> int:
+    """Open the regular file ``path`` (``flags`` as ``os.open``; with ``O_CREAT`` it may be
+    new, mode ``0o666`` less the umask) with ``O_NOFOLLOW | O_NONBLOCK``: a link is refused, a
+    FIFO or device neither blocks nor is used (``fstat`` checks it is a regular file; the
+    descriptor is then made blocking again). ``root``: check the path below it first
+    (:func:`check_inside`). Returns the descriptor; :class:`UnsafePathError` for a link or
+    special file, ``OSError`` for anything else the open raises."""
+    path = Path(path)
+    if root is not None:
+        check_inside(root, path)
+    try:
+        mode = os.lstat(path).st_mode
+    except FileNotFoundError:
+        pass
+    else:
+        if not stat.S_ISREG(mode):  # refused before opening: opening a device can act
+            raise unsafe_path(path, _what(mode))
+    try:
+        fd = os.open(path, flags | _O_NOFOLLOW | _O_NONBLOCK | _O_CLOEXEC, 0o666)
+    except OSError as exc:
+        if exc.errno in (errno.ELOOP, errno.ENXIO, errno.EMLINK):
+            try:
+                what = _what(os.lstat(path).st_mode)
+            except OSError:
+                what = "a symbolic link"
+            raise unsafe_path(path, what) from None
+        raise
+    try:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            raise unsafe_path(path, _what(mode))
+        if _O_NONBLOCK:
+            os.set_blocking(fd, True)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
+
+
+class FileTooLarge(ValueError):
+    """A file larger than the caller's limit (``size`` and ``limit`` in bytes)."""
+
+    def __init__(self, path: Path, size: int, limit: int) -> None:
+        super().__init__(
+            f"{str(path)!r} is {size / 2**20:.1f} MiB, more than the {limit / 2**20:.0f} MiB "
+            "such a file of lowdim's has at most; it is not one lowdim wrote (move it away)"
+        )
+        self.size, self.limit = size, limit
+
+
+def read_regular(
+    path: str | os.PathLike[str],
+    *,
+    limit: int,
+    root: str | os.PathLike[str] | None = None,
+) -> bytes:
+    """The bytes of the regular file ``path`` (:func:`open_regular`), at most ``limit`` of them
+    (:class:`FileTooLarge` before reading anything, checked on the open descriptor)."""
+    path = Path(path)
+    fd = open_regular(path, os.O_RDONLY, root=root)
+    with os.fdopen(fd, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        if size > limit:
+            raise FileTooLarge(path, size, limit)
+        data = f.read(limit + 1)
+    if len(data) > limit:  # grew meanwhile
+        raise FileTooLarge(path, len(data), limit)
+    return data
+
+
+_TEMP_ALPHABET = "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_"
+
+
+def _create_temporary(dir_fd: int, name: str) -> tuple[int, str]:
+    """A new ``.<name>.<8 random>.tmp`` in the folder ``dir_fd`` (``O_EXCL | O_NOFOLLOW``, so
+    nothing that exists, link or not, is ever opened); mode ``0o666`` less the umask."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | _O_NOFOLLOW | _O_CLOEXEC
+    for _ in range(100):
+        tmp = f".{name}.{''.join(secrets.choice(_TEMP_ALPHABET) for _ in range(8))}.tmp"
+        try:
+            return os.open(tmp, flags, 0o666, dir_fd=dir_fd), tmp
+        except FileExistsError:
+            continue
+    raise FileExistsError(errno.EEXIST, "no free temporary file name", name)
+
+
+def atomic_write_bytes(
+    path: str | os.PathLike[str], data: bytes, *, root: str | os.PathLike[str] | None = None
+) -> Path:
     """Write ``data`` to ``path`` atomically (same-folder temporary file, fsync, rename).
+
+    ``path`` must not be a link or a special file (:class:`UnsafePathError`: the rename would
+    replace a link, and a link in a folder lowdim owns is not its own). ``root``: ``path`` lies
+    in a folder lowdim owns (a results store, a report folder); its folders are made with
+    :func:`safe_dir` and the whole path below ``root`` is checked (:func:`check_inside`).
+    Without it the folder is made like ``mkdir -p`` (the user named it).
 
     Raises :class:`WriteError` when the folder cannot be made or the file cannot be written;
     the temporary file never outlives a failure.
     """
     path = Path(path)
+    parent = path.parent
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        if root is None:
+            parent.mkdir(parents=True, exist_ok=True)
+            dir_flags = 0
+        else:
+            Path(root).mkdir(parents=True, exist_ok=True)
+            safe_dir(root, parent)
+            check_inside(root, path)
+            dir_flags = _O_NOFOLLOW if parent != Path(root) else 0
+        dir_fd = os.open(parent, os.O_RDONLY | _O_DIRECTORY | _O_CLOEXEC | dir_flags)
+    except WriteError:
+        raise
     except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise unsafe_path(parent, "a symbolic link", "a folder") from None
         raise _write_error(exc, path) from exc
     try:
-        # mkstemp makes the file 0600; give it the mode open() would have given it.
-        os.fchmod(fd, 0o666 & ~current_umask())
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException as exc:
         try:
-            os.unlink(tmp)
-        except OSError:
+            mode = os.stat(path.name, dir_fd=dir_fd, follow_symlinks=False).st_mode
+        except FileNotFoundError:
             pass
-        if isinstance(exc, OSError) and not isinstance(exc, WriteError):
+        except OSError as exc:
             raise _write_error(exc, path) from exc
-        raise
+        else:
+            if not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):  # a folder: the rename says so
+                raise unsafe_path(path, _what(mode))
+        try:
+            fd, tmp = _create_temporary(dir_fd, path.name)
+        except OSError as exc:
+            raise _write_error(exc, path) from exc
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path.name, src_dir_fd=dir_fd, dst_dir_fd=dir_fd)
+        except BaseException as exc:
+            try:
+                os.unlink(tmp, dir_fd=dir_fd)
+            except OSError:
+                pass
+            if isinstance(exc, OSError) and not isinstance(exc, WriteError):
+                raise _write_error(exc, path) from exc
+            raise
+    finally:
+        os.close(dir_fd)
     return path
 
 
-def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
-    """Write UTF-8 ``text`` to ``path`` atomically."""
-    return atomic_write_bytes(path, text.encode("utf-8"))
+Root = str | os.PathLike[str] | None
 
 
-def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> Path:
+def atomic_write_text(path: str | os.PathLike[str], text: str, *, root: Root = None) -> Path:
+    """Write UTF-8 ``text`` to ``path`` atomically (``root``: see :func:`atomic_write_bytes`)."""
+    return atomic_write_bytes(path, text.encode("utf-8"), root=root)
+
+
+def atomic_write_json(path: str | os.PathLike[str], obj: Any, *, root: Root = None) -> Path:
     """Write ``obj`` as indented JSON to ``path`` atomically."""
-    return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
+    return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n", root=root)
 
 
-def atomic_save_npz(path: str | os.PathLike[str], **arrays: Any) -> Path:
+def atomic_save_npz(path: str | os.PathLike[str], *, root: Root = None, **arrays: Any) -> Path:
     """Save arrays as an uncompressed ``.npz`` at ``path`` atomically."""
     buf = io.BytesIO()
     np.savez(buf, **arrays)
-    return atomic_write_bytes(path, buf.getvalue())
+    return atomic_write_bytes(path, buf.getvalue(), root=root)
 
 
 def atomic_write_csv(
-    path: str | os.PathLike[str], fieldnames: list[str], rows: Iterable[Mapping[str, Any]]
+    path: str | os.PathLike[str],
+    fieldnames: list[str],
+    rows: Iterable[Mapping[str, Any]],
+    *,
+    root: Root = None,
 ) -> Path:
     """Write ``rows`` (dicts) as CSV with a header to ``path`` atomically."""
     buf = io.StringIO()
@@ -135,7 +412,7 @@ def atomic_write_csv(
     writer.writeheader()
     for row in rows:
         writer.writerow(row)
-    return atomic_write_text(path, buf.getvalue())
+    return atomic_write_text(path, buf.getvalue(), root=root)
 
 
 def remove_stale_temporaries(folder: str | os.PathLike[str], names: Iterable[str]) -> list[Path]:

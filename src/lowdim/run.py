@@ -38,6 +38,7 @@ from lowdim._io import (
     atomic_write_csv,
     atomic_write_json,
     check_fits_in_memory,
+    check_inside,
     check_writable_folder,
     remove_stale_temporaries,
 )
@@ -183,7 +184,8 @@ class TrainState:
 
 
 class RunFolder:
-    """The files of one run (see the module docstring)."""
+    """The files of one run (see the module docstring). Each is lowdim's own: a link or special
+    file in place of one is refused (``ValueError`` naming it), never read or written through."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
@@ -196,12 +198,18 @@ class RunFolder:
     def exists(self) -> bool:
         return self.config_path.is_file()
 
+    def _own(self, path: Path) -> Path:
+        """``path`` unless it is a link, FIFO, device or socket (:func:`lowdim._io.check_inside`
+        with the run folder as root: only the file itself is checked)."""
+        return check_inside(self.path, path)
+
     def write_config(self, config: TrainConfig) -> None:
         atomic_write_json(self.config_path, config.to_dict())
 
     def read_config(self) -> TrainConfig:
         """The run's config; ``ValueError`` when config.json is unreadable, too large to be
         one, or holds anything but a valid config."""
+        self._own(self.config_path)
         try:
             size = self.config_path.stat().st_size
             if size > CONFIG_MAX_BYTES:
@@ -215,7 +223,7 @@ class RunFolder:
 
     def read_metrics(self) -> list[dict[str, Any]]:
         """The metric rows; ``ValueError`` when the file is not this module's table."""
-        if not self.metrics_path.is_file():
+        if not self._own(self.metrics_path).is_file():
             return []
         damaged = f"{self.metrics_path} is damaged"
         try:
@@ -263,7 +271,7 @@ class RunFolder:
     ) -> TrainState:
         """The checkpoint, every field type-, shape- and range-checked; ``env`` and ``shape``
         (n_act, n_obs), when given, must match. ``ValueError`` says what is wrong."""
-        data = _read_checkpoint(self.checkpoint_path)
+        data = _read_checkpoint(self._own(self.checkpoint_path))
         W = data["W"]
         n_act, n_obs = W.shape
         where = str(self.checkpoint_path)

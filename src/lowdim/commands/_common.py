@@ -21,6 +21,8 @@ from rich.console import Console
 from rich.table import Table
 from rich.text import Text
 
+from lowdim._text import terminal_safe
+
 app = typer.Typer(
     name="lowdim",
     no_args_is_help=True,
@@ -72,8 +74,9 @@ class UsageError(Exception):
 
 def fail(message: str, code: int = 2) -> NoReturn:
     """Print ``lowdim: error: message`` on one line to stderr and exit with ``code``
-    (2: bad input; 1: the work itself failed, e.g. training diverged)."""
-    one_line = " ".join(str(message).split())
+    (2: bad input; 1: the work itself failed, e.g. training diverged). Control characters
+    from names in the message (a file name with ESC or a newline) are shown escaped."""
+    one_line = " ".join(terminal_safe(message).split())
     typer.echo(f"lowdim: error: {one_line}", err=True)
     raise typer.Exit(code=code)
 
@@ -109,10 +112,10 @@ def exit_on_signals(note: str) -> Iterator[None]:
     try:
         yield
     except KeyboardInterrupt:
-        typer.echo(f"lowdim: SIGINT received: {note}", err=True)
+        typer.echo(f"lowdim: SIGINT received: {terminal_safe(note)}", err=True)
         raise typer.Exit(code=128 + signal.SIGINT) from None
     except Signalled as exc:
-        typer.echo(f"lowdim: {exc} received: {note}", err=True)
+        typer.echo(f"lowdim: {exc} received: {terminal_safe(note)}", err=True)
         raise typer.Exit(code=128 + exc.signum) from None
     finally:
         if previous is not None:
@@ -133,12 +136,23 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+def print_note(message: str) -> None:
+    """Print ``lowdim: note: message`` on stderr, control characters from names escaped."""
+    typer.echo(f"lowdim: note: {terminal_safe(message)}", err=True)
+
+
 def emit(result: Mapping[str, Any], as_json: bool, title: str | None = None) -> None:
-    """Print ``result`` as one JSON object (``as_json``) or as a two-column Rich table."""
+    """Print ``result`` as one JSON object (``as_json``) or as a two-column Rich table.
+
+    ``title`` and the values are plain text, never Rich markup (a file name in them prints as
+    it is, control characters escaped); the table is at least as wide as its title, so a long
+    file name in it stays on one line while the terminal is wide enough."""
     if as_json:
         typer.echo(json.dumps(_jsonable(dict(result))))
         return
-    table = Table(title=title, show_header=True, header_style="bold")
+    heading = Text(terminal_safe(title)) if title is not None else None
+    width = min(heading.cell_len + 4, stdout.width) if heading is not None else None
+    table = Table(title=heading, show_header=True, header_style="bold", min_width=width)
     table.add_column("quantity")
     table.add_column("value", justify="right")
     for key, value in result.items():
@@ -152,5 +166,5 @@ def emit(result: Mapping[str, Any], as_json: bool, title: str | None = None) -> 
         else:
             text = str(value)
         # Text, not markup: "[12.1, 25.5]" or a path with brackets must print as it is
-        table.add_row(Text(str(key)), Text(text))
+        table.add_row(Text(terminal_safe(key)), Text(terminal_safe(text)))
     stdout.print(table)

@@ -240,6 +240,7 @@ def plot_mesh_curve(mesh: Any, out: Path, title: str = "") -> Path:
     import matplotlib.pyplot as plt
 
     from lowdim._io import atomic_write_bytes
+    from lowdim._text import terminal_safe
 
     log_d = np.log10(mesh.box_sizes)
     log_m = np.log10(mesh.mesh_sizes)
@@ -255,7 +256,9 @@ def plot_mesh_curve(mesh: Any, out: Path, title: str = "") -> Path:
         ax.plot(log_d[seg], log_m[seg], "-", lw=3, color="C3", label=f"upper = {mesh.upper:.3f}")
     ax.set_xlabel("log10 box size d")
     ax.set_ylabel("log10 mesh size m")
-    ax.set_title(title)
+    # A file name is text, not mathtext: "$" in it must not be parsed (an unknown "\cmd" would
+    # fail the save); control characters in it are shown escaped.
+    ax.set_title(terminal_safe(title), parse_math=False)
     ax.legend()
     ax.grid(alpha=0.3)
     buf = io.BytesIO()

@@ -15,6 +15,7 @@ from typing import Any
 
 import typer
 
+from lowdim._text import terminal_safe
 from lowdim.commands._common import app, bench_app, emit, exit_on_signals, fail, stderr
 
 
@@ -220,7 +221,7 @@ def train(
     except TrainingDiverged as exc:
         fail(str(exc), code=1)
     except TrainingInterrupted as exc:
-        typer.echo(f"lowdim: {exc}", err=True)
+        typer.echo(f"lowdim: {terminal_safe(exc)}", err=True)
         raise typer.Exit(code=128 + exc.signum) from None
     last = state.metrics[-1] if state.metrics else {}
     emit(
@@ -427,7 +428,7 @@ def bench_learn(
                 state = run_training(config, None, env=batch, threads=threads)
                 ret = mean_return(state.policy, name, episodes=5, steps=1000, seed=10_000 + seed)
         except TrainingInterrupted as exc:
-            typer.echo(f"lowdim: {exc}", err=True)
+            typer.echo(f"lowdim: {terminal_safe(exc)}", err=True)
             raise typer.Exit(code=128 + exc.signum) from None
         except TrainingDiverged as exc:
             fail(str(exc), code=1)

@@ -13,7 +13,6 @@ import math
 from pathlib import Path
 
 import typer
-from rich.markup import escape
 
 from lowdim.commands._common import app, emit, exit_on_signals, fail, stderr
 
@@ -196,4 +195,4 @@ def mesh_analysis(
         )
     if not as_json:
         summary.pop("curve", None)
-    emit(summary, as_json, title=f"lowdim mesh-analysis {escape(str(policy))}")
+    emit(summary, as_json, title=f"lowdim mesh-analysis {policy}")

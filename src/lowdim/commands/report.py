@@ -12,6 +12,7 @@ from pathlib import Path
 
 import typer
 
+from lowdim._text import terminal_safe
 from lowdim.commands._common import app, emit, fail
 
 
@@ -50,9 +51,10 @@ def report(
     if as_json:
         emit(summary, as_json=True)
         return
-    typer.echo(f"report: {result.index}")
+    # The folder's name and the notes come from the user and the store: controls escaped.
+    typer.echo(f"report: {terminal_safe(result.index)}")
     typer.echo(f"tables: {', '.join(p.name for p in result.tables)}")
     typer.echo(f"figures: {', '.join(p.name for p in result.figures) or 'none'}")
-    typer.echo(result.render_note)
+    typer.echo(terminal_safe(result.render_note))
     for note in result.notes:
-        typer.echo(f"note: {note}", err=True)
+        typer.echo(f"note: {terminal_safe(note)}", err=True)

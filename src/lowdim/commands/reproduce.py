@@ -13,7 +13,8 @@ from pathlib import Path
 
 import typer
 
-from lowdim.commands._common import app, emit, exit_on_signals, fail, stderr
+from lowdim._text import plain_text, terminal_safe
+from lowdim.commands._common import app, emit, exit_on_signals, fail, print_note, stderr
 
 
 def _config(preset: str | None, config: Path | None):
@@ -34,20 +35,18 @@ def _report(out: Path) -> str | None:
     try:
         from lowdim.report import write_report
     except ImportError:
-        typer.echo(
-            f"lowdim: note: the report is not available in this installation; once it is, run "
-            f"`lowdim report {out}`",
-            err=True,
+        print_note(
+            "the report is not available in this installation; once it is, run "
+            f"`lowdim report {out}`"
         )
         return None
     try:
         path = write_report(out)
     except Exception as exc:  # the results are kept whatever the report does
         reason = " ".join(str(exc).split()) or type(exc).__name__
-        typer.echo(
-            f"lowdim: note: the report failed ({reason}); the results are kept, run "
-            f"`lowdim report {out}` to try again",
-            err=True,
+        print_note(
+            f"the report failed ({reason}); the results are kept, run "
+            f"`lowdim report {out}` to try again"
         )
         return None
     return str(path) if path is not None else str(out / "report")
@@ -97,7 +96,9 @@ def reproduce(
         elif config is None:
             typer.echo(preset_text(preset or "smoke"), nl=False)
         else:
-            typer.echo(f"# {config}, every key resolved\n" + experiment.to_toml(), nl=False)
+            typer.echo(
+                f"# {terminal_safe(config)}, every key resolved\n" + experiment.to_toml(), nl=False
+            )
         return
     if out is None:
         fail("--out is required (the folder of the results store)")
@@ -167,7 +168,7 @@ def reproduce(
         "report": report_path,
     }
     if not as_json:
-        stderr.print(f"results in {out / store.RESULTS_NAME}")
+        stderr.print(plain_text(f"results in {out / store.RESULTS_NAME}"))
     emit(result, as_json, title="lowdim reproduce")
 
 

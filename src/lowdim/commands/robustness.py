@@ -274,11 +274,14 @@ def _study(
 def _print_table(out: dict[str, Any], results: dict[str, dict[str, Any]]) -> None:
     from rich.table import Table
 
+    from lowdim._text import plain_text
     from lowdim.robustness import DISTURBANCE_NAMES
 
     table = Table(
-        title=f"lowdim robustness {out['env']} (profile {out['profile']}: failure = "
-        f"{out['failure_rule']}; 95% intervals)",
+        title=plain_text(
+            f"lowdim robustness {out['env']} (profile {out['profile']}: failure = "
+            f"{out['failure_rule']}; 95% intervals)"
+        ),
         header_style="bold",
     )
     for column in ("disturbance", "level", "search", "baseline", "candidate", "paper"):

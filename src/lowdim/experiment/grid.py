@@ -135,13 +135,16 @@ class TrainTask:
     def prepare(self, config: ExperimentConfig, out: Path) -> None:
         """Write the run's ``config.json`` (so ``lowdim train --resume`` runs it), or install
         the shipped policy. A folder holding another run's config is refused."""
+        from lowdim._io import safe_dir
+
         folder = self.folder(out)
         wanted = self.train_config(config, out)
+        safe_dir(out, folder)  # every level a real folder of the store's, not a link
         store.check_run_config(folder, wanted)
         if self.shipped is not None:
             command = SHIPPED_COMMAND.format(env=self.env, seed=self.seed)
             store.install_shipped_run(
-                folder, wanted, self.shipped, command, shipped_metrics(self.shipped)
+                folder, wanted, self.shipped, command, shipped_metrics(self.shipped), root=out
             )
             return
         from lowdim.run import RunFolder
@@ -204,8 +207,9 @@ class EvalTask:
             store.write_mesh_curves(
                 store.eval_dir(out, self.env, self.post, self.seed) / store.MESH_CURVES_NAME,
                 measured["curves"],
+                root=out,
             )
-        store.write_rows_file(self.path(out), measured["rows"], measured["extra"])
+        store.write_rows_file(self.path(out), measured["rows"], measured["extra"], root=out)
         return int(measured["extra"]["env_steps"])
 
     def measure(
@@ -358,7 +362,7 @@ class RobustnessTask:
 
     def write(self, out: Path, measured: dict[str, Any]) -> int:
         """Write what :meth:`measure` returned into the store; returns its env-steps."""
-        store.write_rows_file(self.path(out), measured["rows"], measured["extra"])
+        store.write_rows_file(self.path(out), measured["rows"], measured["extra"], root=out)
         return int(measured["extra"]["env_steps"])
 
     def measure(
@@ -486,7 +490,7 @@ class MeshAnalysisTask:
         env-steps."""
         from lowdim._io import atomic_write_json
 
-        atomic_write_json(self.path(out), measured["result"])
+        atomic_write_json(self.path(out), measured["result"], root=out)
         return int(measured["result"]["env_steps"])
 
     def measure(

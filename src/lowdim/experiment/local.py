@@ -45,8 +45,8 @@ from lowdim.experiment import store
 from lowdim.experiment.config import ExperimentConfig
 from lowdim.experiment.grid import Grid, TrainTask, build_grid
 
-LOCKS_DIR = ".locks"
-LOGS_DIR = "logs"
+LOCKS_DIR = store.LOCKS_DIR
+LOGS_DIR = store.LOGS_DIR
 TASKS_COMMAND = "run-tasks"
 POLL_S = 0.2
 STAGES = ("train", "evaluate", "robustness", "mesh_analysis")
@@ -193,9 +193,15 @@ class GridDisplay:
         self.progress.stop()
 
     def add(self, description: str, total: float, completed: float = 0) -> Any:
-        return self.progress.add_task(description, total=total, completed=completed)
+        from lowdim._text import rich_safe  # a label is data (names from the config), not markup
+
+        return self.progress.add_task(rich_safe(description), total=total, completed=completed)
 
     def update(self, task: Any, **kwargs: Any) -> None:
+        if "description" in kwargs:
+            from lowdim._text import rich_safe
+
+            kwargs["description"] = rich_safe(kwargs["description"])
         self.progress.update(task, **kwargs)
 
     def remove(self, task: Any) -> None:
@@ -212,8 +218,10 @@ def run_name(task: TrainTask) -> str:
 
 def epochs_done(folder: Path) -> int:
     """Rows of the run's metrics.csv (cheap: counts lines; the progress display only)."""
+    from lowdim._io import open_regular
+
     try:
-        with open(folder / "metrics.csv", "rb") as f:
+        with os.fdopen(open_regular(folder / "metrics.csv"), "rb") as f:
             return max(0, sum(1 for _ in f) - 1)
     except OSError:
         return 0
@@ -224,14 +232,24 @@ class _Child:
     the module docstring)."""
 
     def __init__(
-        self, task: TrainTask | None, label: str, log_path: Path, lock: str, args: list[str]
+        self,
+        task: TrainTask | None,
+        label: str,
+        log_path: Path,
+        lock: str,
+        args: list[str],
+        out: Path,
     ) -> None:
+        from lowdim._io import open_regular, safe_dir
+
         self.task = task
         self.label = label
         self.log_path = log_path
-        log_path.parent.mkdir(parents=True, exist_ok=True)
         command = [sys.executable, "-m", "lowdim.experiment.local", str(os.getpid()), lock, *args]
-        with open(self.log_path, "ab") as log:
+        # The store's own log: a real folder, a regular file, never a link's target.
+        safe_dir(out, log_path.parent)
+        flags = os.O_WRONLY | os.O_CREAT | os.O_APPEND
+        with os.fdopen(open_regular(log_path, flags, root=out), "ab") as log:
             # Own process group: a Ctrl-C in the terminal reaches reproduce, which stops the
             # children itself (in order, so that it can wait for their checkpoints).
             self.process = subprocess.Popen(
@@ -244,12 +262,15 @@ class _Child:
 
     @classmethod
     def train(cls, task: TrainTask, out: Path, threads: int) -> _Child:
+        from lowdim._io import check_inside, safe_dir
+
         lock = out / LOCKS_DIR / f"{run_name(task)}.lock"
-        lock.parent.mkdir(parents=True, exist_ok=True)
+        safe_dir(out, lock.parent)
+        check_inside(out, lock)  # the child opens it with O_NOFOLLOW | O_NONBLOCK too
         args = ["train", "--resume", "--out", str(task.folder(out)), "--threads", str(threads)]
         args += ["--no-progress", "--json"]
         log = out / LOGS_DIR / f"{run_name(task)}.log"
-        return cls(task, f"training run {task.label}", log, str(lock), args)
+        return cls(task, f"training run {task.label}", log, str(lock), args, out)
 
     @classmethod
     def tasks(cls, name: str, indices: list[int], out: Path, threads: int, worker: int) -> _Child:
@@ -257,7 +278,7 @@ class _Child:
         # them, so these workers need no lock: an orphan can only write what a worker would.
         args = [TASKS_COMMAND, str(out), name, ",".join(map(str, indices)), str(threads)]
         log = out / LOGS_DIR / f"{name}-worker{worker}.log"
-        return cls(None, f"{name} worker {worker}", log, "-", args)
+        return cls(None, f"{name} worker {worker}", log, "-", args, out)
 
     def poll(self) -> int | None:
         return self.process.poll()
@@ -276,8 +297,11 @@ class _Child:
             self.process.wait()
 
     def failure(self) -> str:
+        from lowdim._io import open_regular
+
         try:
-            lines = self.log_path.read_text(errors="replace").strip().splitlines()
+            with os.fdopen(open_regular(self.log_path), "rb") as f:
+                lines = f.read().decode(errors="replace").strip().splitlines()
         except OSError:
             lines = []
         last = lines[-1] if lines else "(no output)"
@@ -588,7 +612,14 @@ def _child_main(argv: list[str]) -> None:
         return
     import fcntl
 
-    handle = open(lock_path, "a")  # held open until this process exits: it is the lock
+    from lowdim._io import open_regular
+
+    try:  # a link is never followed, a FIFO never blocks (the parent checked it too)
+        fd = open_regular(lock_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
+    except OSError as exc:
+        print(f"lowdim: error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    handle = os.fdopen(fd, "ab", buffering=0)  # held open until this process exits: the lock
     fcntl.flock(handle, fcntl.LOCK_EX)  # waits for an orphan of a killed reproduce
     from lowdim.cli import app
 

@@ -169,6 +169,7 @@ def train_run(out: str, name: str, folder: str, *upstream: dict[str, Any]) -> di
     that run is finished), whose folder is its ``--init``. Returns what the driver records."""
     import fcntl
 
+    from lowdim._io import open_regular, safe_dir
     from lowdim.run import RunFolder, train
 
     cpus = _assigned_cpus()
@@ -180,8 +181,9 @@ def train_run(out: str, name: str, folder: str, *upstream: dict[str, Any]) -> di
         # checkpoint.
         config = replace(config, init=parent["folder"])
     lock = Path(out) / LOCKS_DIR / f"{name}.lock"
-    lock.parent.mkdir(parents=True, exist_ok=True)
-    with open(lock, "a") as handle:  # the lock lasts while the file is open
+    safe_dir(out, lock.parent)  # a real folder of the store's; the lock never a link or FIFO
+    fd = open_regular(lock, os.O_WRONLY | os.O_CREAT | os.O_APPEND, root=out)
+    with os.fdopen(fd, "ab", buffering=0) as handle:  # the lock lasts while the file is open
         # Waits for another process still training this folder (an orphan of a killed driver,
         # a local reproduce): one trainer per folder.
         fcntl.flock(handle, fcntl.LOCK_EX)

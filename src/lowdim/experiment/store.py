@@ -24,6 +24,8 @@ anything. The layout (the names below are the contract between reproduce and rep
                                             and its Monte Carlo MFPT (see MESH_ANALYSIS_KEYS)
     DIR/.lowdim-reproduce.json              the marker: this folder is reproduce's own store
     DIR/report/                             written by ``lowdim report`` only
+    DIR/logs/  DIR/.locks/  DIR/.lowdim-reproduce.lock
+                                            the local back end's child logs and locks
 
 Each rows file (``evals/...json``, ``robustness/...json``) is a JSON object with ``columns``
 (= RESULT_COLUMNS), ``rows`` (lists in that order) and what the task measured about itself
@@ -49,6 +51,13 @@ message) and empty ``meshes``, so one such policy does not fail the grid.
 A shipped run (``train.shipped_identity``) has ``config.json`` (with a ``shipped`` object: file,
 command) and ``policy.npz`` only: no metrics.csv, since it was not trained by this reproduce.
 
+Every path of the store is lowdim's own: no symbolic link, FIFO, device or socket may stand in
+place of one of its files or folders (:data:`OWN_FILES`, :data:`OWN_DIRS` and everything in
+those folders). :func:`check_store_paths` refuses a store holding one before any work, and every
+write and open below checks again (:func:`lowdim._io.check_inside`), so nothing is read or written
+through a link the store did not make (a store is a folder people download and share, and a
+tarball keeps links).
+
 ``disturbance`` is ``none``, ``action`` (action noise std = level), ``obs`` (observation noise
 std = level), ``push`` (push magnitude = level, at the config's push rate) or ``table2`` (the
 paper's Table 2 noise: action std 0.01 and observation std 0.001 on 1000-step rollouts; level =
@@ -57,6 +66,8 @@ the action std). ``metric`` is ``return``, ``lower``, ``upper``, ``madogram``, `
 """
 
 from __future__ import annotations
+
+import os
 
 RESULT_COLUMNS = ("env", "post", "seed", "episode", "disturbance", "level", "metric", "value")
 DISTURBANCES = ("none", "action", "obs", "push", "table2")
@@ -126,6 +137,43 @@ ROBUSTNESS_DIR = "robustness"
 candidate post, seed, episode and level) and its calibration (also copied into the manifest)."""
 ROWS_MAX_BYTES = 256 << 20
 """A rows file larger than this is not one of ours."""
+MANIFEST_MAX_BYTES = 16 << 20
+"""A manifest larger than this is not one of ours (ours are some kB; the report's limit too)."""
+LOGS_DIR = "logs"
+"""``DIR/logs/<run>.log``: the output of the local back end's child processes."""
+LOCKS_DIR = ".locks"
+"""``DIR/.locks/<run>.lock``: flock'ed by the process training that run."""
+OWN_FILES = (MARKER_NAME, LOCK_NAME, MANIFEST_NAME, RESULTS_NAME)
+"""The store's own files at its top: each absent or a regular file."""
+OWN_DIRS = (
+    RUNS_DIR,
+    EVALS_DIR,
+    ROBUSTNESS_DIR,
+    MESH_ANALYSIS_DIR,
+    REPORT_DIR,
+    LOGS_DIR,
+    LOCKS_DIR,
+)
+"""The store's own folders: each absent or a real folder holding only folders and regular
+files (lowdim makes no link, FIFO or device in them)."""
+
+
+def check_store_paths(out, dirs=OWN_DIRS, files=OWN_FILES) -> None:
+    """Refuse (:class:`lowdim._io.UnsafePathError`, a ``ValueError`` naming the path) a store
+    with a link, FIFO, device or socket in place of one of its own ``files`` or in its own
+    ``dirs`` (anywhere below them), or a manifest too large to be one of ours."""
+    from pathlib import Path
+
+    from lowdim._io import FileTooLarge, check_inside, check_tree
+
+    out = Path(out)
+    for name in files:
+        check_inside(out, out / name)
+    manifest = out / MANIFEST_NAME
+    if manifest.is_file() and manifest.stat().st_size > MANIFEST_MAX_BYTES:
+        raise FileTooLarge(manifest, manifest.stat().st_size, MANIFEST_MAX_BYTES)
+    for name in dirs:
+        check_tree(out, out / name)
 
 
 def robustness_path(out, env: str, disturbance: str):
@@ -147,13 +195,11 @@ def _read_json_object(path) -> dict | None:
     it is missing, a link, too large, unreadable or not an object: a task's file that is not
     whole means the task is done again."""
     import json
-    from pathlib import Path
 
-    path = Path(path)
-    if path.is_symlink() or not path.is_file() or path.stat().st_size > ROWS_MAX_BYTES:
-        return None
+    from lowdim._io import read_regular
+
     try:
-        content = json.loads(path.read_text())
+        content = json.loads(read_regular(path, limit=ROWS_MAX_BYTES).decode("utf-8"))
     except (OSError, UnicodeDecodeError, ValueError, RecursionError):
         return None
     return content if isinstance(content, dict) else None
@@ -213,12 +259,10 @@ def claim_store(out, config: dict) -> bool:
                 f"{', '.join(keys) or 'its layout'}); continue it with the same config "
                 "(its manifest.json has it) or pick another --out"
             )
-    for sub in (RUNS_DIR, EVALS_DIR, ROBUSTNESS_DIR, MESH_ANALYSIS_DIR):
-        path = out / sub
-        if path.is_symlink() or (path.exists() and not path.is_dir()):
-            raise ValueError(f"--out {str(out)!r}: {str(path)!r} is not a plain folder")
+    check_store_paths(out)
     if not existing:
-        atomic_write_json(out / MARKER_NAME, {"written_by": "lowdim reproduce", "config": config})
+        marker = {"written_by": "lowdim reproduce", "config": config}
+        atomic_write_json(out / MARKER_NAME, marker, root=out)
     return existing
 
 
@@ -228,7 +272,12 @@ def lock_store(out):
     import fcntl
     from pathlib import Path
 
-    handle = open(Path(out) / LOCK_NAME, "a")  # kept open: it is the lock
+    from lowdim._io import open_regular
+
+    # O_NOFOLLOW | O_NONBLOCK and a regular file only: a link is never followed (nor its target
+    # made), a FIFO never blocks.
+    fd = open_regular(Path(out) / LOCK_NAME, os.O_WRONLY | os.O_CREAT | os.O_APPEND, root=out)
+    handle = os.fdopen(fd, "ab", buffering=0)  # kept open: it is the lock
     try:
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
@@ -239,11 +288,13 @@ def lock_store(out):
     return handle
 
 
-def write_rows_file(path, rows: list, extra: dict) -> None:
-    """One finished task's result rows (lists in RESULT_COLUMNS order) plus ``extra`` keys."""
+def write_rows_file(path, rows: list, extra: dict, *, root=None) -> None:
+    """One finished task's result rows (lists in RESULT_COLUMNS order) plus ``extra`` keys;
+    ``root``: the store (the path is checked to stay inside it, see :mod:`lowdim._io`)."""
     from lowdim._io import atomic_write_json
 
-    atomic_write_json(path, {**extra, "columns": list(RESULT_COLUMNS), "rows": rows})
+    content = {**extra, "columns": list(RESULT_COLUMNS), "rows": rows}
+    atomic_write_json(path, content, root=root)
 
 
 def read_rows_file(path) -> dict | None:
@@ -260,19 +311,23 @@ def read_rows_file(path) -> dict | None:
     return content
 
 
-def write_mesh_curves(path, curves: dict) -> None:
+def write_mesh_curves(path, curves: dict, *, root=None) -> None:
     from lowdim._io import atomic_save_npz
 
-    atomic_save_npz(path, **curves)
+    atomic_save_npz(path, root=root, **curves)
 
 
 def rows_files(out) -> list:
     """Every evaluation and robustness rows file of the store, in a fixed order."""
     from pathlib import Path
 
+    from lowdim._io import check_inside
+
     out = Path(out)
     found = sorted((out / EVALS_DIR).glob("*/*/seed*/*.json"))
     found += sorted((out / ROBUSTNESS_DIR).glob("*/*.json"))
+    for path in found:  # glob follows links to folders: refuse what one reached
+        check_inside(out, path)
     return found
 
 
@@ -299,7 +354,7 @@ def assemble_results(out):
     table = table.sort_values(
         ["env", "post", "seed", "disturbance", "level", "metric", "episode"], kind="stable"
     ).reset_index(drop=True)
-    atomic_write_text(Path(out) / RESULTS_NAME, table.to_csv(index=False))
+    atomic_write_text(Path(out) / RESULTS_NAME, table.to_csv(index=False), root=out)
     return table
 
 
@@ -337,14 +392,16 @@ def run_finished(folder, wanted) -> bool:
 
     import numpy as np
 
+    from lowdim._io import read_regular
     from lowdim.policy import load_policy
-    from lowdim.run import RunFolder
+    from lowdim.run import CONFIG_MAX_BYTES, RunFolder
 
     run = RunFolder(folder)
     if not run.exists() or not run.policy_path.is_file():
         return False
     try:
-        if json.loads(run.config_path.read_text()).get("shipped"):
+        config = read_regular(run.config_path, limit=CONFIG_MAX_BYTES)  # never through a link
+        if json.loads(config.decode("utf-8")).get("shipped"):
             return True
         state = run.load_checkpoint(env=wanted.env)
         if state.epoch < wanted.epochs:
@@ -369,11 +426,13 @@ def run_timesteps(folder) -> int:
     return int(rows[-1]["timesteps"]) if rows else 0
 
 
-def install_shipped_run(folder, config, policy_file, command: str, metrics_file=None) -> None:
+def install_shipped_run(
+    folder, config, policy_file, command: str, metrics_file=None, *, root=None
+) -> None:
     """A run folder holding a policy shipped with the package: ``policy.npz`` (a byte copy),
     the ``metrics.csv`` of the run that made it where one is shipped (``metrics_file``; its
     learning curve), and a ``config.json`` whose ``shipped`` says where it came from and which
-    command made it (no checkpoint: it was not trained here)."""
+    command made it (no checkpoint: it was not trained here). ``root``: the store."""
     from pathlib import Path
 
     from lowdim._io import atomic_write_bytes, atomic_write_json
@@ -382,9 +441,9 @@ def install_shipped_run(folder, config, policy_file, command: str, metrics_file=
 
     folder = Path(folder)
     load_policy(policy_file, env=config.env)  # checked like any policy
-    atomic_write_bytes(folder / "policy.npz", Path(policy_file).read_bytes())
+    atomic_write_bytes(folder / "policy.npz", Path(policy_file).read_bytes(), root=root)
     if metrics_file is not None:
-        atomic_write_bytes(folder / "metrics.csv", Path(metrics_file).read_bytes())
+        atomic_write_bytes(folder / "metrics.csv", Path(metrics_file).read_bytes(), root=root)
         rows = RunFolder(folder).read_metrics()  # checked like any run's metrics
         if len(rows) != config.epochs:
             (folder / "metrics.csv").unlink()
@@ -402,6 +461,7 @@ def install_shipped_run(folder, config, policy_file, command: str, metrics_file=
                 "bit-for-bit what the command gave on the machine that made it",
             },
         },
+        root=root,
     )
 
 
@@ -447,15 +507,26 @@ def cpu_info() -> dict:
 
 
 def read_manifest(out) -> dict | None:
+    """The store's manifest, or None when it is missing or not a JSON object. A link or special
+    file in its place, or one larger than :data:`MANIFEST_MAX_BYTES`, is refused
+    (``ValueError``): it is not one lowdim wrote, and is never read."""
     import json
     from pathlib import Path
 
+    from lowdim._io import read_regular
+
     path = Path(out) / MANIFEST_NAME
-    if path.is_symlink() or not path.is_file():
+    try:
+        data = read_regular(path, limit=MANIFEST_MAX_BYTES, root=out)
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        if isinstance(exc, ValueError):  # UnsafePathError: a link, FIFO or device
+            raise
         return None
     try:
-        content = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
+        content = json.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError, RecursionError):
         return None
     return content if isinstance(content, dict) else None
 
@@ -468,4 +539,4 @@ def write_manifest(out, manifest: dict) -> None:
     missing = [k for k in MANIFEST_KEYS if k not in manifest]
     if missing:
         raise ValueError(f"manifest lacks {missing}")
-    atomic_write_json(Path(out) / MANIFEST_NAME, manifest)
+    atomic_write_json(Path(out) / MANIFEST_NAME, manifest, root=out)

@@ -20,6 +20,7 @@ holds nothing to draw; a figure never stops the report.
 from __future__ import annotations
 
 import io
+import re
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +28,7 @@ import pandas as pd
 
 from lowdim._io import atomic_write_bytes
 from lowdim.report.reader import (
+    ENV_PATTERN,
     POSTS,
     Store,
     read_mesh_curves,
@@ -98,7 +100,12 @@ def _parent_last_epoch(store: Store, run: Path) -> int | None:
     if "runs" not in parts:
         return None
     tail = parts[parts.index("runs") + 1 :]
-    if len(tail) < 3 or not tail[2].startswith("seed"):
+    # Names of the store's own folders only: an init naming ".." must not lead out of it.
+    if len(tail) < 3 or not (
+        ENV_PATTERN.fullmatch(tail[0])
+        and tail[1] in POSTS
+        and re.fullmatch(r"seed\d{1,9}", tail[2])
+    ):
         return None
     metrics = read_metrics(store.root / "runs" / tail[0] / tail[1] / tail[2])
     if metrics is None or metrics.empty:

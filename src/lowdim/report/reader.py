@@ -6,8 +6,10 @@ edited the CSV) or hostile (a file handed over by someone else), so everything i
 before it is used and any defect is a :class:`StoreError` whose one-line message names the file,
 the row or key, and what to do:
 
-- ``manifest.json`` and ``results.csv`` must both be regular files, not larger than
-  :data:`MAX_MANIFEST_BYTES` / :data:`MAX_RESULTS_BYTES` (checked before reading);
+- ``manifest.json`` and ``results.csv`` must both be regular files (not links, FIFOs or
+  devices), not larger than :data:`MAX_MANIFEST_BYTES` / :data:`MAX_RESULTS_BYTES` (checked
+  before reading); the folders the report reads or writes (:data:`REPORT_TREES`) must hold only
+  real folders and regular files, so nothing is read or written through a link;
 - ``results.csv`` must have exactly the columns :data:`~lowdim.experiment.store.RESULT_COLUMNS`,
   numbers where numbers belong (finite), and only the known environments, post-processors,
   disturbances and metrics (so no text from the file reaches the Markdown unchecked);
@@ -40,6 +42,7 @@ from lowdim.experiment.store import (
     MESH_ANALYSIS_DIR,
     MESH_CURVES_NAME,
     METRICS,
+    REPORT_DIR,
     RESULT_COLUMNS,
     RESULTS_NAME,
     RUNS_DIR,
@@ -51,6 +54,8 @@ MAX_RESULTS_BYTES = 512 * 2**20
 and robustness) is some tens of MB; a file past this is not a reproduce store's."""
 MAX_MANIFEST_BYTES = 16 * 2**20
 MAX_METRICS_BYTES = 64 * 2**20
+REPORT_TREES = (RUNS_DIR, EVALS_DIR, MESH_ANALYSIS_DIR, REPORT_DIR)
+"""The store's folders the report reads (runs, evaluations, mesh analyses) or writes (report)."""
 MAX_INDEX = 2**31 - 1
 """Largest seed or episode number (lowdim's seeds are 32-bit; larger ones are damage)."""
 
@@ -92,15 +97,19 @@ class Store:
         return [p for p in POSTS if p in present]
 
     def robustness(self) -> dict[str, dict[str, dict[str, Any]]]:
-        """The manifest's calibrations, ``env -> disturbance -> dict`` (only well-formed ones)."""
+        """The manifest's calibrations, ``env -> disturbance -> dict`` (only well-formed ones:
+        a known environment and disturbance, a finite level; other entries are left out, so no
+        text of theirs reaches the report)."""
         raw = self.manifest.get("robustness")
         out: dict[str, dict[str, dict[str, Any]]] = {}
         if not isinstance(raw, dict):
             return out
         for env, by_dist in raw.items():
-            if not isinstance(by_dist, dict):
+            if not isinstance(by_dist, dict) or not ENV_PATTERN.fullmatch(str(env)):
                 continue
             for dist, cal in by_dist.items():
+                if dist not in DISTURBANCES:
+                    continue
                 if isinstance(cal, dict) and _finite_number(cal.get("level")):
                     out.setdefault(str(env), {})[str(dist)] = cal
         return out
@@ -113,17 +122,29 @@ def is_store(root: Path) -> bool:
 
 def load_store(root: str | Path) -> Store:
     """Read and check the store at ``root``; raises :class:`StoreError`."""
+    from lowdim._io import check_inside, check_tree
+
     root = Path(root)
     if not root.is_dir():
         raise StoreError(
             f"{str(root)!r} is not a folder; give the --out folder of a lowdim reproduce"
         )
+    try:  # no link, FIFO or device where the store's own files are: refused, never followed
+        for name in (MANIFEST_NAME, RESULTS_NAME):
+            check_inside(root, root / name)
+    except ValueError as exc:
+        raise StoreError(str(exc)) from None
     missing = [n for n in (MANIFEST_NAME, RESULTS_NAME) if not (root / n).is_file()]
     if missing:
         raise StoreError(
             f"{str(root)!r} is not a reproduce store (no {' or '.join(missing)}); give the --out "
             f"folder of a lowdim reproduce, or run lowdim reproduce --out {str(root)!r} first"
         )
+    try:
+        for name in REPORT_TREES:
+            check_tree(root, root / name)
+    except ValueError as exc:
+        raise StoreError(str(exc)) from None
     try:
         manifest = read_manifest(root / MANIFEST_NAME)
         results = read_results(root / RESULTS_NAME)
@@ -133,6 +154,11 @@ def load_store(root: str | Path) -> Store:
 
 
 def _check_size(path: Path, limit: int) -> None:
+    if path.is_symlink() or (path.exists() and not path.is_file()):
+        kind = "a symbolic link" if path.is_symlink() else "not a regular file"
+        raise StoreError(
+            f"refusing {str(path)!r}: it is {kind}; the report reads only the store's own files"
+        )
     size = path.stat().st_size
     if size > limit:
         raise StoreError(

@@ -15,6 +15,7 @@ from typing import Any
 
 import pandas as pd
 
+from lowdim._text import markdown_safe
 from lowdim.report.stats import format_p
 from lowdim.report.tables import METRIC_LABELS, Table, fmt_value
 
@@ -106,9 +107,9 @@ def _number(value: Any) -> float | None:
 
 
 def _short(value: Any, limit: int = 80) -> str:
-    """A manifest value shown in Markdown: text only, one line, bounded, no table breakers."""
-    text = " ".join(str(value).split()).replace("|", "/").replace("`", "'")
-    return text if len(text) <= limit else text[: limit - 3] + "..."
+    """A manifest value shown in Markdown: literal text on one line, bounded (no heading, link,
+    HTML or table break can come from the store)."""
+    return markdown_safe(" ".join(str(value).split()), limit)
 
 
 def manifest_facts(manifest: dict[str, Any]) -> list[str]:

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from lowdim._text import markdown_safe
 from lowdim.report import paper_numbers as paper
 from lowdim.report.reader import POSTS, MeshAnalysisRow, Store, read_mesh_analyses
 from lowdim.report.stats import CellStats, Comparison, cell_stats, compare, format_p
@@ -263,6 +264,13 @@ def _dims_markdown(
     return "\n".join(lines) + "\n"
 
 
+def _finite(value: object) -> float | None:
+    """A number from the manifest, or None when it is not a finite int or float."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    return float(value) if math.isfinite(value) else None
+
+
 def _missing(value: object) -> bool:
     return value is None or (isinstance(value, float) and math.isnan(value))
 
@@ -445,17 +453,24 @@ def _robust_markdown(title: str, frame: pd.DataFrame, store: Store) -> str:
             f"{_ci_text('failed', r)} | {_test_text('failed', r, r.baseline)} | {paper_text} |"
         )
     cal_lines = []
+    # The manifest is the store's text: its env and disturbance keys are known names (checked by
+    # Store.robustness), its numbers are shown only when finite, and a baseline that is not a
+    # known post-processor is shown as escaped text.
     for env, by_dist in store.robustness().items():
         for dist, cal in by_dist.items():
             probes = cal.get("probes")
             n_probes = len(probes) if isinstance(probes, list) else "?"
-            rate = cal.get("baseline_failure_rate")
-            rate_text = f"{rate:.2f}" if isinstance(rate, int | float) else "?"
+            rate = _finite(cal.get("baseline_failure_rate"))
+            rate_text = f"{rate:.2f}" if rate is not None else "?"
             conv = cal.get("converged")
+            post = cal.get("baseline_post", "?")
+            post_text = post if post in POSTS else markdown_safe(post, 40)
+            target, tolerance = _finite(cal.get("target")), _finite(cal.get("tolerance"))
             cal_lines.append(
                 f"- {env}, {dist}: level {float(cal['level']):g}, baseline "
-                f"({cal.get('baseline_post', '?')}) failure rate {rate_text} after {n_probes} "
-                f"probes (target {cal.get('target', '?')} ± {cal.get('tolerance', '?')}"
+                f"({post_text}) failure rate {rate_text} after {n_probes} probes (target "
+                f"{'?' if target is None else f'{target:g}'} ± "
+                f"{'?' if tolerance is None else f'{tolerance:g}'}"
                 f"{'' if conv is not False else ', NOT converged'})"
             )
     if cal_lines:
@@ -616,7 +631,8 @@ def table5(store: Store) -> Table | None:
                 )
             for post in posts:
                 for r in errors[post] if box == boxes[0] else []:
-                    notes.append(f"{env} {post} seed {r.seed}: not analysed ({r.error})")
+                    error = markdown_safe(r.error)  # the file's own text
+                    notes.append(f"{env} {post} seed {r.seed}: not analysed ({error})")
     frame = pd.DataFrame.from_records(records, columns=[*TABLE5_COLUMNS, "_group", "_tests"])
     markdown = _table5_markdown(title, frame, notes)
     return Table("table5", title, frame[TABLE5_COLUMNS], markdown)

@@ -5,7 +5,8 @@ with a :class:`~lowdim.report.reader.StoreError` before anything is written), bu
 (:mod:`~lowdim.report.tables`), draw the figures (:mod:`~lowdim.report.figures`), render the
 rollout overlay if asked and possible (:mod:`~lowdim.report.render`), then write ``index.md``
 last, so an ``index.md`` on disk always belongs to a finished report. Every file is written
-atomically (:mod:`lowdim._io`) and only under ``DIR/report``.
+atomically (:mod:`lowdim._io`) and only under ``DIR/report``, a real folder of the store's (a
+link in its place, or in it, is refused before anything is written).
 
 Layout of ``DIR/report/``::
 
@@ -20,7 +21,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from lowdim._io import atomic_write_text
+from lowdim._io import atomic_write_text, safe_dir
+from lowdim._text import markdown_safe
 from lowdim.experiment.store import REPORT_DIR
 from lowdim.report import figures
 from lowdim.report.reader import Store, load_store, run_folders
@@ -92,13 +94,14 @@ def _render_overlays(store: Store, report_dir: Path) -> tuple[list[Path], str]:
 def build_report(out: Path, *, render: bool | None = None) -> ReportResult:
     """:func:`write_report`, returning everything it wrote (for ``lowdim report --json``)."""
     out = Path(out)
-    store = load_store(out)
+    store = load_store(out)  # checks that report/ holds no link, FIFO or device
     report_dir = out / REPORT_DIR
     tables = all_tables(store)
     result = ReportResult(index=report_dir / INDEX_NAME)
+    safe_dir(out, report_dir)  # a real folder inside the store, not a link to elsewhere
     for table in tables:
         path = report_dir / f"{table.key}.csv"
-        atomic_write_text(path, table.frame.to_csv(index=False))
+        atomic_write_text(path, table.frame.to_csv(index=False), root=out)
         result.tables.append(path)
 
     table4 = next(t for t in tables if t.key == "table4")
@@ -122,7 +125,7 @@ def build_report(out: Path, *, render: bool | None = None) -> ReportResult:
         result.render_note = f"Rendered rollouts: {note}."
         result.figures += rendered
     result.notes = list(store.notes)
-    atomic_write_text(result.index, _index(store, tables, drawn, rendered, result))
+    atomic_write_text(result.index, _index(store, tables, drawn, rendered, result), root=out)
     return result
 
 
@@ -176,7 +179,8 @@ def _index(
     for path in rendered:
         env = path.stem.removeprefix("rollout_")
         lines += [f"### Rendered rollout: {env}", "", f"![{env} rollout]({path.name})", ""]
-    lines += [result.render_note, ""]
+    # The render note and the notes quote file names and messages from the store: literal text.
+    lines += [markdown_safe(result.render_note), ""]
     if store.notes:
-        lines += ["## Left out", ""] + [f"- {n}" for n in store.notes] + [""]
+        lines += ["## Left out", ""] + [f"- {markdown_safe(n)}" for n in store.notes] + [""]
     return "\n".join(lines)
