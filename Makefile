@@ -15,8 +15,9 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/lowdim reproduce --preset demo --out demo-output
 
-# One pytest-xdist worker per core; a file's tests stay on one worker (module fixtures once).
-TEST_ARGS := -q -n logical --dist loadfile
+# One pytest-xdist worker per core; tests go to whichever worker is free, except the modules
+# with a costly module fixture, kept on one worker (tests/conftest.py, ONE_WORKER_MODULES).
+TEST_ARGS := -q -n logical --dist loadgroup
 
 test: $(STAMP)
 	$(BIN)/python -m pytest $(TEST_ARGS)

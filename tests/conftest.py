@@ -86,10 +86,19 @@ def pytest_configure(config: pytest.Config) -> None:
         config._fp_jitter = jitter  # type: ignore[attr-defined]
 
 
+ONE_WORKER_MODULES = frozenset({"test_ray_backend", "test_reproduce_mesh_analysis"})
+"""Modules whose module fixture is costly (a Ray cluster; a reproduce with its mesh stage):
+under ``pytest -n N --dist loadgroup`` (make test) their tests stay on one worker, so the
+fixture is made once; every other test goes to whichever worker is free."""
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
-        if Path(str(item.fspath)).stem not in PURE_MODULES:
+        module = Path(str(item.fspath)).stem
+        if module not in PURE_MODULES:
             item.add_marker(pytest.mark.simulation)
+        if module in ONE_WORKER_MODULES:
+            item.add_marker(pytest.mark.xdist_group(module))
 
 
 @pytest.fixture(autouse=True)

@@ -350,7 +350,7 @@ def test_atomic_write_with_a_root_refuses_a_folder_link_on_the_way(tmp_path):
         atomic_write_text(root / "report" / "new.md", "new", root=root)
     with untouched(decoy), pytest.raises(UnsafePathError):
         safe_dir(root, root / "report" / "deeper")
-    with pytest.raises(UnsafePathError, match="leads out"):
+    with pytest.raises(UnsafePathError, match="outside"):
         check_inside(root, root / ".." / "decoy" / "index.md")
 
 

@@ -130,6 +130,8 @@ def test_dim_errors_name_the_file_on_one_line(tmp_path: Path, monkeypatch, case:
     _write(tmp_path / name, lambda p: p.write_bytes(b"not an npy file"))
     result = runner.invoke(app, ["dim", name])
     assert result.exit_code == 2
+    # An error is one line: whitespace in it (a name's newline too) reads as one space.
+    shown = shown.replace("\\n", " ")
     assert result.stderr.startswith("lowdim: error: ") and shown in result.stderr
     _no_raw_controls(result.stdout + result.stderr, expected_lines=1)
     missing = runner.invoke(app, ["dim", name + "-missing.npy"])

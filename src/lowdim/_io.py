@@ -122,6 +122,8 @@ def unsafe_path(path: str | os.PathLike[str], what: str, want: str = "a file") -
 
 
 def _relative_parts(root: Path, path: Path) -> tuple[str, ...]:
+    # Compared as absolute paths (not resolved: resolving would follow the links refused here)
+    root, path = Path(os.path.abspath(root)), Path(os.path.abspath(path))
     try:
         rel = path.relative_to(root)
     except ValueError:

@@ -4,8 +4,8 @@ Names and values that come from the user, from files or from a results store are
 formatting. Before one is printed or written:
 
 - :func:`terminal_safe` shows control characters escaped, the way ``repr`` does (ESC as
-  ``\\x1b``, a newline as ``\\n``): C0 and C1 controls, DEL, bidirectional overrides and other
-  invisible format characters, line and paragraph separators, and lone surrogates (the bytes of
+  ``\\x1b``, a newline as ``\\n``): C0 and C1 controls, DEL, bidirectional controls, line
+  and paragraph separators, and lone surrogates (the bytes of
   a file name that is not UTF-8, which would otherwise print as U+FFFD or fail to print).
   Nothing else changes, so an ordinary name prints verbatim.
 - :func:`rich_safe` is :func:`terminal_safe` and then :func:`rich.markup.escape`, for text put
@@ -13,7 +13,7 @@ formatting. Before one is printed or written:
   possible pass a :class:`rich.text.Text` (:func:`plain_text`) instead: it is never parsed.
 - :func:`markdown_safe` is for a value written into Markdown (the report's ``index.md``): one
   line (a newline becomes a space), controls shown escaped, and the characters that make
-  Markdown or HTML (backslash, ``* _ [ ] < > # |`` and backticks; ``_`` not inside a word)
+  Markdown or HTML (backslash, ``* _ [ ] < > # | ~ $`` and backticks; ``_`` not inside a word)
   escaped with a backslash, so the value renders as the text it is: no heading, link, table
   cell break or ``<script>``.
 """
@@ -25,17 +25,25 @@ import unicodedata
 from typing import Any
 
 _NAMED = {"\n": "\\n", "\r": "\\r", "\t": "\\t"}
-_HIDDEN_CATEGORIES = frozenset({"Cc", "Cf", "Cs", "Zl", "Zp"})
+_HIDDEN_CATEGORIES = frozenset({"Cc", "Cs", "Zl", "Zp"})
+# Of the format characters (Cf) only those that reorder or hide text: zero-width joiners and
+# soft hyphens belong to ordinary (emoji, Persian) names.
+_BIDI_CONTROLS = frozenset(
+    "\u061c\u200e\u200f\u202a\u202b\u202c\u202d\u202e\u2066\u2067\u2068\u2069\ufeff"
+)
 _LINE_BREAKS = re.compile(r"\r\n|[\n\r\x0b\x0c\x1c\x1d\x1e\x85\u2028\u2029]")
 # An underscore inside a word ("MUJOCO_GL") cannot start or end emphasis: it stays as it is.
-_MARKDOWN_SPECIAL = re.compile(r"([\\`*\[\]<>#|]|(?<![0-9A-Za-z])_|_(?![0-9A-Za-z]))")
+# ~ (strikethrough) and $ (GitHub's math) too.
+_MARKDOWN_SPECIAL = re.compile(r"([\\`*\[\]<>#|~$]|(?<![0-9A-Za-z])_|_(?![0-9A-Za-z]))")
 
 
 def _escaped(char: str) -> str:
     if char in _NAMED:
         return _NAMED[char]
     code = ord(char)
-    return f"\\x{code:02x}" if code <= 0xFF else f"\\u{code:04x}"
+    if code <= 0xFF:
+        return f"\\x{code:02x}"
+    return f"\\u{code:04x}" if code <= 0xFFFF else f"\\U{code:08x}"
 
 
 def terminal_safe(value: Any) -> str:
@@ -43,9 +51,11 @@ def terminal_safe(value: Any) -> str:
     text = str(value)
     if text.isprintable():  # the common case: nothing to do (spaces are printable)
         return text
-    return "".join(
-        _escaped(c) if unicodedata.category(c) in _HIDDEN_CATEGORIES else c for c in text
-    )
+    return "".join(_escaped(c) if _hidden(c) else c for c in text)
+
+
+def _hidden(char: str) -> bool:
+    return unicodedata.category(char) in _HIDDEN_CATEGORIES or char in _BIDI_CONTROLS
 
 
 def rich_safe(value: Any) -> str:

@@ -76,7 +76,8 @@ def fail(message: str, code: int = 2) -> NoReturn:
     """Print ``lowdim: error: message`` on one line to stderr and exit with ``code``
     (2: bad input; 1: the work itself failed, e.g. training diverged). Control characters
     from names in the message (a file name with ESC or a newline) are shown escaped."""
-    one_line = " ".join(terminal_safe(message).split())
+    # whitespace first (a multi-line library message reads as one line), then the controls
+    one_line = terminal_safe(" ".join(str(message).split()))
     typer.echo(f"lowdim: error: {one_line}", err=True)
     raise typer.Exit(code=code)
 
