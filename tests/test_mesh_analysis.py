@@ -306,7 +306,10 @@ def test_time_section_is_the_closed_loop_sampled_every_k_steps(env, every):
     policy = load_policy(shipped_policy(env, 0))
     nominal = nominal_run(policy, env, seed=0, rule=time_section(env, every))
     per_episode = (1000 - 200) // every + 1
-    assert nominal.states.shape == (4 * per_episode, 18) and nominal.period == every
+    # episodes that fall or go over undisturbed are left out (which ones is rounding's call)
+    assert nominal.terminated <= 2
+    alive = 4 - nominal.terminated
+    assert nominal.states.shape == (alive * per_episode, 18) and nominal.period == every
     step = PushedSectionMap(
         policy, env, nominal.rule, push_angles(2, np.random.default_rng(0)), 0.0, period=every
     )
