@@ -42,39 +42,36 @@ def perturb(values):
     jittered = ((bits & ~mask) | np.uint64(PATTERN)).view(np.float64)
     # Zeros (a state at rest) and values below 2**-40 move to +-2**-40 with the pattern's low
     # bits: an absolute change of ~1e-12, and a fixed point of the rule above.
-    floor = np.float64(2.0**-40)
-    floor = np.array([floor]).view(np.uint64)[0] | np.uint64(PATTERN)
-    floor = np.array([floor]).view(np.float64)[0]
+    floor = (np.array([2.0**-40]).view(np.uint64) | np.uint64(PATTERN)).view(np.float64)[0]
     jittered = np.where(np.abs(values) < 2.0**-40, np.copysign(floor, values), jittered)
     return np.where(np.isfinite(values), jittered, values)
+
+
+def _jitter_method(cls, name: str) -> None:
+    """Replace ``cls.name(self, qpos, qvel)`` by one that perturbs both first (once only)."""
+    method = getattr(cls, name)
+    if getattr(method, "_fp_jitter", False):
+        return
+
+    def jittered(self, qpos, qvel):
+        return method(self, perturb(qpos), perturb(qvel))
+
+    jittered._fp_jitter = True  # type: ignore[attr-defined]
+    setattr(cls, name, jittered)
 
 
 def install(gymnasium: bool = True) -> None:
     """Perturb the states that start lowdim's (and Gymnasium's) simulations (idempotent)."""
     from lowdim.envs.batch_env import BatchEnv
 
-    if not getattr(BatchEnv._start, "_fp_jitter", False):
-        start = BatchEnv._start
-
-        def jittered_start(self, qpos, qvel):
-            return start(self, perturb(qpos), perturb(qvel))
-
-        jittered_start._fp_jitter = True  # type: ignore[attr-defined]
-        BatchEnv._start = jittered_start
+    _jitter_method(BatchEnv, "_start")  # reset() and set_state() both start here
     if not gymnasium:
         return
     try:
         from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
     except ImportError:  # gymnasium without its MuJoCo extra: nothing of it to perturb
         return
-    if not getattr(MujocoEnv.set_state, "_fp_jitter", False):
-        set_state = MujocoEnv.set_state
-
-        def jittered_set_state(self, qpos, qvel):
-            return set_state(self, perturb(qpos), perturb(qvel))
-
-        jittered_set_state._fp_jitter = True  # type: ignore[attr-defined]
-        MujocoEnv.set_state = jittered_set_state
+    _jitter_method(MujocoEnv, "set_state")  # reset_model() calls it too
 
 
 if os.environ.get(ENV_VAR) == "1":
