@@ -93,7 +93,8 @@ def test_a_refused_start_creates_no_folder_and_the_retry_works(tmp_path):
         (["--threads", "0"], ["--threads"]),
         (["--checkpoint-every", "0"], ["--checkpoint-every"]),
         (["--post", "lower-mesh", "--transient", "100"], ["fewer than 2"]),
-        (["--directions", "1000000000", "--top", "1"], ["GiB", "fewer directions"]),
+        (["--directions", "1000000000", "--top", "1"], ["--directions", "at most"]),
+        (["--directions", "90000", "--rollout-steps", "1000000"], ["GiB", "fewer directions"]),
     ],
 )
 def test_bad_train_options_are_refused_before_anything_is_written(tmp_path, args, fragments):
@@ -328,7 +329,8 @@ def zero_policy(tmp_path_factory) -> Path:
         (["--seed", "-1"], "--seed"),
         (["--threads", "0"], "--threads"),
         (["--episodes", "0"], "--episodes"),
-        (["--steps", str(10**12)], "GiB"),
+        (["--steps", str(10**12)], "at most"),
+        (["--steps", str(10**7), "--episodes", str(10**5)], "GiB"),
     ],
 )
 def test_bad_evaluate_options_exit_2(tmp_path, zero_policy, args, fragment):
@@ -363,7 +365,8 @@ def test_an_unstable_simulation_is_one_note_not_a_warning_per_step(tmp_path):
     [
         (["--threads", "0"], "--threads"),
         (["--rollout-steps", "10"], "lower-mesh"),  # failed after all the training
-        (["--directions", "1000000000"], "GiB"),  # was std::bad_alloc
+        (["--directions", "1000000000"], "at most"),  # was std::bad_alloc
+        (["--directions", "90000", "--rollout-steps", "1000000"], "GiB"),
         (["--save", "file/policies"], "under the file"),
         (["--save", "/sys/lowdim-test"], "cannot write"),
     ],
@@ -471,11 +474,16 @@ def test_a_failed_atomic_write_keeps_the_old_file_and_no_temporary(tmp_path, mon
         (
             'envs = ["HalfCheetah"]\nposts = ["identity"]\nseeds = [0]\n'
             "[ars]\ndirections = 100000000\ntop = 1\n",
+            "ars.directions must be at most",
+        ),
+        (
+            'envs = ["HalfCheetah"]\nposts = ["identity"]\nseeds = [0]\n'
+            "[ars]\ndirections = 90000\ntop = 1\nrollout_steps = 1000000\n",
             "memory",
         ),
         (
             'envs = ["HalfCheetah"]\nposts = ["identity"]\nseeds = [0]\n'
-            "[evaluation]\nsteps = 100000000\nepisodes = 1000\n",
+            "[evaluation]\nsteps = 10000000\nepisodes = 1000\n",
             "memory",
         ),
     ],

@@ -299,8 +299,7 @@ def test_reproduce_into_a_hostile_out(tiny_reproduce, tmp_path: Path) -> None:
         capture_output=True,
         text=True,
         timeout=300,
-        # the table's path on one line; no GL back end (rendering is another test's: 10 s)
-        env={**os.environ, "COLUMNS": "300", "MUJOCO_GL": "no-such-backend"},
+        env={**os.environ, "COLUMNS": "300"},  # the table's path on one line
     )
     assert done.returncode == 0, done.stderr
     _no_raw_controls(done.stdout + done.stderr)

@@ -470,17 +470,69 @@ def check_writable_folder(folder: str | os.PathLike[str], option: str) -> Path:
 
 
 def memory_bytes_available() -> int | None:
-    """Memory this process could still get (MemAvailable), or None where the OS does not say."""
+    """Memory this process could still get, or None where the OS does not say: the machine's
+    MemAvailable, less where a limit is lower (``ulimit -v``/``-d``: what is left of the
+    process's address space; a cgroup v2 ``memory.max``: what is left of it)."""
+    found = []
     try:
         with open("/proc/meminfo") as f:
             for line in f:
                 if line.startswith("MemAvailable:"):
+                    found.append(int(line.split()[1]) * 1024)
+                    break
+    except (OSError, ValueError, IndexError):
+        pass
+    if not found:
+        try:
+            found.append(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+        except (ValueError, OSError, AttributeError):
+            pass
+    found += [x for x in (_rlimit_headroom(), _cgroup_headroom()) if x is not None]
+    return max(0, min(found)) if found else None
+
+
+def _proc_status_bytes(field: str) -> int | None:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith(field + ":"):
                     return int(line.split()[1]) * 1024
     except (OSError, ValueError, IndexError):
         pass
+    return None
+
+
+def _rlimit_headroom() -> int | None:
+    """What ``ulimit -v`` (RLIMIT_AS) or ``-d`` (RLIMIT_DATA) leaves this process."""
     try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):
+        import resource
+    except ImportError:  # not on POSIX
+        return None
+    left = []
+    for limit, field in ((resource.RLIMIT_AS, "VmSize"), (resource.RLIMIT_DATA, "VmData")):
+        try:
+            soft = resource.getrlimit(limit)[0]
+        except (OSError, ValueError):
+            continue
+        used = _proc_status_bytes(field)
+        if soft != resource.RLIM_INFINITY and used is not None:
+            left.append(soft - used)
+    return min(left) if left else None
+
+
+def _cgroup_headroom() -> int | None:
+    """What this process's cgroup v2 ``memory.max`` leaves (None: no limit or no cgroup v2)."""
+    try:
+        with open("/proc/self/cgroup") as f:
+            line = next((x for x in f if x.startswith("0::")), None)
+        if line is None:
+            return None
+        folder = Path("/sys/fs/cgroup") / line.strip()[3:].lstrip("/")
+        limit = (folder / "memory.max").read_text().strip()
+        if limit == "max":
+            return None
+        return int(limit) - int((folder / "memory.current").read_text().strip())
+    except (OSError, ValueError):
         return None
 
 

@@ -78,6 +78,11 @@ class ARSConfig:
             )
         if self.rollout_steps < 1:
             raise ValueError(f"rollout steps must be >= 1, got {self.rollout_steps}")
+        from lowdim.limits import MAX_DIRECTIONS, MAX_ROLLOUT_STEPS, check_count
+
+        check_count(self.directions, "ARS directions N (--directions)", 1, MAX_DIRECTIONS)
+        check_count(self.rollout_steps, "rollout steps (--rollout-steps)", 1, MAX_ROLLOUT_STEPS)
+        check_count(self.transient, "transient (--transient)", 0, MAX_ROLLOUT_STEPS)
         if self.transient < 0:
             raise ValueError(f"transient must be >= 0 steps, got {self.transient}")
         return self

@@ -14,6 +14,9 @@ The paper's protocol (Section 3.4, DESIGN.md): every episode of an evaluation ru
   episode as failed when its final x position fell below 85% of the undisturbed episodes' mean
   final x; that criterion (``failure_rate_authors``) also works for HalfCheetah, which never
   terminates. The undisturbed reference runs from the same seed, hence the same initial states.
+- An episode whose simulation blew up (``unstable``: MuJoCo found a NaN, infinite or huge state
+  and reset it, :mod:`lowdim.envs.batch_env`) failed, under either rule: it stops there, and
+  its reset state is no survival.
 """
 
 from __future__ import annotations
@@ -53,6 +56,26 @@ class Evaluation:
     states: np.ndarray | None = None
     unstable_warnings: int = 0
     profile: Profile = field(default_factory=Profile)
+    unstable: np.ndarray | None = None  # (episodes,) bool: blew up (failed); None: none did
+
+    @property
+    def unstable_mask(self) -> np.ndarray:
+        """``(episodes,)`` bool: the episodes whose simulation blew up."""
+        if self.unstable is None:
+            return np.zeros(self.episodes, dtype=bool)
+        return np.asarray(self.unstable, dtype=bool)
+
+    @property
+    def unstable_episodes(self) -> int:
+        return int(self.unstable_mask.sum())
+
+    @property
+    def failed(self) -> np.ndarray:
+        """``(episodes,)`` bool by the profile's rule (see :attr:`failure_rate`); an unstable
+        episode failed under either rule."""
+        if self.profile.failure == "final-x" and self.failed_authors is not None:
+            return np.asarray(self.failed_authors, dtype=bool) | self.unstable_mask
+        return np.asarray(self.terminated, dtype=bool) | self.unstable_mask
 
     @property
     def episodes(self) -> int:
@@ -61,15 +84,14 @@ class Evaluation:
     @property
     def failure_rate(self) -> float:
         """The profile's failure (issue 8 item 7): early termination (paper), or under a
-        disturbance the authors' final-x rule (``failure_rate_authors``)."""
-        if self.profile.failure == "final-x" and self.failed_authors is not None:
-            return float(np.mean(self.failed_authors))
-        return self.termination_rate
+        disturbance the authors' final-x rule (``failure_rate_authors``); instability counts
+        as failure under both."""
+        return float(np.mean(self.failed))
 
     @property
     def termination_rate(self) -> float:
-        """The share of episodes that terminated early (the paper's failure)."""
-        return float(np.mean(self.terminated))
+        """The share of episodes that terminated early or blew up (the paper's failure)."""
+        return float(np.mean(np.asarray(self.terminated, dtype=bool) | self.unstable_mask))
 
     def summary(self) -> dict[str, Any]:
         """The ``lowdim evaluate --json`` object (DESIGN.md keys first)."""
@@ -87,14 +109,18 @@ class Evaluation:
             "terminated": int(np.sum(self.terminated)),
             "failure_rate_termination": self.termination_rate,
             "failure_rate_authors": (
-                float(np.mean(self.failed_authors)) if self.failed_authors is not None else None
+                float(np.mean(np.asarray(self.failed_authors, dtype=bool) | self.unstable_mask))
+                if self.failed_authors is not None
+                else None
             ),
-            "final_x_mean": float(np.mean(self.final_x)),
+            "final_x_mean": _nanmean(self.final_x),  # unstable episodes have none
             "reference_final_x_mean": self.reference_final_x,
             "returns": [float(r) for r in self.returns],
             # MuJoCo's "simulation is unstable" warnings (it resets such a simulation): > 0
             # means the disturbance or policy is beyond what the model can integrate.
             "unstable_warnings": self.unstable_warnings,
+            # episodes whose simulation blew up: counted as failed by either rule
+            "unstable_episodes": self.unstable_episodes,
             "profile": self.profile.name,
             "failure_rule": self.profile.failure,
         }
@@ -119,25 +145,39 @@ def check_evaluation_options(
     threads: int | None = None,
     transient: int = TRANSIENT_STEPS,
     n_obs: int | None = None,
+    env: str | None = None,
+    d0: float | None = None,
 ) -> None:
     """Raise ``ValueError`` naming the first option that cannot work, before any simulation:
-    counts must be positive integers, noise and push finite and non-negative, the push rate a
-    probability, and the recorded states (``episodes x steps x n_obs``) must fit in memory."""
+    counts must be integers within :mod:`lowdim.limits`, noise and push finite and
+    non-negative, the push rate a probability, and the recorded states (``episodes x steps x
+    n_obs``) with, given ``env``, the simulations themselves must fit in memory."""
     import math
 
     from lowdim._io import check_fits_in_memory
+    from lowdim.limits import (
+        MAX_EPISODES,
+        MAX_SEED,
+        MAX_STEPS,
+        MAX_THREADS,
+        MIN_MESH_D0,
+        check_count,
+    )
 
-    for name, value, low in (
-        ("episodes (--episodes)", episodes, 1),
-        ("steps (--steps)", steps, 1),
-        ("return steps (--return-steps)", return_steps, 1),
-        ("seed (--seed)", seed, 0),
-        ("transient", transient, 0),
+    for name, value, low, high in (
+        ("episodes (--episodes)", episodes, 1, MAX_EPISODES),
+        ("steps (--steps)", steps, 1, MAX_STEPS),
+        ("return steps (--return-steps)", return_steps, 1, MAX_STEPS),
+        ("seed (--seed)", seed, 0, MAX_SEED),
+        ("transient", transient, 0, MAX_STEPS + 1),
     ):
-        if isinstance(value, bool) or not isinstance(value, int) or value < low:
-            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-    if threads is not None and (not isinstance(threads, int) or threads < 1):
-        raise ValueError(f"threads (--threads) must be an integer >= 1, got {threads!r}")
+        check_count(value, name, low, high)
+    if threads is not None:
+        check_count(threads, "threads (--threads)", 1, MAX_THREADS)
+    if d0 is not None and not (
+        isinstance(d0, float | int) and not isinstance(d0, bool) and MIN_MESH_D0 <= d0 < math.inf
+    ):
+        raise ValueError(f"d0 (--d0) must be a finite number >= {MIN_MESH_D0:g}, got {d0!r}")
     for name, value in (
         ("action noise std (--action-std)", action_std),
         ("observation noise std (--obs-std)", obs_std),
@@ -151,12 +191,18 @@ def check_evaluation_options(
         )
     if (push_magnitude is None) != (push_rate is None):
         raise ValueError("a push needs both a magnitude and a rate")
-    if n_obs is not None:
-        # Recorded states, their normalised copy and the reference run's: about 3 copies.
+    if n_obs is not None or env is not None:
+        nbytes = 0.0
+        if n_obs is not None:  # recorded states, their normalised copy, the reference run's
+            nbytes += 3 * 8 * episodes * (steps + 1) * n_obs
+        if env is not None:
+            from lowdim.envs.memory import simulation_bytes
+
+            nbytes += simulation_bytes(env, episodes, threads)
         check_fits_in_memory(
-            3 * 8 * episodes * (steps + 1) * n_obs,
+            nbytes,
             f"{episodes} episodes of {steps} steps",
-            "use fewer episodes or steps",
+            "use fewer episodes (--episodes) or steps (--steps)",
         )
 
 
@@ -214,8 +260,6 @@ def evaluate_policy(
     profile = get_profile(profile)
     name = profile.env_id(env)
     d0 = profile.mesh_d0 if d0 is None else d0
-    if not (isinstance(d0, float | int) and 0 < d0 < float("inf")):
-        raise ValueError(f"d0 (--d0) must be a positive number, got {d0!r}")
     if push is not None and profile.push_hold and not push.hold:
         push = Push(push.magnitude, push.rate, hold=True)
     check_evaluation_options(
@@ -230,6 +274,8 @@ def evaluate_policy(
         threads=threads,
         transient=transient,
         n_obs=policy.W.shape[1],
+        env=name,
+        d0=d0,
     )
     batch = BatchEnv(name, episodes, nthread=threads)
     if (batch.act_dim, batch.obs_dim) != policy.W.shape:
@@ -280,8 +326,10 @@ def evaluate_policy(
         with simulation_warnings_counted() as reference_warned:
             reference = rollout(batch, *args, rng=np.random.default_rng(seed), **common)
         _check_finite_returns(reference.returns, reference_warned, "undisturbed ")
-        reference_x = float(np.mean(reference.final_x))
+        reference_x = _nanmean(np.asarray(reference.final_x))  # NaN: unstable undisturbed
         failed_authors = np.asarray(result.final_x) < AUTHORS_FAILURE_FRACTION * reference_x
+        if result.unstable is not None:
+            failed_authors |= result.unstable
     return Evaluation(
         env=name,
         steps=steps,
@@ -299,6 +347,7 @@ def evaluate_policy(
         states=np.asarray(result.states) if keep_states else None,
         unstable_warnings=warned.count,
         profile=profile,
+        unstable=None if result.unstable is None else np.asarray(result.unstable, dtype=bool),
     )
 
 

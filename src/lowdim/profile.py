@@ -18,6 +18,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Literal
 
+from lowdim.limits import MIN_MESH_D0
+
 PROFILE_NAMES: tuple[str, ...] = ("paper", "authors")
 
 TABLE2_ACTION_STD = 0.01
@@ -122,9 +124,10 @@ class Profile:
             raise ValueError(
                 f"profile switch directions must be an int >= 1, got {self.directions!r}"
             )
-        if not (isinstance(self.mesh_d0, float) and 0 < self.mesh_d0 < float("inf")):
+        if not (isinstance(self.mesh_d0, float) and MIN_MESH_D0 <= self.mesh_d0 < float("inf")):
             raise ValueError(
-                f"profile switch mesh_d0 must be a positive float, got {self.mesh_d0!r}"
+                f"profile switch mesh_d0 must be a finite float >= {MIN_MESH_D0:g} (the first "
+                f"box size of Algorithm 2), got {self.mesh_d0!r}"
             )
 
     def to_dict(self) -> dict[str, Any]:

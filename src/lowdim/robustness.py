@@ -207,6 +207,7 @@ def failures(
     seed: int = 0,
     push_rate: float = PAPER_PUSH_RATE,
     threads: int | None = None,
+    unstable_out: list[np.ndarray] | None = None,
 ) -> np.ndarray:
     """Which episodes fail: a ``(n_policies, episodes)`` bool array, by the profile's rule.
 
@@ -216,13 +217,16 @@ def failures(
     module docstring). Row ``i`` is :func:`lowdim.evaluate.evaluate_policy`'s ``terminated``
     (rule ``termination``) or ``failed_authors`` (rule ``final-x``; at level 0 nothing is
     disturbed and that rule has no reference, so termination counts, as in
-    :attr:`lowdim.evaluate.Evaluation.failure_rate`).
+    :attr:`lowdim.evaluate.Evaluation.failure_rate`); an episode whose simulation blew up
+    failed under either rule. ``unstable_out``, a list, gets the ``(n_policies, episodes)``
+    bool array of the episodes that blew up appended (MuJoCo found them unstable and reset
+    them; a list, so that this stays the one function that simulates failures).
     """
     from lowdim.evaluate import evaluate_policy
 
     profile = get_profile(profile)
     kwargs = disturbance_kwargs(disturbance, level, push_rate=push_rate, profile=profile)
-    rows = []
+    rows, unstable = [], []
     for i, policy in enumerate(_as_policies(policies, env)):
         result = evaluate_policy(
             policy,
@@ -238,10 +242,10 @@ def failures(
             transient=steps + 1,
             **kwargs,
         )
-        if profile.failure == "final-x" and result.failed_authors is not None:
-            rows.append(np.asarray(result.failed_authors, dtype=bool))
-        else:
-            rows.append(np.asarray(result.terminated, dtype=bool))
+        rows.append(result.failed)
+        unstable.append(result.unstable_mask)
+    if unstable_out is not None:
+        unstable_out.append(np.vstack(unstable))
     return np.vstack(rows)
 
 
@@ -360,6 +364,7 @@ class Calibration:
     converged: bool
     failed: np.ndarray | None = field(default=None, repr=False)
     push_rate: float | None = None
+    unstable: np.ndarray | None = field(default=None, repr=False)  # which failed by blowing up
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -390,8 +395,9 @@ def check_calibration_options(
         )
     if not (isinstance(tolerance, int | float) and math.isfinite(tolerance) and tolerance > 0):
         raise ValueError(f"tolerance (--tolerance) must be a number > 0, got {tolerance}")
-    if isinstance(max_probes, bool) or not isinstance(max_probes, int) or max_probes < 1:
-        raise ValueError(f"max_probes (--max-probes) must be an integer >= 1, got {max_probes!r}")
+    from lowdim.limits import MAX_PROBES, check_count
+
+    check_count(max_probes, "max_probes (--max-probes)", 1, MAX_PROBES)
     if not (math.isfinite(push_rate) and 0 < push_rate <= 1):
         raise ValueError(
             f"push rate (--push-rate) is a probability per step in (0, 1], got {push_rate}"
@@ -459,10 +465,12 @@ def calibrate(
 
     probes: list[tuple[float, float]] = []
     seen: dict[float, np.ndarray] = {}
+    blown: dict[float, np.ndarray] = {}
 
     def probe(level: float) -> float:
         if level not in seen:  # a level is never simulated twice (same seeds, same answer)
             try:
+                blown_up: list[np.ndarray] = []
                 seen[level] = failures(
                     policies,
                     env,
@@ -474,7 +482,9 @@ def calibrate(
                     seed=seed,
                     push_rate=push_rate,
                     threads=threads,
+                    unstable_out=blown_up,
                 )
+                blown[level] = blown_up[0] if blown_up else np.zeros_like(seen[level])
             except ValueError as exc:
                 raise ValueError(
                     f"calibrating {DISTURBANCE_NAMES[disturbance]} at {level:.6g}: {exc}"
@@ -513,4 +523,5 @@ def calibrate(
         converged=close_enough(best_rate),
         failed=seen[best_level],
         push_rate=float(push_rate) if disturbance == "push" else None,
+        unstable=blown[best_level],
     )

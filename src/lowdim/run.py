@@ -121,13 +121,22 @@ class TrainConfig:
             raise ValueError(f"env must be an environment name, got {self.env!r}")
         if not isinstance(self.post, str):
             raise ValueError(f"post must be a post-processor name, got {self.post!r}")
-        for name, low in (("epochs", 0), ("seed", 0), ("checkpoint_every", 1)):
+        from lowdim.limits import MAX_EPOCHS, MAX_SEED, short_int
+
+        for name, low, high in (
+            ("epochs", 0, MAX_EPOCHS),
+            ("seed", 0, MAX_SEED),
+            ("checkpoint_every", 1, MAX_EPOCHS),
+        ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int):
                 raise ValueError(f"{name} must be an integer, got {value!r}")
             if value < low:
                 why = " (numpy seeds are non-negative)" if name == "seed" else ""
                 raise ValueError(f"{name} must be >= {low}{why}, got {value}")
+            if value > high:
+                why = " (results.csv and the report keep int32 seeds)" if name == "seed" else ""
+                raise ValueError(f"{name} must be at most {high}{why}, got {short_int(value)}")
         if self.init is not None and (not isinstance(self.init, str) or not self.init):
             raise ValueError(f"init must be a policy file or run folder, got {self.init!r}")
         if not isinstance(self.profile, Profile):
@@ -466,17 +475,28 @@ def configured_postprocessor(config: TrainConfig) -> PostProcessor:
     return post
 
 
-def check_epoch_fits_in_memory(env: str, ars: ARSConfig) -> None:
-    """``ValueError`` before anything is built when one epoch's states cannot fit in memory
-    (``--directions`` or ``--rollout-steps`` typed with a few zeros too many)."""
+def epoch_bytes(env: str, ars: ARSConfig, threads: int | None = None) -> float:
+    """Memory one ARS epoch of ``ars`` on ``env`` takes: its states (recorded, normalised,
+    merged: about three float64 copies), the perturbed weights (deltas, +/- copies) and the
+    simulations themselves (:func:`lowdim.envs.memory.simulation_bytes`: MuJoCo's state rows
+    and per-thread ``MjData``)."""
     from lowdim.envs import env_spec
+    from lowdim.envs.memory import simulation_bytes
 
-    n_sims, n_obs = 2 * ars.directions, env_spec(env).obs_dim
-    # The epoch's states (recorded, normalised, merged): about three float64 copies.
+    spec = env_spec(env)
+    n_sims, n_obs, n_act = 2 * ars.directions, spec.obs_dim, spec.act_dim
+    states = 3 * 8 * n_sims * (ars.rollout_steps + 1) * n_obs
+    weights = 3 * 8 * n_sims * n_act * (n_obs + 1)
+    return states + weights + simulation_bytes(env, n_sims, threads)
+
+
+def check_epoch_fits_in_memory(env: str, ars: ARSConfig, threads: int | None = None) -> None:
+    """``ValueError`` before anything is built when one epoch cannot fit in memory
+    (``--directions`` or ``--rollout-steps`` typed with a few zeros too many)."""
     check_fits_in_memory(
-        3 * 8 * n_sims * (ars.rollout_steps + 1) * n_obs,
-        f"an epoch of {n_sims} rollouts of {ars.rollout_steps} steps",
-        "use fewer directions or rollout steps",
+        epoch_bytes(env, ars, threads),
+        f"an epoch of {2 * ars.directions} rollouts of {ars.rollout_steps} steps",
+        "use fewer directions (--directions) or rollout steps (--rollout-steps)",
     )
 
 
@@ -507,7 +527,7 @@ def train(
     if folder is not None:
         check_writable_folder(folder.path, "the run folder")
     if default_env:
-        check_epoch_fits_in_memory(config.env, config.ars)
+        check_epoch_fits_in_memory(config.env, config.ars, threads)
     from lowdim.envs.batch_env import available_cores
 
     post_threads = threads if threads is not None else available_cores()

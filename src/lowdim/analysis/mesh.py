@@ -52,13 +52,10 @@ import numpy as np
 import scipy.sparse as sp
 
 from lowdim.analysis.markov import FAIL, ChainSummary, summarize_chain, transient_block
+from lowdim.limits import MAX_SAMPLES_PER_CELL  # re-exported: the bound lives in lowdim.limits
 
 OUTSIDE = -2
 """Destination index of an outcome that left a capped mesh (counted as failure)."""
-
-MAX_SAMPLES_PER_CELL = 1024
-"""The most samples a cell may keep: the states expanded grow up to ``max_cells`` times this, so
-an unbounded value would let one option ask for unbounded memory and time."""
 
 
 @dataclass
@@ -68,6 +65,7 @@ class StepOutcome:
     states: np.ndarray  # (n, state_dim) next states (rows of failed ones are not used)
     features: np.ndarray  # (n, feature_dim) what cells are keyed on
     failed: np.ndarray  # (n,) bool
+    unstable: np.ndarray | None = None  # (n,) bool: failed because the simulation blew up
 
 
 class StepMap(Protocol):
@@ -114,6 +112,7 @@ class Mesh:
     transitions: int  # step-map evaluations made (samples x K)
     wall_s: float
     complete: bool  # True: no outcome was refused by the cap
+    unstable: int = 0  # failed outcomes whose simulation blew up (MuJoCo reset it)
     summary: ChainSummary = field(init=False)
 
     def __post_init__(self) -> None:
@@ -236,7 +235,7 @@ def grow_mesh(
             weights[cell] += 1
     dst_rows: list[np.ndarray] = []  # dst of samples 0, 1, ... in order of expansion
     frontier = np.arange(len(states))
-    sweeps = transitions = 0
+    sweeps = transitions = unstable = 0
     complete = True
     while len(frontier):
         if on_sweep is not None:
@@ -246,6 +245,8 @@ def grow_mesh(
         disturbance = np.tile(np.arange(k), len(frontier))
         out = step(batch, disturbance)
         transitions += len(batch)
+        if out.unstable is not None:
+            unstable += int(np.sum(out.unstable))
         out_keys = box_keys(np.where(out.failed[:, None], 0.0, out.features), box_size)
         dst = np.full(len(batch), FAIL, dtype=np.int64)
         first_new = len(states)
@@ -272,4 +273,5 @@ def grow_mesh(
         transitions=transitions,
         wall_s=time.perf_counter() - started,
         complete=complete,
+        unstable=unstable,
     )

@@ -60,7 +60,7 @@ from typing import Any
 
 import numpy as np
 
-from lowdim.analysis.mesh import MAX_SAMPLES_PER_CELL, Mesh, grow_mesh
+from lowdim.analysis.mesh import Mesh, grow_mesh
 from lowdim.analysis.montecarlo import MonteCarlo, monte_carlo
 from lowdim.analysis.section import (
     NOMINAL_TRANSIENT,
@@ -71,6 +71,19 @@ from lowdim.analysis.section import (
     time_section,
 )
 from lowdim.envs import canonical_env_name, env_spec
+from lowdim.limits import (
+    MAX_CELLS,
+    MAX_EPISODES,
+    MAX_MC_EPISODES,
+    MAX_MC_MAX_STEPS,
+    MAX_PUSHES,
+    MAX_ROLLOUT_STEPS,
+    MAX_SAMPLES_PER_CELL,
+    MAX_SEED,
+    MAX_STEPS,
+    MAX_THREADS,
+    check_count,
+)
 from lowdim.policy import LinearPolicy
 
 
@@ -149,16 +162,16 @@ class MeshOptions:
             magnitude = float(self.magnitude)
         if not (math.isfinite(magnitude) and magnitude >= 0):
             raise ValueError(f"--magnitude must be a finite force >= 0 (N), got {magnitude}")
-        _check_int(self.pushes, "--pushes", 1)
-        _check_int(self.push_steps, "--push-steps", 1)
-        _check_int(self.seed, "--seed", 0)
-        _check_int(self.nominal_episodes, "nominal_episodes", 1)
-        _check_int(self.nominal_steps, "nominal_steps", 300)
+        _check_int(self.pushes, "--pushes", 1, MAX_PUSHES)
+        _check_int(self.push_steps, "--push-steps", 1, MAX_ROLLOUT_STEPS)
+        _check_int(self.seed, "--seed", 0, MAX_SEED)
+        _check_int(self.nominal_episodes, "nominal_episodes", 1, MAX_EPISODES)
+        _check_int(self.nominal_steps, "nominal_steps", 300, MAX_STEPS)
         if self.threads is not None:
-            _check_int(self.threads, "--threads", 1)
+            _check_int(self.threads, "--threads", 1, MAX_THREADS)
         if self.section not in SECTION_KINDS:
             raise ValueError(f"--section must be gait or time, got {self.section!r}")
-        _check_int(self.section_steps, "--section-steps", 1)
+        _check_int(self.section_steps, "--section-steps", 1, MAX_STEPS)
         room = (self.nominal_steps - NOMINAL_TRANSIENT) // 2  # 3 section states per episode
         if self.section == "time" and self.section_steps > room:
             raise ValueError(f"--section-steps must be at most {room}, got {self.section_steps}")
@@ -170,20 +183,82 @@ class MeshOptions:
         return MeshOptions(**{**self.__dict__, "env": env, "magnitude": magnitude})
 
 
-def _check_int(value: Any, what: str, low: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
-        raise ValueError(f"{what} must be an integer >= {low}, got {value!r}")
+def _check_int(value: Any, what: str, low: int, high: int) -> None:
+    check_count(value, what, low, high)
 
 
 def _check_mesh_settings(box_size: Any, max_cells: Any, samples_per_cell: Any) -> float:
-    _check_int(max_cells, "--max-cells", 1)
+    _check_int(max_cells, "--max-cells", 1, MAX_CELLS)
     if samples_per_cell is not None:
-        _check_int(samples_per_cell, "--samples-per-cell", 1)
-        if samples_per_cell > MAX_SAMPLES_PER_CELL:
-            raise ValueError(
-                f"--samples-per-cell must be at most {MAX_SAMPLES_PER_CELL}, got {samples_per_cell}"
-            )
+        _check_int(samples_per_cell, "--samples-per-cell", 1, MAX_SAMPLES_PER_CELL)
     return check_box_size(box_size)
+
+
+SECTION_MAP_BATCH = 4096
+"""Simulations :class:`~lowdim.analysis.section.PushedSectionMap` steps at once (its
+``max_batch``): larger batches of the mesh and of Monte Carlo run in chunks."""
+
+
+def analysis_bytes(
+    options: MeshOptions,
+    *,
+    max_cells: int = DEFAULT_MAX_CELLS,
+    samples_per_cell: int | None = None,
+    mc_episodes: int = DEFAULT_MC_EPISODES,
+) -> float:
+    """Memory a mesh analysis may take at most (``options`` validated): the mesh at its cap
+    (every sample's state, features and ``K`` outcomes, and a sweep expanding them all), the
+    Monte Carlo episodes' states, and the simulations (:mod:`lowdim.envs.memory`)."""
+    from lowdim.envs.memory import simulation_bytes
+
+    spec = env_spec(options.env)
+    m = ENV_DEFAULTS[spec.task].samples_per_cell if samples_per_cell is None else samples_per_cell
+    row = 8 * (2 * spec.obs_dim + 1)  # a full state (x, then the observation's q, v) + features
+    samples, k = float(max_cells) * m, options.pushes
+    mesh = samples * (row + 200 + k * (row + 32))  # kept samples (lists of rows), dst, a sweep
+    monte_carlo = 3 * 8 * float(mc_episodes) * (spec.obs_dim + 2)  # states, steps, flags, alive
+    batch = min(SECTION_MAP_BATCH, max(samples * k, mc_episodes))
+    return mesh + monte_carlo + simulation_bytes(options.env, int(batch), options.threads)
+
+
+def check_analysis_options(
+    options: MeshOptions,
+    box_size: Any = None,
+    *,
+    max_cells: Any = DEFAULT_MAX_CELLS,
+    samples_per_cell: Any = None,
+    mc_episodes: Any = DEFAULT_MC_EPISODES,
+    mc_max_steps: Any = DEFAULT_MC_MAX_STEPS,
+    memory: bool = True,
+) -> tuple[MeshOptions, float]:
+    """``(options validated, box size)`` of a mesh analysis, or a ``ValueError`` naming the
+    first option out of range (:mod:`lowdim.limits`) or, with ``memory``, that it cannot fit
+    in the memory available; before any simulation. ``box_size`` None: the task's default.
+    ``lowdim mesh-analysis``, :func:`analyze`, :func:`mesh_mfpt` and ``lowdim reproduce``'s
+    mesh-analysis stage (checked before its first run) all use this."""
+    from lowdim._io import check_fits_in_memory
+
+    options = options.validated()
+    task = env_spec(options.env).task
+    d = _check_mesh_settings(
+        ENV_DEFAULTS[task].box_size if box_size is None else box_size, max_cells, samples_per_cell
+    )
+    _check_int(mc_episodes, "--mc-episodes", 0, MAX_MC_EPISODES)
+    _check_int(mc_max_steps, "--mc-max-steps", 1, MAX_MC_MAX_STEPS)
+    if memory:
+        check_fits_in_memory(
+            analysis_bytes(
+                options,
+                max_cells=max_cells,
+                samples_per_cell=samples_per_cell,
+                mc_episodes=mc_episodes,
+            ),
+            f"a mesh of up to {max_cells} cells under {options.pushes} pushes with "
+            f"{mc_episodes} Monte Carlo episodes",
+            "lower max_cells, samples_per_cell, pushes or mc_episodes (--max-cells, "
+            "--samples-per-cell, --pushes, --mc-episodes)",
+        )
+    return options, d
 
 
 def check_box_size(box_size: Any, what: str = "--box-size") -> float:
@@ -314,8 +389,10 @@ def mesh_mfpt(
         threads=threads,
         section=section,
         section_steps=section_steps,
-    ).validated()
-    box_size = _check_mesh_settings(box_size, max_cells, samples_per_cell)  # before simulating
+    )
+    options, box_size = check_analysis_options(  # before simulating
+        options, box_size, max_cells=max_cells, samples_per_cell=samples_per_cell, mc_episodes=0
+    )
     study = PolicyMeshStudy(policy, options)
     mesh = study.mesh(box_size, max_cells=max_cells, samples_per_cell=samples_per_cell)
     return mesh.cells, mesh.summary.mfpt_eigen
@@ -338,6 +415,27 @@ class MeshAnalysis:
             return None
         low, high = self.monte_carlo.interval
         return bool(low <= self.mesh.summary.mfpt_eigen <= high)
+
+    @property
+    def beyond_model(self) -> bool:
+        """Whether most mesh transitions or most Monte Carlo episodes blew up: the push is
+        outside what the model can integrate, and the MFPTs describe that."""
+        mc = self.monte_carlo
+        return 2 * self.mesh.unstable > self.mesh.transitions or (
+            mc is not None and 2 * mc.unstable_episodes > mc.episodes
+        )
+
+    def instability_note(self) -> str | None:
+        """One line when simulations blew up (None if none did): how many of the Monte Carlo
+        episodes and mesh transitions, and, when most did, that the push is outside the
+        model's range."""
+        from lowdim.envs.batch_env import instability_note
+
+        counts = [(self.mesh.unstable, self.mesh.transitions, "mesh transitions")]
+        if self.monte_carlo is not None:
+            mc = self.monte_carlo
+            counts.append((mc.unstable_episodes, mc.episodes, "Monte Carlo episodes"))
+        return instability_note(counts, f"a push of {self.options.magnitude:g} N")
 
     def summary(self) -> dict[str, Any]:
         """The ``--json`` object (keys ``cells``, ``mfpt_mesh``, ``mfpt_monte_carlo``, ...)."""
@@ -368,6 +466,11 @@ class MeshAnalysis:
             "mc_censored": 0 if mc is None else mc.censored,
             "mc_max_steps": None if mc is None else mc.max_steps,
             "mc_wall_s": None if mc is None else mc.wall_s,
+            # simulations that blew up (MuJoCo reset them), counted as failures: Monte Carlo
+            # episodes, mesh transitions, and the two together
+            "mc_unstable": 0 if mc is None else mc.unstable_episodes,
+            "mesh_unstable": mesh.unstable,
+            "unstable": mesh.unstable + (0 if mc is None else mc.unstable_episodes),
             "section": self.nominal.rule.description,
             "section_period_steps": self.nominal.period,
             "seed_states": len(self.nominal.states),
@@ -400,14 +503,15 @@ def analyze(
     default), Monte Carlo (``mc_episodes`` 0: skipped), and meshes at ``curve_box_sizes`` for a
     plot."""
     started = time.perf_counter()
-    options = options.validated()
-    d = check_box_size(
-        ENV_DEFAULTS[env_spec(options.env).task].box_size if box_size is None else box_size
+    options, d = check_analysis_options(
+        options,
+        box_size,
+        max_cells=max_cells,
+        samples_per_cell=samples_per_cell,
+        mc_episodes=mc_episodes,
+        mc_max_steps=mc_max_steps,
     )
     sizes = [check_box_size(x, "plot box size") for x in curve_box_sizes]
-    _check_mesh_settings(d, max_cells, samples_per_cell)
-    _check_int(mc_episodes, "--mc-episodes", 0)
-    _check_int(mc_max_steps, "--mc-max-steps", 1)
     say = on_stage or (lambda _: None)
     say("undisturbed run: section levels and seed states")
     study = PolicyMeshStudy(policy, options)

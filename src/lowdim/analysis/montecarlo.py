@@ -44,6 +44,11 @@ class MonteCarlo:
     max_steps: int
     confidence: float
     wall_s: float
+    unstable: np.ndarray | None = None  # (episodes,) bool: failed because the simulation blew up
+
+    @property
+    def unstable_episodes(self) -> int:
+        return 0 if self.unstable is None else int(self.unstable.sum())
 
     @property
     def episodes(self) -> int:
@@ -103,7 +108,7 @@ def monte_carlo(
     start_states = np.atleast_2d(np.asarray(start_states, dtype=np.float64))
     states = start_states[np.arange(episodes) % len(start_states)].copy()
     steps = np.zeros(episodes, dtype=np.int64)
-    failed = np.zeros(episodes, dtype=bool)
+    failed, unstable = np.zeros(episodes, dtype=bool), np.zeros(episodes, dtype=bool)
     alive = np.arange(episodes)
     k = int(step.n_disturbances)
     for _ in range(max_steps):
@@ -112,6 +117,8 @@ def monte_carlo(
         out = step(states[alive], rng.integers(0, k, size=len(alive)))
         steps[alive] += 1
         failed[alive[out.failed]] = True
+        if out.unstable is not None:
+            unstable[alive[out.unstable & out.failed]] = True
         states[alive[~out.failed]] = out.states[~out.failed]
         alive = alive[~out.failed]
     return MonteCarlo(
@@ -120,4 +127,5 @@ def monte_carlo(
         max_steps=int(max_steps),
         confidence=confidence,
         wall_s=time.perf_counter() - started,
+        unstable=unstable,
     )

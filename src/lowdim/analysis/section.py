@@ -38,7 +38,10 @@ Failure, the absorbing state:
 - HalfCheetah, which never terminates: the torso pitch ``|qpos[2]|`` passed ``flip_angle``
   (1.0 rad by default; the undisturbed gait stays within 0.25 rad): it is going over;
 - every task: no next crossing within ``max_section_steps`` control steps (4 undisturbed
-  periods): the gait has stopped.
+  periods): the gait has stopped;
+- every task: the simulation blew up (:attr:`BatchEnv.unstable`: MuJoCo found a NaN, infinite
+  or huge state and reset it, which would otherwise look like a fresh start). Such outcomes
+  are also marked ``unstable`` in the :class:`~lowdim.analysis.mesh.StepOutcome`.
 
 States: the map carries the full MuJoCo state ``[qpos, qvel]`` (x included, although the
 physics does not depend on it), restarted with :meth:`BatchEnv.set_state` (controls, applied
@@ -54,6 +57,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from lowdim._io import simulation_warnings_counted
 from lowdim.analysis.mesh import StepOutcome
 from lowdim.envs import BatchEnv, env_spec
 from lowdim.policy import LinearPolicy
@@ -188,12 +192,14 @@ def nominal_run(
     record = np.zeros((steps + 1, episodes, nq + env.model.nv))
     record[0] = np.hstack([env._qpos, env._qvel])
     alive = np.ones(episodes, dtype=bool)
-    for t in range(steps):
-        _, _, terminated = env.step(policy.act(env._obs))
-        alive &= ~terminated
-        if rule.flip_angle is not None:  # HalfCheetah never terminates; going over is failure
-            alive &= np.abs(env._qpos[:, 2]) <= rule.flip_angle
-        record[t + 1] = np.hstack([env._qpos, env._qvel])
+    with simulation_warnings_counted():  # a blown-up episode is dropped below, not printed
+        for t in range(steps):
+            _, _, terminated = env.step(policy.act(env._obs))
+            alive &= ~terminated
+            alive &= ~env._unstable
+            if rule.flip_angle is not None:  # HalfCheetah never terminates; going over: failure
+                alive &= np.abs(env._qpos[:, 2]) <= rule.flip_angle
+            record[t + 1] = np.hstack([env._qpos, env._qvel])
     if not alive.any():
         raise ValueError(
             f"the policy fails within {steps} steps without any push in all {episodes} "
@@ -294,19 +300,23 @@ class PushedSectionMap:
         disturbance = np.asarray(disturbance, dtype=np.int64)
         n = len(states)
         next_states = np.zeros_like(states)
-        failed = np.ones(n, dtype=bool)
-        for lo in range(0, n, self.max_batch):
-            hi = min(n, lo + self.max_batch)
-            part_states, part_failed = self._chunk(states[lo:hi], disturbance[lo:hi])
-            next_states[lo:hi], failed[lo:hi] = part_states, part_failed
+        failed, unstable = np.ones(n, dtype=bool), np.zeros(n, dtype=bool)
+        # MuJoCo would print a line per blown-up simulation; they are counted in `unstable`
+        with simulation_warnings_counted():
+            for lo in range(0, n, self.max_batch):
+                hi = min(n, lo + self.max_batch)
+                part = self._chunk(states[lo:hi], disturbance[lo:hi])
+                next_states[lo:hi], failed[lo:hi], unstable[lo:hi] = part
         env = self._env(1)
         features = np.zeros((n, env.obs_dim))
         ok = ~failed
         if ok.any():
             features[ok] = _features(self.policy, env, next_states[ok])
-        return StepOutcome(next_states, features, failed)
+        return StepOutcome(next_states, features, failed, unstable)
 
-    def _chunk(self, states: np.ndarray, disturbance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _chunk(
+        self, states: np.ndarray, disturbance: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         m = len(states)
         env = self._env(m)
         nq, nsim = env.model.nq, env.nsim
@@ -332,7 +342,7 @@ class PushedSectionMap:
                 env.xfrc_applied[:, torso, :] = 0.0
             now = np.hstack([env._qpos, env._qvel])
             value = rule.value(now)
-            fail_now = running & env._terminated
+            fail_now = running & (env._terminated | env._unstable)
             if rule.flip_angle is not None:
                 fail_now |= running & (np.abs(env._qpos[:, 2]) > rule.flip_angle)
             if rule.every is not None:
@@ -354,4 +364,4 @@ class PushedSectionMap:
                 if not running.any():
                     break
         # still running: no crossing within the cap (the gait stopped) -> failure
-        return out, ~crossed[:m]
+        return out, ~crossed[:m], env._unstable[:m].copy()

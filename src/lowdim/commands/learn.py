@@ -205,6 +205,18 @@ def train(
         fail(f"--seed must be >= 0 (numpy seeds are non-negative), got {config.seed}")
     if threads is not None and threads < 1:
         fail(f"--threads must be >= 1, got {threads}")
+    from lowdim.limits import MAX_EPOCHS, MAX_SEED, MAX_THREADS, check_count
+    from lowdim.run import check_epoch_fits_in_memory
+
+    try:  # the bounds, and one epoch's memory, before anything is built or written
+        check_count(config.epochs, "--epochs", 0, MAX_EPOCHS)
+        check_count(config.checkpoint_every, "--checkpoint-every", 1, MAX_EPOCHS)
+        check_count(config.seed, "--seed", 0, MAX_SEED)
+        if threads is not None:
+            check_count(threads, "--threads", 1, MAX_THREADS)
+        check_epoch_fits_in_memory(config.env, config.ars, threads)
+    except ValueError as exc:
+        fail(str(exc))
     done = _check_start(config, folder, resume)
     if done > config.epochs:
         fail(
@@ -330,6 +342,7 @@ def evaluate(
         push_magnitude=push_magnitude,
         push_rate=push_rate,
         threads=threads,
+        d0=d0,
     )
     try:
         check_evaluation_options(**options)
@@ -337,7 +350,7 @@ def evaluate(
         fail(str(exc))
     loaded, name = _load_for_eval(policy, env)
     try:
-        check_evaluation_options(**options, n_obs=loaded.n_obs)
+        check_evaluation_options(**options, n_obs=loaded.n_obs, env=chosen.env_id(name))
     except ValueError as exc:
         fail(str(exc))
     push = None
@@ -364,13 +377,19 @@ def evaluate(
             )
     except ValueError as exc:
         fail(str(exc))
-    if result.unstable_warnings:  # one line, instead of MuJoCo's line per warning
-        typer.echo(
+    from lowdim.envs.batch_env import instability_note
+
+    note = instability_note(
+        [(result.unstable_episodes, result.episodes, "episodes")], "this disturbance or policy"
+    )
+    if note is None and result.unstable_warnings:  # the undisturbed reference run blew up
+        note = (
             f"lowdim: note: MuJoCo warned {result.unstable_warnings} times that a simulation "
             "was unstable and reset it; the results describe a disturbance or policy beyond "
-            "what the model can integrate",
-            err=True,
+            "what the model can integrate"
         )
+    if note is not None:  # one line, instead of MuJoCo's line per warning
+        typer.echo(note, err=True)
     emit(result.summary(), as_json, title=f"lowdim evaluate {policy}")
 
 
@@ -403,9 +422,16 @@ def bench_learn(
         fail("--epochs, --seeds and --timing-epochs must be >= 1")
     if threads is not None and threads < 1:
         fail(f"--threads must be >= 1, got {threads}")
+    from lowdim.limits import MAX_EPOCHS, MAX_SEED, MAX_THREADS, check_count
+
     try:
+        check_count(epochs, "--epochs", 1, MAX_EPOCHS)
+        check_count(seeds, "--seeds", 1, MAX_SEED)
+        check_count(timing_epochs, "--timing-epochs", 1, MAX_EPOCHS)
+        if threads is not None:
+            check_count(threads, "--threads", 1, MAX_THREADS)
         ars = ARSConfig(directions=directions, top=top, rollout_steps=rollout_steps).validate()
-        check_epoch_fits_in_memory(name, ars)
+        check_epoch_fits_in_memory(name, ars, threads)
         if save is not None:
             check_writable_folder(save, "--save")
     except ValueError as exc:

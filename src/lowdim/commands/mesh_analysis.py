@@ -96,37 +96,34 @@ def mesh_analysis(
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
     """Mesh-based metastability: MFPT of the reachable mesh vs Monte Carlo (Byl & Tedrake 2009)."""
-    from lowdim.analysis import ENV_DEFAULTS, MeshOptions, check_box_size
-    from lowdim.analysis.mesh import MAX_SAMPLES_PER_CELL
+    from lowdim.analysis import ENV_DEFAULTS, MeshOptions
+    from lowdim.analysis.metastability import check_analysis_options
     from lowdim.commands.learn import _load_for_eval
     from lowdim.envs import env_spec
 
     # every option first, so a typo costs nothing; the policy file after (it names the env)
+    counts = dict(
+        max_cells=max_cells,
+        samples_per_cell=samples_per_cell,
+        mc_episodes=mc_episodes,
+        mc_max_steps=mc_max_steps,
+    )
     try:
-        if box_size is not None:
-            check_box_size(box_size)
-        options = MeshOptions(
-            env=env or "HalfCheetah",
-            pushes=pushes,
-            magnitude=magnitude,
-            push_steps=push_steps,
-            section=section,
-            section_steps=section_steps,
-            seed=seed,
-            threads=threads,
-        ).validated()
-        for value, what, low in (
-            (max_cells, "--max-cells", 1),
-            (1 if samples_per_cell is None else samples_per_cell, "--samples-per-cell", 1),
-            (mc_episodes, "--mc-episodes", 0),
-            (mc_max_steps, "--mc-max-steps", 1),
-        ):
-            if value < low:
-                raise ValueError(f"{what} must be an integer >= {low}, got {value}")
-        if samples_per_cell is not None and samples_per_cell > MAX_SAMPLES_PER_CELL:
-            raise ValueError(
-                f"--samples-per-cell must be at most {MAX_SAMPLES_PER_CELL}, got {samples_per_cell}"
-            )
+        options, _ = check_analysis_options(
+            MeshOptions(
+                env=env or "HalfCheetah",
+                pushes=pushes,
+                magnitude=magnitude,
+                push_steps=push_steps,
+                section=section,
+                section_steps=section_steps,
+                seed=seed,
+                threads=threads,
+            ),
+            box_size,
+            **counts,
+            memory=False,  # the policy names the env: its memory is checked once it is read
+        )
     except ValueError as exc:
         fail(str(exc))
     if plot is not None:
@@ -135,7 +132,14 @@ def mesh_analysis(
         if plot.is_dir() or not plot.parent.is_dir():
             fail(f"--plot {str(plot)!r}: not a file in an existing folder")
     loaded, name = _load_for_eval(policy, env)
-    options = MeshOptions(**{**options.__dict__, "env": name, "magnitude": magnitude}).validated()
+    try:
+        options, _ = check_analysis_options(
+            MeshOptions(**{**options.__dict__, "env": name, "magnitude": magnitude}),
+            box_size,
+            **counts,
+        )
+    except ValueError as exc:
+        fail(str(exc))
     task = env_spec(name).task
     d = ENV_DEFAULTS[task].box_size if box_size is None else box_size
     sizes = _plot_sizes(plot_sizes, d) if plot is not None else []
@@ -182,7 +186,10 @@ def mesh_analysis(
             "a lower bound (raise --max-cells or --box-size)",
             soft_wrap=True,
         )
-    if result.agreement() is False and result.mesh.complete:
+    note = result.instability_note()
+    if note is not None:  # one line, instead of MuJoCo's line per blown-up simulation
+        stderr.print(note, soft_wrap=True, markup=False, highlight=False)
+    if result.agreement() is False and result.mesh.complete and not result.beyond_model:
         low, high = result.monte_carlo.interval  # type: ignore[union-attr]
         side = "above" if result.mesh.summary.mfpt_eigen > high else "below"
         stderr.print(

@@ -148,7 +148,12 @@ def robustness(
     cand = _load_group(list(candidate or []), name, "--candidate")
     try:
         check_evaluation_options(
-            episodes=episodes, steps=steps, return_steps=min(1000, steps), n_obs=base[0].n_obs
+            episodes=episodes,
+            steps=steps,
+            return_steps=min(1000, steps),
+            threads=threads,
+            n_obs=base[0].n_obs,
+            env=chosen_profile.env_id(name),
         )
     except ValueError as exc:
         fail(str(exc))
@@ -202,7 +207,9 @@ def _study(
     options: dict[str, Any],
     progress: bool,
 ) -> dict[str, Any]:
+    from lowdim.envs.batch_env import instability_note
     from lowdim.robustness import (
+        DISTURBANCE_NAMES,
         calibrate,
         failures,
         paper_failure_rates,
@@ -234,11 +241,13 @@ def _study(
             on_probe=on_probe,
             **options,
         )
-        at, base_failed = cal.level, cal.failed
+        at, base_failed, base_unstable = cal.level, cal.failed, cal.unstable
         probes, converged = [list(p) for p in cal.probes], cal.converged
     else:
         at, probes, converged = float(level), [], None
-        base_failed = failures(base, env, dist, at, **options)
+        blown_up: list[Any] = []
+        base_failed = failures(base, env, dist, at, unstable_out=blown_up, **options)
+        base_unstable = blown_up[0] if blown_up else None
         on_probe(1, at, base_failed)
     row: dict[str, Any] = {
         "disturbance": dist,
@@ -251,8 +260,15 @@ def _study(
         "push_rate": options["push_rate"] if dist == "push" else None,
     }
     row.update(summarize_failures(base_failed).to_dict("baseline_"))
+    # episodes whose simulation blew up (counted as failed), and how many episodes ran
+    unstable = 0 if base_unstable is None else int(base_unstable.sum())
+    runs = int(base_failed.size)
+    row["baseline_unstable"] = unstable
     if cand:
-        cand_failed = failures(cand, env, dist, at, **options)
+        blown_up = []
+        cand_failed = failures(cand, env, dist, at, unstable_out=blown_up, **options)
+        row["candidate_unstable"] = int(blown_up[0].sum()) if blown_up else 0
+        unstable, runs = unstable + row["candidate_unstable"], runs + int(cand_failed.size)
         if progress:
             stderr.print(
                 f"{dist} candidates at level {at:.4g}: fail {cand_failed.mean():.3f} "
@@ -262,6 +278,11 @@ def _study(
         row.update(summarize_failures(cand_failed).to_dict("candidate_"))
     else:
         row.update({"candidate_failure_rate": None, "candidate_failure_rate_ci": None})
+        row["candidate_unstable"] = 0
+    row["unstable"] = unstable
+    note = instability_note([(unstable, runs, "episodes")], f"{DISTURBANCE_NAMES[dist]} {at:g}")
+    if note is not None:  # one line, instead of MuJoCo's line per warning
+        stderr.print(note, soft_wrap=True, markup=False, highlight=False)
     paper = paper_failure_rates(env, dist)
     row["paper_level"] = paper_level(env, dist)
     row["paper_failure_rates"] = (

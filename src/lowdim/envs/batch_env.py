@@ -15,11 +15,21 @@ physics (derived fields such as ``xpos`` would be one substep behind, and are ne
 Simulations that terminate stop stepping: they leave :attr:`BatchEnv.active`, are no longer
 passed to ``Batch.step`` (``ids``), cost nothing, and report reward 0 and ``terminated`` from
 then on, their state frozen. All buffers are allocated once, here; a step writes into them.
+
+Instability. MuJoCo checks every substep for a NaN, infinite or huge (> ``mjMAXVAL`` = 1e10)
+position, velocity or acceleration; it then warns, *resets that simulation* (``mj_resetData``)
+and carries on, so a simulation blown up by a huge push looks alive and well at its initial
+state. :attr:`BatchEnv.unstable` marks, once per simulation, every simulation whose MuJoCo
+warning counters for that (``mjWARN_BADQPOS``, ``mjWARN_BADQVEL``, ``mjWARN_BADQACC``: the
+batch's per-simulation ``warning`` array, zeroed by a reset) rose: its state left finite range.
+Gymnasium's ``terminated`` is not touched by it; a rollout counts instability as failure
+(:mod:`lowdim.envs.rollout`). With ``stop_terminated`` an unstable simulation stops stepping too.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -74,6 +84,14 @@ class BatchEnv:
             (values, np.zeros(values.shape, bool), np.zeros(values.shape, bool))
             for values in (self._qpos[:, 2:], self._qvel)
         ]
+        # MuJoCo's per-simulation warning counters (number of BADQPOS, BADQVEL, BADQACC), live
+        from mujoco import mjtWarning
+
+        first, last = int(mjtWarning.mjWARN_BADQPOS), int(mjtWarning.mjWARN_BADQACC)
+        self._bad_counts = self.batch.warning[:, first : last + 1, 1]
+        self._unstable = np.zeros(nsim, dtype=bool)
+        self._unstable_now = np.zeros(nsim, dtype=bool)
+        self._n_unstable = 0
         self._active = np.ones(nsim, dtype=bool)
         self._ids: np.ndarray | None = None  # Batch.step ids: None while all are active
         self._n_active = nsim
@@ -117,6 +135,8 @@ class BatchEnv:
         self._qpos[...] = qpos
         self._qvel[...] = qvel
         self.set_active(np.ones(self.nsim, dtype=bool))
+        self._unstable.fill(False)  # the reset zeroed MuJoCo's warning counters too
+        self._n_unstable = 0
         self._reward.fill(0.0)
         self._observe()
         self._update_health()
@@ -149,6 +169,14 @@ class BatchEnv:
         view.flags.writeable = False
         return view
 
+    @property
+    def unstable(self) -> np.ndarray:
+        """``(nsim,)`` bool, read-only: simulations that blew up since the last reset (MuJoCo
+        reset them or their state left finite range; see the module docstring)."""
+        view = self._unstable.view()
+        view.flags.writeable = False
+        return view
+
     def set_active(self, mask: np.ndarray) -> None:
         """Choose which simulations :meth:`step` advances (``(nsim,)`` bool)."""
         mask = np.asarray(mask)
@@ -176,6 +204,7 @@ class BatchEnv:
         ``(obs, reward, terminated)``, each with one row per simulation; simulations that were
         not active get reward 0. With ``stop_terminated`` (default), simulations that terminate
         leave :attr:`active`; without, they keep stepping (Gymnasium's unwrapped env allows it).
+        Simulations that become :attr:`unstable` leave :attr:`active` with ``stop_terminated``.
         """
         self._advance(self._check_actions(actions), stop_terminated)
         return self._obs.copy(), self._reward.copy(), self._terminated.copy()
@@ -200,12 +229,18 @@ class BatchEnv:
             )
         return array
 
-    def _advance(self, actions: np.ndarray, stop_terminated: bool = True) -> None:
-        """One control step into the env's buffers: float64 ``(nsim, act_dim)`` actions, trusted."""
+    def _advance(
+        self, actions: np.ndarray, stop_terminated: bool = True, stop_unstable: bool | None = None
+    ) -> None:
+        """One control step into the env's buffers: float64 ``(nsim, act_dim)`` actions, trusted.
+
+        ``stop_unstable`` (default: ``stop_terminated``): simulations that become unstable
+        leave :attr:`active`."""
         self._ctrl[...] = actions
         np.copyto(self._x_before, self._qpos[:, 0])
         if self._n_active:
             self.batch.step(self._ids, nstep=self.spec.frame_skip)
+            self._update_stability(stop_terminated if stop_unstable is None else stop_unstable)
         self._observe()
         reward, spec = self._reward, self.spec
         # Gymnasium's reward = forward_reward + healthy_reward - ctrl_cost, summed in that order:
@@ -233,6 +268,21 @@ class BatchEnv:
             if self._flags.any():
                 self._active &= self._healthy
                 self._refresh_ids()
+
+    def _update_stability(self, stop: bool) -> None:
+        """Mark the simulations whose MuJoCo instability counters rose in ``_unstable``; with
+        ``stop`` they leave :attr:`active`. MuJoCo checks the state at every substep (a NaN,
+        infinite or beyond ``mjMAXVAL`` position, velocity or acceleration), so a state out of
+        finite range is always counted there: no second check of our own is needed."""
+        if not self._bad_counts.any():
+            return  # the usual case: one cheap call per step
+        now = self._unstable_now
+        np.any(self._bad_counts, axis=1, out=now)
+        self._unstable |= now
+        self._n_unstable = int(self._unstable.sum())
+        if stop and (self._active & self._unstable).any():
+            self._active &= ~self._unstable
+            self._refresh_ids()
 
     def _observe(self) -> None:
         """Observation = qpos[1:] then qvel (clipped for Hopper/Walker2d), into ``_obs``."""
@@ -294,3 +344,24 @@ def _finite_state(values: np.ndarray, shape: tuple[int, int], what: str) -> np.n
     if not np.isfinite(array).all():
         raise ValueError(f"{what} contains NaN or inf; initial states must be finite")
     return array
+
+
+def instability_note(counts: Sequence[tuple[int, int, str]], level: str) -> str | None:
+    """The one stderr line that says how many runs blew up, from ``(unstable, total, what)``
+    counts (e.g. ``(3, 10, "episodes")``); ``None`` when none did. When most of any count did,
+    ``level`` (e.g. ``"push magnitude 1e+12"``) is beyond what the model can integrate, which
+    the line says."""
+    shown = [(n, total, what) for n, total, what in counts if n > 0]
+    if not shown:
+        return None
+    parts = " and ".join(f"{n} of {total} {what}" for n, total, what in shown)
+    text = (
+        f"lowdim: note: MuJoCo found {parts} unstable (a NaN, infinite or huge state; it "
+        "resets such a simulation), and they count as failed"
+    )
+    if any(2 * n > total for n, total, _ in shown):
+        text += (
+            f"; {level} is outside the model's range (most runs blew up): the results describe "
+            "the integrator, not the policy"
+        )
+    return text

@@ -48,8 +48,9 @@ class Rollout:
     terminated: np.ndarray  # (P,) bool: became unhealthy at some step
     states: np.ndarray | None  # (P, steps, obs_dim): observation acted on at each step (true
     # one by default, the noisy one the policy saw with record_noisy_obs)
-    final_x: np.ndarray  # (P,) torso x position at the end
+    final_x: np.ndarray  # (P,) torso x position at the end (NaN: unstable)
     steps_taken: int  # env-steps simulated, summed over simulations
+    unstable: np.ndarray | None = None  # (P,) bool: blew up (a failure); None: none did
 
 
 def rollout(
@@ -87,6 +88,11 @@ def rollout(
     termination are NaN unless ``continue_after_termination``, with which terminated
     simulations keep stepping (the authors' long rollouts did).
 
+    A simulation that blows up (:attr:`BatchEnv.unstable`: MuJoCo reset it, or its state left
+    finite range) stops there, whatever ``continue_after_termination``: it earns nothing from
+    that step on, its length ends at that step, its later rows are NaN, its ``final_x`` is NaN
+    and ``unstable`` marks it (a failure; ``terminated`` stays Gymnasium's flag).
+
     The action is ``W z + b`` clipped to ``[-1, 1]``, then action noise is added; MuJoCo clamps
     the noisy action to the control range and the control cost is charged on it, as Gymnasium
     would. ``action_noise_before_clip`` adds the noise first, then clips (the authors' code,
@@ -122,6 +128,8 @@ def rollout(
     returns, lengths = np.zeros(P), np.full(P, steps, dtype=np.int64)
     alive, newly_terminated = np.ones(P, dtype=bool), np.zeros(P, dtype=bool)
     paid = np.ones(P, dtype=bool) if returns_past_termination else alive  # who earns rewards
+    unstable, seen_unstable, n_unstable = env._unstable, np.zeros(P, dtype=bool), 0  # live, own
+    rows_end, taken = np.full(P, steps, dtype=np.int64), 0  # rows_end: first row not a state
     pusher = None if push is None else Pusher(push, env.xfrc_applied, env.torso_id)
     stop = not continue_after_termination
     noise_first = bool(action_std) and action_noise_before_clip  # noise on W z + b (authors)
@@ -143,26 +151,38 @@ def rollout(
             add_gaussian(actions, action_std, rng, action_noise, out=actions)
         if pusher is not None:
             pusher.draw(rng)
-        env._advance(actions, stop_terminated=stop)
+        taken += env._n_active
+        env._advance(actions, stop_terminated=stop, stop_unstable=True)  # unstable: reward 0
         if t < return_steps:  # return_steps > steps counts to the end
             np.add(returns, reward, out=returns, where=paid)
         np.logical_and(terminated, alive, out=newly_terminated)
+        if env._n_unstable:  # rare: a blown-up simulation stops, and its health means nothing
+            newly_terminated &= ~unstable
+            if env._n_unstable > n_unstable:
+                n_unstable, new = env._n_unstable, unstable & ~seen_unstable
+                seen_unstable |= new
+                rows_end[new] = t + 1
+                lengths[new & alive] = t + 1
         if newly_terminated.any():  # rare: at most once per simulation
             lengths[newly_terminated] = t + 1
             alive ^= newly_terminated
-            if stop and not alive.any():
-                break
+        if not env._n_active:
+            break
 
-    if states is not None and stop:
-        for p in np.flatnonzero(lengths < steps):
-            states[p, lengths[p] :] = np.nan
+    if states is not None:
+        end = lengths if stop else rows_end
+        for p in np.flatnonzero(end < steps):
+            states[p, end[p] :] = np.nan
+    final_x = env.x_position
+    final_x[seen_unstable] = np.nan
     return Rollout(
         returns=returns,
         lengths=lengths,
         terminated=~alive,
         states=states,
-        final_x=env.x_position,
-        steps_taken=int(lengths.sum()) if stop else P * steps,
+        final_x=final_x,
+        steps_taken=taken,
+        unstable=seen_unstable if n_unstable else None,
     )
 
 

@@ -84,6 +84,21 @@ from pathlib import Path
 from typing import Any
 
 from lowdim.ars import ARSConfig
+from lowdim.limits import (
+    MAX_CELLS,
+    MAX_DIRECTIONS,
+    MAX_EPISODES,
+    MAX_EPOCHS,
+    MAX_MC_EPISODES,
+    MAX_MC_MAX_STEPS,
+    MAX_PROBES,
+    MAX_PUSHES,
+    MAX_ROLLOUT_STEPS,
+    MAX_SAMPLES_PER_CELL,
+    MAX_SEED,
+    MAX_STEPS,
+    short_int,
+)
 from lowdim.profile import MESH_INIT_POST, Profile
 
 PRESET_NAMES: tuple[str, ...] = ("smoke", "demo", "paper")
@@ -260,10 +275,18 @@ def _check_keys(table: Any, allowed: set[str], where: str) -> dict[str, Any]:
     return table
 
 
-def _int(value: Any, key: str, low: int) -> int:
+def _int(value: Any, key: str, low: int, high: int | None = None) -> int:
+    """An integer ``>= low`` and, given ``high`` (a bound of :mod:`lowdim.limits`), at most it."""
     if isinstance(value, bool) or not isinstance(value, int) or value < low:
         raise ConfigError(f"{key} must be an integer >= {low}, got {value!r}")
+    if high is not None and value > high:
+        raise ConfigError(f"{key} must be at most {high}, got {short_int(value)}")
     return value
+
+
+def _count(low: int, high: int) -> Any:
+    """The check of a count key: an integer from ``low`` to ``high``."""
+    return lambda v, k: _int(v, k, low, high)
 
 
 def _float(value: Any, key: str, low: float, high: float = math.inf, *, open_low=False) -> float:
@@ -333,7 +356,8 @@ def _parse_posts(value: Any) -> tuple[str, ...]:
 
 
 def _parse_seeds(value: Any) -> tuple[int, ...]:
-    seeds = [_int(s, "seeds (each)", 0) for s in _list(value, "seeds")]
+    # < 2**31: results.csv and the report keep seeds as int32 (lowdim.limits.MAX_SEED)
+    seeds = [_int(s, "seeds (each)", 0, MAX_SEED) for s in _list(value, "seeds")]
     if not seeds:
         raise ConfigError("seeds is empty; give at least one seed")
     _unique(seeds, "seeds")
@@ -361,11 +385,15 @@ def _parse_ars(value: Any, profile: Profile) -> ARSConfig:
     for name in ("step_size", "noise"):
         if name in table:
             table[name] = _float(table[name], f"ars.{name}", 0.0, open_low=True)
-    for name in ("directions", "top", "rollout_steps"):
+    for name, high in (
+        ("directions", MAX_DIRECTIONS),
+        ("top", MAX_DIRECTIONS),
+        ("rollout_steps", MAX_ROLLOUT_STEPS),
+    ):
         if name in table:
-            table[name] = _int(table[name], f"ars.{name}", 1)
+            table[name] = _int(table[name], f"ars.{name}", 1, high)
     if "transient" in table:
-        table["transient"] = _int(table["transient"], "ars.transient", 0)
+        table["transient"] = _int(table["transient"], "ars.transient", 0, MAX_ROLLOUT_STEPS)
     if "bias" in table:
         _bool(table["bias"], "ars.bias")
     table.setdefault("directions", profile.directions)
@@ -404,15 +432,8 @@ def _parse_section_kind(value: Any, key: str) -> str:
     return value
 
 
-MAX_SAMPLES_PER_CELL = 1024
-"""As ``lowdim.analysis.mesh.MAX_SAMPLES_PER_CELL`` (not imported: it would load MuJoCo)."""
-
-
 def _parse_samples_per_cell(value: Any, key: str) -> int:
-    m = _int(value, key, 1)
-    if m > MAX_SAMPLES_PER_CELL:
-        raise ConfigError(f"{key} must be at most {MAX_SAMPLES_PER_CELL}, got {m}")
-    return m
+    return _int(value, key, 1, MAX_SAMPLES_PER_CELL)
 
 
 MAX_SECTION_STEPS = 400
@@ -445,10 +466,10 @@ def _parse(data: Any) -> ExperimentConfig:
         data.get("train", {}),
         "train",
         {
-            "scratch_epochs": lambda v, k: _int(v, k, 0),
-            "mesh_epochs": lambda v, k: _int(v, k, 0),
+            "scratch_epochs": _count(0, MAX_EPOCHS),
+            "mesh_epochs": _count(0, MAX_EPOCHS),
             "shipped_identity": _bool,
-            "checkpoint_every": lambda v, k: _int(v, k, 1),
+            "checkpoint_every": _count(1, MAX_EPOCHS),
         },
     )
     evaluation = _parse_section(
@@ -456,11 +477,11 @@ def _parse(data: Any) -> ExperimentConfig:
         data.get("evaluation", {}),
         "evaluation",
         {
-            "episodes": lambda v, k: _int(v, k, 1),
-            "steps": lambda v, k: _int(v, k, 1),
-            "return_steps": lambda v, k: _int(v, k, 1),
-            "transient": lambda v, k: _int(v, k, 0),
-            "seed": lambda v, k: _int(v, k, 0),
+            "episodes": _count(1, MAX_EPISODES),
+            "steps": _count(1, MAX_STEPS),
+            "return_steps": _count(1, MAX_STEPS),
+            "transient": _count(0, MAX_STEPS),
+            "seed": _count(0, MAX_SEED),
             "table2": _bool,
         },
     )
@@ -472,12 +493,12 @@ def _parse(data: Any) -> ExperimentConfig:
             "disturbances": _parse_disturbances,
             "target": lambda v, k: _float(v, k, 0.0, 0.999, open_low=True),
             "tolerance": lambda v, k: _float(v, k, 0.0, 1.0, open_low=True),
-            "episodes": lambda v, k: _int(v, k, 1),
-            "steps": lambda v, k: _int(v, k, 1),
+            "episodes": _count(1, MAX_EPISODES),
+            "steps": _count(1, MAX_STEPS),
             "push_rate": lambda v, k: _float(v, k, 0.0, 1.0, open_low=True),
-            "seed": lambda v, k: _int(v, k, 0),
+            "seed": _count(0, MAX_SEED),
             "paper_levels": _bool,
-            "max_probes": lambda v, k: _int(v, k, 1),
+            "max_probes": _count(1, MAX_PROBES),
         },
     )
     mesh_analysis = _parse_section(
@@ -487,16 +508,16 @@ def _parse(data: Any) -> ExperimentConfig:
         {
             "enabled": _bool,
             "box_sizes": _parse_box_sizes,
-            "pushes": lambda v, k: _int(v, k, 1),
+            "pushes": _count(1, MAX_PUSHES),
             "magnitude": lambda v, k: _float(v, k, 0.0),
-            "max_cells": lambda v, k: _int(v, k, 1),
+            "max_cells": _count(1, MAX_CELLS),
             "samples_per_cell": _parse_samples_per_cell,
             "section": _parse_section_kind,
             "section_steps": _parse_section_steps,
             "monte_carlo": _bool,
-            "mc_episodes": lambda v, k: _int(v, k, 1),
-            "mc_max_steps": lambda v, k: _int(v, k, 1),
-            "seed": lambda v, k: _int(v, k, 0),
+            "mc_episodes": _count(1, MAX_MC_EPISODES),
+            "mc_max_steps": _count(1, MAX_MC_MAX_STEPS),
+            "seed": _count(0, MAX_SEED),
         },
     )
     if mesh_analysis.section != "time":  # section_steps means nothing on a gait section

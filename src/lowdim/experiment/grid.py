@@ -245,14 +245,7 @@ class EvalTask:
         curves = None
         if self.kind == "none":
             curves = mesh_curves(result, policy, ev.transient, config.profile.mesh_d0)
-        if (
-            result.disturbed
-            and result.failed_authors is not None
-            and (config.profile.failure == "final-x")
-        ):
-            failed = result.failed_authors
-        else:
-            failed = result.terminated
+        failed = result.failed  # the profile's rule; an unstable simulation failed
         level = TABLE2_ACTION_STD if self.kind == "table2" else 0.0
         disturbance = self.kind
         rows = []

@@ -92,21 +92,33 @@ def parallelism(grid: Grid, jobs: int | None, threads: int | None) -> tuple[int,
 
 def check_ready(config: ExperimentConfig) -> None:
     """``ValueError`` before any work when this installation cannot run ``config``, or this
-    machine cannot hold one of its epochs or evaluations in memory."""
+    machine cannot hold one of its epochs, evaluations, robustness probes or mesh analyses in
+    memory: every stage's parameters are checked by the check its stage's library function
+    runs, here, before the first run, so no stage refuses what an earlier one spent hours on."""
     from lowdim.envs import env_spec
     from lowdim.evaluate import check_evaluation_options
     from lowdim.run import check_epoch_fits_in_memory
 
     ev = config.evaluation
     for env in config.envs:
-        check_epoch_fits_in_memory(env, config.ars)
-        check_evaluation_options(
-            episodes=ev.episodes,
-            steps=ev.steps,
-            return_steps=ev.return_steps,
-            transient=ev.transient,
-            n_obs=env_spec(env).obs_dim,
-        )
+        name = config.profile.env_id(env)
+        try:
+            check_epoch_fits_in_memory(name, config.ars)
+        except ValueError as exc:
+            raise ValueError(f"ars: {exc}") from None
+        try:
+            check_evaluation_options(
+                episodes=ev.episodes,
+                steps=ev.steps,
+                return_steps=ev.return_steps,
+                transient=ev.transient,
+                n_obs=env_spec(env).obs_dim,
+                env=name,
+            )
+        except ValueError as exc:
+            raise ValueError(f"evaluation: {exc}") from None
+    if config.mesh_analysis.enabled:
+        _check_mesh_analysis(config)
     if config.robustness.disturbances:
         try:
             from lowdim.robustness import PAPER_LEVELS, calibrate, failures  # noqa: F401
@@ -126,8 +138,46 @@ def check_ready(config: ExperimentConfig) -> None:
                 max_probes=rb.max_probes,
                 push_rate=rb.push_rate,
             )
+            for env in config.envs:  # each probe: episodes rollouts of steps, one batch
+                check_evaluation_options(
+                    episodes=rb.episodes,
+                    steps=rb.steps,
+                    return_steps=min(1000, rb.steps),
+                    seed=rb.seed,
+                    transient=rb.steps + 1,
+                    n_obs=env_spec(env).obs_dim,
+                    env=config.profile.env_id(env),
+                )
         except ValueError as exc:
             raise ValueError(f"robustness: {exc}") from None
+
+
+def _check_mesh_analysis(config: ExperimentConfig) -> None:
+    """The mesh-analysis stage's settings, by the check ``lowdim mesh-analysis`` runs."""
+    from lowdim.analysis.metastability import MeshOptions, check_analysis_options
+
+    ma = config.mesh_analysis
+    for env in config.envs:
+        options = MeshOptions(
+            env=env,
+            pushes=ma.pushes,
+            magnitude=ma.magnitude,
+            seed=ma.seed,
+            section=ma.section,
+            section_steps=ma.section_steps,
+        )
+        for d in ma.box_sizes:
+            try:
+                check_analysis_options(
+                    options,
+                    d,
+                    max_cells=ma.max_cells,
+                    samples_per_cell=ma.samples_per_cell,
+                    mc_episodes=ma.mc_episodes if ma.monte_carlo else 0,
+                    mc_max_steps=ma.mc_max_steps,
+                )
+            except ValueError as exc:
+                raise ValueError(f"mesh_analysis: {exc}") from None
 
 
 @dataclass

@@ -48,6 +48,7 @@ from lowdim.experiment.store import (
     RUNS_DIR,
     read_mesh_analysis,
 )
+from lowdim.limits import MAX_SEED
 
 MAX_RESULTS_BYTES = 512 * 2**20
 """Largest results.csv read. The paper's whole grid (3 tasks x 5 posts x 10 seeds, evaluation
@@ -56,8 +57,9 @@ MAX_MANIFEST_BYTES = 16 * 2**20
 MAX_METRICS_BYTES = 64 * 2**20
 REPORT_TREES = (RUNS_DIR, EVALS_DIR, MESH_ANALYSIS_DIR, REPORT_DIR)
 """The store's folders the report reads (runs, evaluations, mesh analyses) or writes (report)."""
-MAX_INDEX = 2**31 - 1
-"""Largest seed or episode number (lowdim's seeds are 32-bit; larger ones are damage)."""
+MAX_INDEX = MAX_SEED
+"""Largest seed or episode number: :data:`lowdim.limits.MAX_SEED`, the bound training and the
+config also keep (a larger one is damage)."""
 
 POSTS = ("identity", "madogram", "variogram", "lower-mesh", "upper-mesh")
 """Post-processors in the order the report lists them (lowdim.postprocess's names)."""

@@ -1,0 +1,82 @@
+"""The largest count or size lowdim accepts for each parameter a user types, in one table.
+
+Every count a command-line option or a ``lowdim reproduce`` config key gives (directions,
+episodes, steps, pushes, cells, Monte Carlo episodes, seeds, ...) is checked against its bound
+here before any work, by the library function that uses it, so the CLI and the TOML config
+refuse the same values with the same rule. The bounds are far above any experiment (the paper's
+values are in brackets) and low enough that no single value can ask for unbounded memory or
+time; what several counts need together (an epoch's states, a batch of simulations) is then
+checked against the memory available (:func:`lowdim._io.check_fits_in_memory`).
+
+Pure Python, no imports from the rest of lowdim: the config parser uses it without loading
+MuJoCo.
+"""
+
+from __future__ import annotations
+
+from numbers import Integral
+from typing import Any
+
+MAX_SEED = 2**31 - 1
+"""Seeds (training, evaluation, robustness, mesh analysis): ``results.csv`` and the report keep
+seeds and episode indices as whole numbers from 0 to 2**31 - 1 (int32, as other tools read
+them), so a larger one would be trained and then refused by ``lowdim report``."""
+
+MAX_EPOCHS = 1_000_000
+"""ARS epochs of one run [paper 750 + 250]."""
+
+MAX_DIRECTIONS = 100_000
+"""ARS directions N, 2N simulations an epoch [paper 50, authors 60]."""
+
+MAX_ROLLOUT_STEPS = 1_000_000
+"""Steps of one training rollout [1000]."""
+
+MAX_EPISODES = 1_000_000
+"""Rollouts of one evaluation or robustness probe, simulated as one batch [5, 10]."""
+
+MAX_STEPS = 10_000_000
+"""Steps of one evaluation or robustness rollout [10,000]."""
+
+MAX_PROBES = 1_000
+"""Levels a robustness calibration tries [12]."""
+
+MAX_PUSHES = 1_024
+"""Push directions K of a mesh analysis [8]: every mesh sample is expanded K times."""
+
+MAX_CELLS = 10_000_000
+"""Cap on a mesh's cells [20,000]."""
+
+MAX_SAMPLES_PER_CELL = 1_024
+"""States kept and expanded per mesh cell [1-16]: an unbounded value would let one option ask
+for unbounded memory and time."""
+
+MAX_MC_EPISODES = 1_000_000
+"""Monte Carlo episodes of a mesh analysis [200]."""
+
+MAX_MC_MAX_STEPS = 1_000_000
+"""Monte Carlo censoring, section steps per episode [2000]."""
+
+MAX_THREADS = 4_096
+"""Simulation threads."""
+
+MIN_MESH_D0 = 1e-12
+"""The smallest initial box size of Algorithm 2 (profile switch ``mesh_d0``) [paper 1e-2, authors
+1e-6]: below it the keys of normalised states overflow float64 (``5e-324`` fails the first
+evaluation) and the search would spend hundreds of sizes growing back to one box."""
+
+
+def check_count(value: Any, what: str, low: int, high: int) -> int:
+    """``value`` as an int in ``[low, high]``, or a ``ValueError`` naming ``what``."""
+    if isinstance(value, bool) or not isinstance(value, Integral) or value < low:
+        raise ValueError(f"{what} must be an integer >= {low}, got {value!r}")
+    if value > high:
+        raise ValueError(f"{what} must be at most {high}, got {short_int(value)}")
+    return int(value)
+
+
+def short_int(value: int) -> str:
+    """``value`` in at most about 20 characters (a count typed as 10**400 has 401 digits)."""
+    text = str(int(value))
+    if len(text) <= 20:
+        return text
+    return f"{text[0]}.{text[1:3]}e{len(text) - 1}"
