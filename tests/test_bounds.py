@@ -255,6 +255,9 @@ MEMORY_CASES = [
     ({"evaluation": {"episodes": "1000000", "steps": "100000"}}, "evaluation:"),
     ({"mesh_analysis": {"max_cells": "10000000", "samples_per_cell": "1024"}}, "mesh_analysis:"),
     ({"ars": {"directions": "100000", "rollout_steps": "1000000"}}, "ars:"),
+    # each key in bounds, but the rollout seeds derived from them are not
+    ({"evaluation": {"seed": str(2**31 - 1)}}, "evaluation.seed + the largest seed"),
+    ({"robustness": {"seed": str(2**31 - 1)}}, "robustness.seed + the number of seeds"),
 ]
 
 

@@ -531,7 +531,15 @@ def _cgroup_headroom() -> int | None:
         limit = (folder / "memory.max").read_text().strip()
         if limit == "max":
             return None
-        return int(limit) - int((folder / "memory.current").read_text().strip())
+        used = int((folder / "memory.current").read_text().strip())
+        # memory.current counts the page cache, which the kernel reclaims before it kills: a
+        # long-running pod sits near its limit with most of it cache.
+        for line in (folder / "memory.stat").read_text().splitlines():
+            name, _, value = line.partition(" ")
+            if name == "inactive_file":
+                used -= int(value)
+        headroom = int(limit) - used
+        return headroom if headroom > 0 else None  # an odd reading vetoes nothing
     except (OSError, ValueError):
         return None
 

@@ -183,7 +183,10 @@ def ars_epoch(
         raise TrainingDiverged(f"{bad} of {len(returns)} rollouts returned NaN or infinity")
     states = np.asarray(result.states, dtype=np.float64)
     normalized = (states - mean) / std if post.needs_states else None
-    processed = post(returns, normalized, result.lengths, result.terminated, threads=threads)
+    # a rollout that blew up ended as badly as one that fell (the mesh post-processors' n_obs/2)
+    unstable = getattr(result, "unstable", None)  # a rollout_fn of another system has none
+    ended = result.terminated if unstable is None else result.terminated | unstable
+    processed = post(returns, normalized, result.lengths, ended, threads=threads)
     if not np.all(np.isfinite(processed.returns)):
         raise TrainingDiverged(f"the {post.name} post-processor gave NaN or infinite returns")
 

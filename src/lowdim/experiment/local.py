@@ -100,6 +100,15 @@ def check_ready(config: ExperimentConfig) -> None:
     from lowdim.run import check_epoch_fits_in_memory
 
     ev = config.evaluation
+    from lowdim.limits import MAX_SEED
+
+    # evaluation and robustness seed their rollouts with offsets from the training seeds
+    top = max(config.seeds, default=0)
+    for what, seed in (("evaluation.seed + the largest seed", ev.seed + top),
+                       ("robustness.seed + the number of seeds - 1",
+                        config.robustness.seed + len(config.seeds) - 1)):  # fmt: skip
+        if seed > MAX_SEED:
+            raise ValueError(f"{what} is {seed}, above {MAX_SEED}: use a smaller seed")
     for env in config.envs:
         name = config.profile.env_id(env)
         try:
