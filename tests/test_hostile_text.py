@@ -294,6 +294,7 @@ def test_reproduce_into_a_hostile_out(tiny_reproduce, tmp_path: Path) -> None:
     shutil.copytree(store_dir, out, ignore=shutil.ignore_patterns("report"))
     command = [sys.executable, "-m", "lowdim.cli", "reproduce", "--config", str(config)]
     command += ["--out", str(out), "--no-progress", "--jobs", "1", "--threads", "1"]
+    command += ["--no-report"]  # the report comes next, without rendering (another test's)
     done = subprocess.run(
         command,
         capture_output=True,
@@ -306,4 +307,8 @@ def test_reproduce_into_a_hostile_out(tiny_reproduce, tmp_path: Path) -> None:
     shown = terminal_safe(out)
     assert f"results in {shown}/results.csv" in done.stderr
     assert shown in done.stdout
+    report = runner.invoke(app, ["report", str(out), "--no-render"])
+    assert report.exit_code == 0, report.output
+    _no_raw_controls(report.stdout + report.stderr)
+    assert shown in report.stdout
     assert (out / "report" / "index.md").is_file()
