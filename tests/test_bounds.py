@@ -26,40 +26,13 @@ from lowdim.cli import app
 from lowdim.commands.demo import embedded_policy_path
 from lowdim.experiment.config import ConfigError, parse_config
 from lowdim.report import reader
+from test_reproduce import TINY as REPRODUCE_TINY
 
 CHEETAH = embedded_policy_path()
 BIG = str(10**10)
 
-TINY = """
-envs = ["HalfCheetah"]
-posts = ["identity", "lower-mesh"]
-seeds = [0, 1]
-[profile]
-name = "paper"
-failure = "final-x"
-[ars]
-directions = 2
-top = 1
-rollout_steps = 80
-transient = 20
-[train]
-scratch_epochs = 2
-mesh_epochs = 2
-checkpoint_every = 1
-[evaluation]
-episodes = 2
-steps = 150
-return_steps = 150
-transient = 20
-[robustness]
-disturbances = ["action"]
-episodes = 2
-steps = 150
-tolerance = 0.1
-max_probes = 2
-[mesh_analysis]
-enabled = true
-"""
+# test_reproduce's tiny grid with the mesh-analysis stage on (every stage is checked up front)
+TINY = REPRODUCE_TINY + "[mesh_analysis]\nenabled = true\n"
 
 
 @pytest.fixture
