@@ -90,6 +90,12 @@ def test_mesh_analysis_counts_are_bounded(no_simulation, args, fragment):
     assert_one_line_error(run("mesh-analysis", CHEETAH, *args), fragment, "at most")
 
 
+def test_a_box_size_below_the_smallest_is_refused_before_simulating(no_simulation):
+    # 1e-300 was meshed: every box key overflowed and the policy was recorded as refused
+    result = run("mesh-analysis", CHEETAH, "--box-size", "1e-300")
+    assert_one_line_error(result, "--box-size", "at least")
+
+
 def test_mesh_analysis_that_cannot_fit_in_memory_is_refused(no_simulation, monkeypatch):
     small_memory(monkeypatch, 64 * 2**20)
     result = run("mesh-analysis", CHEETAH, "--max-cells", "1000000", "--samples-per-cell", "64")
@@ -212,6 +218,7 @@ CONFIG_CASES = [
     ({"mesh_analysis": {"mc_max_steps": "10000000000"}}, "mesh_analysis.mc_max_steps"),
     ({"mesh_analysis": {"max_cells": str(10**12)}}, "mesh_analysis.max_cells"),
     ({"mesh_analysis": {"seed": str(2**40)}}, "mesh_analysis.seed"),
+    ({"mesh_analysis": {"box_sizes": "[1.4, 1e-300]"}}, "mesh_analysis.box_sizes"),
 ]
 
 

@@ -59,6 +59,11 @@ MAX_MC_MAX_STEPS = 1_000_000
 MAX_THREADS = 4_096
 """Simulation threads."""
 
+MIN_BOX_SIZE = 1e-6
+"""Smallest mesh box size, in policy-normalised units [1.4-2]: far below it a box holds at most
+one state of any run (and a box key round(s / d) leaves the integers), so the mesh is all
+distinct samples, not a mesh."""
+
 MIN_MESH_D0 = 1e-12
 """The smallest initial box size of Algorithm 2 (profile switch ``mesh_d0``) [paper 1e-2, authors
 1e-6]: below it the keys of normalised states overflow float64 (``5e-324`` fails the first

@@ -269,6 +269,13 @@ def check_box_size(box_size: Any, what: str = "--box-size") -> float:
         raise ValueError(f"{what} must be a positive number, got {box_size!r}") from None
     if not (math.isfinite(d) and d > 0):
         raise ValueError(f"{what} must be a positive number (normalised units), got {box_size!r}")
+    from lowdim.limits import MIN_BOX_SIZE
+
+    if d < MIN_BOX_SIZE:
+        raise ValueError(
+            f"{what} must be at least {MIN_BOX_SIZE:g} (normalised units; the defaults are 1.4 "
+            f"to 2), got {box_size!r}"
+        )
     return d
 
 

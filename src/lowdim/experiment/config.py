@@ -449,7 +449,9 @@ def _parse_section_steps(value: Any, key: str) -> int:
 
 
 def _parse_box_sizes(value: Any, key: str) -> tuple[float, ...]:
-    sizes = [_float(v, f"{key} (each)", 0.0, open_low=True) for v in _list(value, key)]
+    from lowdim.limits import MIN_BOX_SIZE
+
+    sizes = [_float(v, f"{key} (each)", MIN_BOX_SIZE) for v in _list(value, key)]
     if not sizes:
         raise ConfigError(f"{key} is empty; give at least one box size (e.g. [1.4])")
     _unique(sizes, key)
