@@ -140,6 +140,29 @@ def cli():
     return lambda *args: runner.invoke(app, [str(a) for a in args])
 
 
+@pytest.fixture
+def no_simulation(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Any simulation or training makes the test fail: refusals must come before them."""
+    import lowdim.envs
+    import lowdim.evaluate
+    import lowdim.experiment.local
+    import lowdim.robustness
+    import lowdim.run
+    from lowdim import analysis
+
+    def boom(*args, **kwargs):
+        raise AssertionError("simulated although the input was refusable up front")
+
+    monkeypatch.setattr(analysis, "analyze", boom)
+    monkeypatch.setattr(analysis.metastability, "nominal_run", boom)
+    monkeypatch.setattr(lowdim.envs, "BatchEnv", boom)
+    monkeypatch.setattr(lowdim.run, "train", boom)
+    monkeypatch.setattr(lowdim.evaluate, "evaluate_policy", boom)
+    monkeypatch.setattr(lowdim.robustness, "calibrate", boom)
+    monkeypatch.setattr(lowdim.robustness, "failures", boom)
+    monkeypatch.setattr(lowdim.experiment.local, "run_local", boom)
+
+
 @pytest.fixture(scope="session")
 def shipped_cheetah():
     """The shipped HalfCheetah identity policy of seed 0 (a gait: it runs ~110 m in 400 steps)."""

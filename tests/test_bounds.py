@@ -15,7 +15,6 @@ import pytest
 from typer.testing import CliRunner
 
 import lowdim._io
-import lowdim.analysis as analysis
 import lowdim.envs
 import lowdim.evaluate
 import lowdim.experiment.local
@@ -33,23 +32,6 @@ BIG = str(10**10)
 
 # test_reproduce's tiny grid with the mesh-analysis stage on (every stage is checked up front)
 TINY = REPRODUCE_TINY + "[mesh_analysis]\nenabled = true\n"
-
-
-@pytest.fixture
-def no_simulation(monkeypatch):
-    """Any simulation or training makes the test fail: refusals must come before them."""
-
-    def boom(*args, **kwargs):
-        raise AssertionError("simulated although the input was out of bounds")
-
-    monkeypatch.setattr(analysis, "analyze", boom)
-    monkeypatch.setattr(analysis.metastability, "nominal_run", boom)
-    monkeypatch.setattr(lowdim.envs, "BatchEnv", boom)
-    monkeypatch.setattr(lowdim.run, "train", boom)
-    monkeypatch.setattr(lowdim.evaluate, "evaluate_policy", boom)
-    monkeypatch.setattr(lowdim.robustness, "calibrate", boom)
-    monkeypatch.setattr(lowdim.robustness, "failures", boom)
-    monkeypatch.setattr(lowdim.experiment.local, "run_local", boom)
 
 
 def run(*args: object):

@@ -158,17 +158,6 @@ def assert_one_line_error(result, *fragments: str, code: int = 2) -> None:
         assert fragment in lines[0], lines[0]
 
 
-@pytest.fixture
-def no_simulation(monkeypatch):
-    """Any simulation makes the test fail: refusals must come before it."""
-
-    def boom(*args, **kwargs):
-        raise AssertionError("simulated although the input was bad")
-
-    monkeypatch.setattr(analysis, "analyze", boom)
-    monkeypatch.setattr(analysis.metastability, "nominal_run", boom)
-
-
 @pytest.mark.parametrize(
     "args,fragment",
     [

@@ -13,8 +13,6 @@ MuJoCo gives up, only on that it does.
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -26,16 +24,7 @@ from lowdim.envs import BatchEnv, Push, rollout
 from lowdim.evaluate import evaluate_policy
 from lowdim.experiment.grid import shipped_policy
 from lowdim.policy import LinearPolicy, load_policy
-
-
-def lowdim(*args: object, cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "lowdim.cli", *map(str, args)],
-        cwd=cwd,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+from test_hostile_cli import lowdim  # python -m lowdim.cli in a child process
 
 
 @pytest.fixture(scope="module")
