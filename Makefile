@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: demo test test-jitter lint clean
+.PHONY: demo study test test-jitter lint clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -14,6 +14,18 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	$(BIN)/lowdim reproduce --preset demo --out demo-output
+
+# The 10-seed study (presets/study.toml): each env in its own store under study-output/ (resumed
+# where a pass was stopped), then its report and results.csv copied into docs/results/<env>/.
+STUDY_ENVS ?= HalfCheetah Hopper Walker2d
+
+study: $(STAMP)
+	set -e; for env in $(STUDY_ENVS); do \
+	  $(BIN)/lowdim reproduce --preset study --env $$env --out study-output/$$env; \
+	  rm -rf docs/results/$$env.new; mkdir -p docs/results/$$env.new; \
+	  cp study-output/$$env/report/* study-output/$$env/results.csv docs/results/$$env.new/; \
+	  rm -rf docs/results/$$env; mv docs/results/$$env.new docs/results/$$env; \
+	done
 
 # One pytest-xdist worker per core; tests go to whichever worker is free, except the modules
 # with a costly module fixture, kept on one worker (tests/conftest.py, ONE_WORKER_MODULES).
@@ -33,4 +45,4 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 
 clean:
-	rm -rf $(VENV) demo-output build src/*.egg-info
+	rm -rf $(VENV) demo-output study-output build src/*.egg-info

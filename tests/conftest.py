@@ -35,6 +35,7 @@ PURE_MODULES = frozenset(
         "test_dims_boxmesh",
         "test_dims_correlation_mle",
         "test_dims_suite",  # reference sets of known dimension and the estimator suite
+        "test_report_stats",  # statistics of given numbers
         "test_dims_meshdim",
         "test_dims_properties",
         "test_dims_validation",

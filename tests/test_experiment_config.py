@@ -215,9 +215,9 @@ def test_shipped_identity_policy_is_installed_not_trained(tmp_path):
     assert all(t.shipped is None for t in build_grid(authors).train)
 
 
-def test_every_shipped_identity_policy_installs_with_its_training_record(tmp_path):
-    """Each data/<env>-identity-seed<k>.npz loads for its env (its normaliser's count equals
-    the env-steps its metrics.csv ends on) and installs as a run folder."""
+def test_every_shipped_policy_installs_with_its_training_record(tmp_path):
+    """Each data/<env>-<post>-seed<k>.npz loads for its env (its normaliser's count equals
+    the env-steps its metrics.csv ends on) and installs as a run folder of its post."""
     from importlib.resources import files
 
     from lowdim.experiment import store
@@ -226,21 +226,22 @@ def test_every_shipped_identity_policy_installs_with_its_training_record(tmp_pat
     from lowdim.run import RunFolder
 
     data = Path(str(files("lowdim") / "data"))
-    shipped = sorted(data.glob("*-identity-seed*.npz"))
-    assert len([p for p in shipped if p.name.startswith("halfcheetah")]) >= 10
+    shipped = sorted(data.glob("*-seed*.npz"))
+    assert len([p for p in shipped if p.name.startswith("halfcheetah-identity")]) >= 10
     for path in shipped:
-        env = {"halfcheetah": "HalfCheetah", "walker2d": "Walker2d", "hopper": "Hopper"}[
-            path.name.split("-")[0]
-        ]
-        seed = int(path.stem.split("seed")[1])
+        task_name, post, seed_part = path.stem.split("-")
+        assert post in ("identity", "madogram"), path.name
+        env = {"halfcheetah": "HalfCheetah", "walker2d": "Walker2d", "hopper": "Hopper"}[task_name]
+        seed = int(seed_part.removeprefix("seed"))
         policy = load_policy(path, env=env)
         metrics = shipped_metrics(path)
         if metrics is None:
             continue
         folder = tmp_path / path.stem
-        task = TrainTask(env, "identity", seed, 100, shipped=path)
-        config = task.train_config(load_preset("demo"), tmp_path)
-        command = SHIPPED_COMMAND.format(env=env, seed=seed)
+        task = TrainTask(env, post, seed, 100, shipped=path)
+        config = task.train_config(load_preset("study"), tmp_path)
+        assert config.post == post
+        command = SHIPPED_COMMAND.format(env=env, post=post, seed=seed)
         store.install_shipped_run(folder, config, path, command, metrics, root=tmp_path)
         rows = RunFolder(folder).read_metrics()
         assert len(rows) == 100 and int(rows[-1]["timesteps"]) == policy.stats.count

@@ -17,15 +17,14 @@ from lowdim._text import plain_text, terminal_safe
 from lowdim.commands._common import app, emit, exit_on_signals, fail, print_note, stderr
 
 
-def _config(preset: str | None, config: Path | None):
-    from lowdim.experiment.config import ConfigError, load_config, load_preset
+def _config(preset: str | None, config: Path | None, env: str | None = None):
+    from lowdim.experiment.config import ConfigError, load_config, load_preset, only_env
 
     if preset is not None and config is not None:
         fail("give --preset or --config, not both")
     try:
-        if config is not None:
-            return load_config(config)
-        return load_preset(preset or "smoke")
+        experiment = load_config(config) if config is not None else load_preset(preset or "smoke")
+        return experiment if env is None else only_env(experiment, env)
     except ConfigError as exc:
         fail(str(exc))
 
@@ -55,10 +54,17 @@ def _report(out: Path) -> str | None:
 @app.command()
 def reproduce(
     preset: str | None = typer.Option(
-        None, help="smoke (toy size, minutes), demo (HalfCheetah, make demo) or paper [smoke]."
+        None,
+        help="smoke (toy size, minutes), demo (HalfCheetah, make demo), study (10 seeds, "
+        "3 tasks, docs/results) or paper [smoke].",
     ),
     config: Path | None = typer.Option(
         None, help="An experiment TOML file (see --show-config --preset paper for every key)."
+    ),
+    env: str | None = typer.Option(
+        None,
+        help="Run only this one of the config's envs (its own store; e.g. the study preset "
+        "one env at a time) [all].",
     ),
     show_config: bool = typer.Option(
         False, "--show-config", help="Print the config (a preset's file as shipped) and exit."
@@ -89,16 +95,17 @@ def reproduce(
     what is finished, then write the report (paper Sections 3.4 and 4)."""
     from lowdim.experiment.config import preset_text
 
-    experiment = _config(preset, config)
+    experiment = _config(preset, config, env)
     if show_config:
         if as_json:
             emit(experiment.to_dict(), True)
-        elif config is None:
+        elif config is None and env is None:
             typer.echo(preset_text(preset or "smoke"), nl=False)
         else:
-            typer.echo(
-                f"# {terminal_safe(config)}, every key resolved\n" + experiment.to_toml(), nl=False
-            )
+            source = terminal_safe(config) if config is not None else f"preset {preset or 'smoke'}"
+            if env is not None:
+                source += f", --env {experiment.envs[0]}"
+            typer.echo(f"# {source}, every key resolved\n" + experiment.to_toml(), nl=False)
         return
     if out is None:
         fail("--out is required (the folder of the results store)")

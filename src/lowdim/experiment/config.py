@@ -10,6 +10,9 @@ paper's size), so a config names only what it changes. The schema::
     posts = ["identity", "madogram", "variogram", "lower-mesh", "upper-mesh"]
     seeds = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]          # distinct integers >= 0
 
+    [env_posts]                    # optional: an env's own posts instead of `posts`, e.g.
+    Hopper = ["madogram", "lower-mesh"]   # its mesh runs' baseline without identity's runs
+
     [profile]                      # or profile = "paper" | "authors" (a preset, no overrides)
     name = "paper"                 # plus any switch of lowdim.profile.Profile as an override;
     failure = "final-x"            # the default: Table 4's rule (HalfCheetah cannot fail by
@@ -23,8 +26,9 @@ paper's size), so a config names only what it changes. The schema::
     scratch_epochs = 750           # identity, madogram, variogram: trained from scratch
     mesh_epochs = 250              # lower-mesh, upper-mesh: continue from MESH_INIT_POST[env]'s
                                    # policy of the same seed (Hopper: madogram, else identity)
-    shipped_identity = false       # identity runs use the package's shipped policy
-                                   # data/<env>-identity-seed<k>.npz where one exists
+    shipped_identity = false       # identity runs (and each env's baseline post, Hopper:
+                                   # madogram) use the package's shipped policy
+                                   # data/<env>-<post>-seed<k>.npz where one exists
     checkpoint_every = 10
 
     [evaluation]                   # every trained policy, undisturbed
@@ -71,9 +75,9 @@ the table existed.
 The robustness stage needs a failure rule that can fail every env: HalfCheetah never terminates,
 so with it use ``profile.failure = "final-x"`` (the authors' rule, which Table 4 used).
 
-Dependencies checked here: a mesh post needs its init post in ``posts`` for every env (Hopper's
-mesh runs need ``madogram``), the robustness stage needs each env's baseline post, and mesh
-posts need ``ars.rollout_steps >= ars.transient + 2``.
+Dependencies checked here, per env on the posts it runs (``env_posts`` or ``posts``): a mesh
+post needs its init post (Hopper's mesh runs need ``madogram``), the robustness stage needs each
+env's baseline post, and mesh posts need ``ars.rollout_steps >= ars.transient + 2``.
 """
 
 from __future__ import annotations
@@ -107,7 +111,7 @@ from lowdim.limits import (
 )
 from lowdim.profile import MESH_INIT_POST, Profile
 
-PRESET_NAMES: tuple[str, ...] = ("smoke", "demo", "paper")
+PRESET_NAMES: tuple[str, ...] = ("smoke", "demo", "study", "paper")
 ALL_POSTS: tuple[str, ...] = (
     "identity",
     "madogram",
@@ -212,11 +216,18 @@ class ExperimentConfig:
     evaluation: EvaluationSettings = field(default_factory=EvaluationSettings)
     robustness: RobustnessSettings = field(default_factory=RobustnessSettings)
     mesh_analysis: MeshAnalysisSettings = field(default_factory=MeshAnalysisSettings)
+    env_posts: tuple[tuple[str, tuple[str, ...]], ...] = ()
+    """(env, posts) pairs: those envs run their own posts instead of ``posts``."""
+
+    def posts_for(self, env: str) -> tuple[str, ...]:
+        """The posts trained, evaluated and disturbed on ``env``."""
+        return dict(self.env_posts).get(env, self.posts)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data (lists, not tuples) that :meth:`from_dict` turns back into this config;
         the profile and ARS tables list every switch and hyper-parameter. ``mesh_analysis``
-        is there only when it is not the default (so older stores' markers still match)."""
+        and ``env_posts`` are there only when not the default (so older stores' markers still
+        match)."""
         out = {
             "envs": list(self.envs),
             "posts": list(self.posts),
@@ -232,6 +243,8 @@ class ExperimentConfig:
         }
         if self.mesh_analysis != MeshAnalysisSettings():
             out["mesh_analysis"] = self.mesh_analysis.to_dict()
+        if self.env_posts:
+            out["env_posts"] = {env: list(posts) for env, posts in self.env_posts}
         return out
 
     @classmethod
@@ -244,7 +257,8 @@ class ExperimentConfig:
         """This config as TOML that parses back to it (every key spelled out)."""
         data = self.to_dict()
         lines = [f"{k} = {_toml_value(data[k])}" for k in ("envs", "posts", "seeds")]
-        for section in ("profile", "ars", "train", "evaluation", "robustness", "mesh_analysis"):
+        sections = ("env_posts", "profile", "ars", "train", "evaluation", "robustness")
+        for section in (*sections, "mesh_analysis"):
             if section not in data:
                 continue
             lines += ["", f"[{section}]"]
@@ -360,18 +374,41 @@ def _parse_envs(value: Any) -> tuple[str, ...]:
     return tuple(envs)
 
 
-def _parse_posts(value: Any) -> tuple[str, ...]:
+def _parse_posts(value: Any, key: str = "posts") -> tuple[str, ...]:
     posts = []
-    for item in _list(value, "posts"):
+    for item in _list(value, key):
         if item not in ALL_POSTS:
             raise ConfigError(
-                f"posts: unknown post-processor {item!r}; choose from {', '.join(ALL_POSTS)}"
+                f"{key}: unknown post-processor {str(item)[:40]!r}; choose from "
+                f"{', '.join(ALL_POSTS)}"
             )
         posts.append(item)
     if not posts:
-        raise ConfigError("posts is empty; name at least one post-processor")
-    _unique(posts, "posts")
+        raise ConfigError(f"{key} is empty; name at least one post-processor")
+    _unique(posts, key)
     return tuple(posts)
+
+
+def _parse_env_posts(value: Any, envs: tuple[str, ...]) -> tuple[tuple[str, tuple[str, ...]], ...]:
+    from lowdim.envs import canonical_env_name
+
+    if not isinstance(value, dict):
+        raise ConfigError("env_posts must be a table of env = [posts], e.g. Hopper = [...]")
+    pairs = []
+    for key, posts in value.items():
+        try:
+            env = canonical_env_name(key)
+        except ValueError:
+            env = None
+        if env not in envs:
+            raise ConfigError(
+                f"env_posts.{str(key)[:40]}: not one of envs ({', '.join(envs)}); name an env "
+                "the config runs"
+            )
+        if any(env == seen for seen, _ in pairs):
+            raise ConfigError(f"env_posts: {env} is named twice")
+        pairs.append((env, _parse_posts(posts, f"env_posts.{env}")))
+    return tuple(sorted(pairs, key=lambda pair: envs.index(pair[0])))
 
 
 def _parse_seeds(value: Any) -> tuple[int, ...]:
@@ -548,8 +585,9 @@ def _parse(data: Any) -> ExperimentConfig:
     )
     if mesh_analysis.section != "time":  # section_steps means nothing on a gait section
         mesh_analysis = replace(mesh_analysis, section_steps=MeshAnalysisSettings.section_steps)
+    envs = _parse_envs(data["envs"]) if "envs" in data else defaults.envs
     config = ExperimentConfig(
-        envs=_parse_envs(data["envs"]) if "envs" in data else defaults.envs,
+        envs=envs,
         posts=_parse_posts(data["posts"]) if "posts" in data else defaults.posts,
         seeds=_parse_seeds(data["seeds"]) if "seeds" in data else defaults.seeds,
         profile=profile,
@@ -558,22 +596,26 @@ def _parse(data: Any) -> ExperimentConfig:
         evaluation=evaluation,
         robustness=robustness,
         mesh_analysis=mesh_analysis,
+        env_posts=_parse_env_posts(data.get("env_posts", {}), envs),
     )
     return validate(config)
 
 
 def validate(config: ExperimentConfig) -> ExperimentConfig:
     """Check what involves several keys at once; :class:`ConfigError` naming the key."""
-    for post in config.posts:
-        if post not in CONTINUED_POSTS:
-            continue
-        for env in config.envs:
+    for env in config.envs:
+        posts = config.posts_for(env)
+        for post in posts:
             init = config.mesh_init_post(env)
-            if init not in config.posts:
+            if post in CONTINUED_POSTS and init not in posts:
+                key = _posts_key(config, env)
                 raise ConfigError(
-                    f"posts: {post} on {env} continues from the seed's {init} policy (paper "
-                    f"Table 1 footnote), but posts does not list {init!r}; add it to posts"
+                    f"{key}: {post} on {env} continues from the seed's {init} policy (paper "
+                    f"Table 1 footnote), but {key} does not list {init!r}; add it to {key}"
                 )
+    for post in CONTINUED_POSTS:
+        if not any(post in config.posts_for(env) for env in config.envs):
+            continue
         if config.ars.rollout_steps < config.ars.transient + 3:
             raise ConfigError(
                 f"ars.rollout_steps ({config.ars.rollout_steps}) must be at least ars.transient "
@@ -607,10 +649,11 @@ def validate(config: ExperimentConfig) -> ExperimentConfig:
                 )
         for env in config.envs:
             base = config.mesh_init_post(env)
-            if base not in config.posts:
+            if base not in config.posts_for(env):
+                key = _posts_key(config, env)
                 raise ConfigError(
                     f"robustness.disturbances: {env}'s robustness baseline is its {base} "
-                    f"policies, but posts does not list {base!r}; add it or set "
+                    f"policies, but {key} does not list {base!r}; add it or set "
                     "robustness.disturbances = []"
                 )
     if config.mesh_analysis.enabled and not any(
@@ -628,7 +671,28 @@ def mesh_analysis_posts(config: ExperimentConfig, env: str) -> list[str]:
     """The posts the mesh-analysis stage analyses on ``env``: its baseline
     (``MESH_INIT_POST``: identity; Hopper: madogram) and lower-mesh, those in ``posts``."""
     wanted = [config.mesh_init_post(env), "lower-mesh"]
-    return [p for p in wanted if p in config.posts]
+    return [p for p in wanted if p in config.posts_for(env)]
+
+
+def only_env(config: ExperimentConfig, env: str) -> ExperimentConfig:
+    """``config`` restricted to ``env``, one of its envs (``lowdim reproduce --env``): its
+    posts are the env's own (``env_posts`` folded into ``posts``)."""
+    from lowdim.envs import canonical_env_name
+
+    try:
+        name = canonical_env_name(env)
+    except ValueError:
+        name = None
+    if name not in config.envs:
+        raise ConfigError(
+            f"--env {str(env)[:40]!r} is not one of the config's envs ({', '.join(config.envs)})"
+        )
+    return validate(replace(config, envs=(name,), posts=config.posts_for(name), env_posts=()))
+
+
+def _posts_key(config: ExperimentConfig, env: str) -> str:
+    """The key that lists ``env``'s posts (for messages)."""
+    return f"env_posts.{env}" if env in dict(config.env_posts) else "posts"
 
 
 # ---------------------------------------------------------------------------------- loading

@@ -7,8 +7,9 @@ stages, as the paper ran them (Section 3.4), and an optional fourth beyond the p
    train from scratch for ``train.scratch_epochs``; lower-mesh and upper-mesh continue
    (``--init``) for ``train.mesh_epochs`` from the same seed's ``MESH_INIT_POST[env]`` run
    (identity; Hopper: madogram), so they depend on it. With ``train.shipped_identity`` an
-   identity run whose policy ships with the package is *installed*, not trained (see
-   :func:`shipped_policy`).
+   identity or baseline (Hopper: madogram) run whose policy ships with the package is
+   *installed*, not trained (see :func:`shipped_policy`). Each env runs
+   ``config.posts_for(env)`` (``env_posts`` where given, else ``posts``).
 2. **evaluate** (:class:`EvalTask`, one per trained policy and kind): ``none`` is the undisturbed
    evaluation (``evaluation.episodes`` x ``evaluation.steps``, returns over ``return_steps``),
    ``table2`` the same policy under Table 2's noise on 1000-step rollouts.
@@ -50,18 +51,25 @@ TABLE2_STEPS = 1000
 """Table 2's rollouts are 1000 steps long (returns and dimensions over the same rollout)."""
 
 SHIPPED_EPOCHS = 100
-SHIPPED_COMMAND = "lowdim train --env {env} --post identity --epochs 100 --seed {seed}"
-"""How the shipped identity policies were made (paper profile, default ARS: N 50, b 20)."""
+SHIPPED_COMMAND = "lowdim train --env {env} --post {post} --epochs 100 --seed {seed}"
+"""How the shipped policies were made (paper profile, default ARS: N 50, b 20)."""
 
 TRAINING_SWITCHES = ("ars_step", "normalizer", "train_clip_actions", "env_version")
 """Profile switches that change what training produces; a shipped policy (trained under the
 paper profile) stands in for a run only when they all have the paper preset's values."""
 
 
-def shipped_policy(env: str, seed: int) -> Path | None:
-    """The identity policy of ``env`` and ``seed`` shipped as package data, or None."""
-    path = Path(str(files("lowdim") / "data" / f"{env.lower()}-identity-seed{seed}.npz"))
+def shipped_policy(env: str, seed: int, post: str = "identity") -> Path | None:
+    """The ``post`` policy of ``env`` and ``seed`` shipped as package data, or None."""
+    name = f"{env.lower()}-{post}-seed{seed}.npz"
+    path = Path(str(files("lowdim") / "data" / name))
     return path if path.is_file() else None
+
+
+def shipped_posts(config: ExperimentConfig, env: str) -> tuple[str, ...]:
+    """The posts whose runs ``train.shipped_identity`` installs where shipped: identity and
+    the env's baseline (the robustness baseline and mesh runs' start; Hopper: madogram)."""
+    return tuple(dict.fromkeys(("identity", config.mesh_init_post(env))))
 
 
 def shipped_metrics(policy: Path) -> Path | None:
@@ -109,7 +117,7 @@ class TrainTask:
         if self.shipped is not None:
             return TrainConfig(
                 env=self.env,
-                post="identity",
+                post=self.post,
                 epochs=SHIPPED_EPOCHS,
                 seed=self.seed,
                 ars=ARSConfig(directions=Profile("paper").directions),
@@ -142,7 +150,7 @@ class TrainTask:
         safe_dir(out, folder)  # every level a real folder of the store's, not a link
         store.check_run_config(folder, wanted)
         if self.shipped is not None:
-            command = SHIPPED_COMMAND.format(env=self.env, seed=self.seed)
+            command = SHIPPED_COMMAND.format(env=self.env, post=self.post, seed=self.seed)
             store.install_shipped_run(
                 folder, wanted, self.shipped, command, shipped_metrics(self.shipped), root=out
             )
@@ -606,27 +614,30 @@ def build_grid(config: ExperimentConfig) -> Grid:
     """Every task of ``config``; training runs are listed with each run after those it
     depends on."""
     train: list[TrainTask] = []
-    ordered = [p for p in config.posts if p not in CONTINUED_POSTS] + [
-        p for p in config.posts if p in CONTINUED_POSTS
+    every = dict.fromkeys(p for env in config.envs for p in config.posts_for(env))
+    ordered = [p for p in every if p not in CONTINUED_POSTS] + [
+        p for p in every if p in CONTINUED_POSTS
     ]
     shipped_ok = config.train.shipped_identity and _trains_like_paper(config.profile)
     for post in ordered:
         for env in config.envs:
+            if post not in config.posts_for(env):
+                continue
             for seed in config.seeds:
                 task = TrainTask(env, post, seed, config.train.scratch_epochs)
                 if post in CONTINUED_POSTS:
                     task = replace(
                         task, epochs=config.train.mesh_epochs, init_post=config.mesh_init_post(env)
                     )
-                elif post == "identity" and shipped_ok:
-                    path = shipped_policy(env, seed)
+                elif shipped_ok and post in shipped_posts(config, env):
+                    path = shipped_policy(env, seed, post)
                     if path is not None:
                         task = replace(task, shipped=path, epochs=SHIPPED_EPOCHS)
                 train.append(task)
     kinds = ["none"] + (["table2"] if config.evaluation.table2 else [])
     evaluations = [EvalTask(t.env, t.post, t.seed, k) for t in train for k in kinds]
     robustness = [
-        RobustnessTask(env, d, config.mesh_init_post(env), config.posts, config.seeds)
+        RobustnessTask(env, d, config.mesh_init_post(env), config.posts_for(env), config.seeds)
         for env in config.envs
         for d in config.robustness.disturbances
     ]

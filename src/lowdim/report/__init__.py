@@ -5,7 +5,8 @@
 running any training or evaluation again. One module per idea:
 
 - :mod:`~lowdim.report.reader`: the store read as untrusted input (checked columns, types, sizes);
-- :mod:`~lowdim.report.stats`: a cell's mean +/- std, per-seed means, seed bootstrap CI, Welch test;
+- :mod:`~lowdim.report.stats`: a cell's mean +/- std, per-seed means and their IQM, seed
+  bootstrap CIs of a mean and of a difference from the baseline, Welch test;
 - :mod:`~lowdim.report.paper_numbers`: the paper's Tables 1-4 as data;
 - :mod:`~lowdim.report.tables`: Tables 1-4 as long DataFrames (the CSVs) and Markdown;
 - :mod:`~lowdim.report.figures`: learning curves, mesh curves with fits, failure bars, scatter;

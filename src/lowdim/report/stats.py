@@ -5,10 +5,16 @@ values. The paper prints ``mean +/- std`` over all of them together; that std mi
 of variation (between seeds, the thing a reader wants to generalise over, and between rollouts
 of one policy), so the report adds what treats the **seed** as the unit of replication:
 
-- the per-seed means (each seed's rollouts averaged), printed in full;
+- the per-seed means (each seed's rollouts averaged), printed in full, and their
+  interquartile mean (IQM: ``scipy.stats.trim_mean(per_seed, 0.25)``, the mean of the middle
+  half, robust to one seed far from the others; rliable's habit, Agarwal et al. 2021);
 - a 95% bootstrap confidence interval of the mean over seeds (``scipy.stats.bootstrap``,
   percentile method, on the per-seed means; fixed random state, so a report is reproducible);
-- against the task's baseline post-processor, a two-sided Welch t-test on the per-seed means
+- against the task's baseline post-processor, the difference of the seed means with its 95%
+  percentile-bootstrap interval (an interval estimate, not a p-value alone): **paired** by seed
+  when both groups have the same seeds (a lower-mesh run of seed k continues the identity run
+  of seed k, so the per-seed differences are resampled), two independent samples otherwise;
+- and a two-sided Welch t-test on the per-seed means
   (``scipy.stats.ttest_ind(equal_var=False)``): a small p-value says the seeds support a
   difference, a large one that they do not (not that there is none).
 
@@ -46,6 +52,7 @@ class CellStats:
     ci_low: float | None
     ci_high: float | None
     ci_note: str  # "" when the interval exists, else why not
+    iqm: float = math.nan  # interquartile mean of ``per_seed`` (trim_mean, 25% each end)
 
     @property
     def seed_mean(self) -> float:
@@ -62,6 +69,12 @@ class Comparison:
     difference: float  # candidate seed mean - baseline seed mean
     method: str
     note: str  # "" when the test ran, else why not
+    # 95% percentile-bootstrap interval of ``difference`` (paired by seed when both groups have
+    # the same seeds); None with fewer than MIN_SEEDS_CI seeds in either group
+    diff_low: float | None = None
+    diff_high: float | None = None
+    diff_note: str = ""  # "" when the interval exists, else why not
+    paired: bool = False  # whether the interval resampled per-seed differences
 
 
 def cell_stats(values: pd.DataFrame) -> CellStats:
@@ -81,6 +94,7 @@ def cell_stats(values: pd.DataFrame) -> CellStats:
         ci_low=low,
         ci_high=high,
         ci_note=note,
+        iqm=float(sp_stats.trim_mean(per_seed, 0.25)),
     )
 
 
@@ -109,22 +123,70 @@ def bootstrap_ci(per_seed: np.ndarray) -> tuple[float | None, float | None, str]
 
 
 def compare(baseline: CellStats, candidate: CellStats) -> Comparison:
-    """Two-sided Welch t-test of ``candidate``'s per-seed means against ``baseline``'s."""
+    """Two-sided Welch t-test of ``candidate``'s per-seed means against ``baseline``'s, and a
+    bootstrap interval of the difference of seed means (:func:`difference_ci`)."""
     a = np.asarray(baseline.per_seed, dtype=np.float64)
     b = np.asarray(candidate.per_seed, dtype=np.float64)
     difference = float(b.mean() - a.mean())
     method = "Welch t-test on per-seed means"
+    paired = tuple(baseline.seeds) == tuple(candidate.seeds)
+    low, high, diff_note = difference_ci(a, b, paired=paired)
+    interval = {"diff_low": low, "diff_high": high, "diff_note": diff_note, "paired": paired}
     if a.size < MIN_SEEDS_TEST or b.size < MIN_SEEDS_TEST:
-        return Comparison(None, None, difference, method, "n/a (needs 2+ seeds in both)")
+        return Comparison(
+            None, None, difference, method, "n/a (needs 2+ seeds in both)", **interval
+        )
     if np.ptp(a) == 0 and np.ptp(b) == 0:
-        return Comparison(None, None, difference, method, "n/a (no spread between seeds)")
+        return Comparison(
+            None, None, difference, method, "n/a (no spread between seeds)", **interval
+        )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # near-constant groups: NaN, handled
         result = sp_stats.ttest_ind(b, a, equal_var=False)
     p, t = float(result.pvalue), float(result.statistic)
     if not math.isfinite(p):
-        return Comparison(None, None, difference, method, "n/a (test undefined)")
-    return Comparison(p, t, difference, method, "")
+        return Comparison(None, None, difference, method, "n/a (test undefined)", **interval)
+    return Comparison(p, t, difference, method, "", **interval)
+
+
+def _mean_difference(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
+    return np.mean(x, axis=axis) - np.mean(y, axis=axis)
+
+
+def difference_ci(
+    baseline: np.ndarray, candidate: np.ndarray, *, paired: bool
+) -> tuple[float | None, float | None, str]:
+    """95% percentile-bootstrap interval of ``mean(candidate) - mean(baseline)`` over seeds.
+
+    ``paired``: the two arrays are matched seed by seed (same seeds, same order) and the
+    per-seed differences ``candidate[i] - baseline[i]`` are resampled (:func:`bootstrap_ci`);
+    otherwise the two groups are resampled independently. (None, None, why) with fewer than
+    :data:`MIN_SEEDS_CI` seeds in either group."""
+    a = np.asarray(baseline, dtype=np.float64)
+    b = np.asarray(candidate, dtype=np.float64)
+    if a.size < MIN_SEEDS_CI or b.size < MIN_SEEDS_CI:
+        return None, None, f"n/a (needs {MIN_SEEDS_CI}+ seeds in both)"
+    if paired:
+        if a.size != b.size:
+            raise ValueError("a paired interval needs the same seeds in both groups")
+        return bootstrap_ci(b - a)
+    if np.ptp(a) == 0 and np.ptp(b) == 0:  # both constant: the difference is that value
+        value = float(b[0] - a[0])
+        return value, value, ""
+    result = sp_stats.bootstrap(
+        (b, a),
+        _mean_difference,
+        paired=False,
+        confidence_level=CONFIDENCE,
+        n_resamples=N_RESAMPLES,
+        method="percentile",
+        random_state=np.random.default_rng(BOOTSTRAP_SEED),
+        vectorized=True,
+    )
+    low, high = float(result.confidence_interval.low), float(result.confidence_interval.high)
+    if not (math.isfinite(low) and math.isfinite(high)):
+        return None, None, "n/a (degenerate resamples)"
+    return low, high, ""
 
 
 def wilson_interval(failures: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, float]:

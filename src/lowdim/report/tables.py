@@ -6,8 +6,9 @@ disturbance (and level), group by ``(env, post, metric)``, summarise each group 
 task's baseline (:func:`~lowdim.report.stats.compare`) and put the paper's number beside it
 (:mod:`lowdim.report.paper_numbers`). The long frame is what goes to CSV (one row per cell,
 every number the Markdown shows and more); the Markdown has two parts per table: the paper's
-layout (``ours (paper ...)`` per cell) and a statistics block (per-seed means, the seed
-bootstrap interval and the test against the baseline).
+layout (``ours (paper ...)`` per cell) and a statistics block (per-seed means, their
+interquartile mean, the seed bootstrap interval, and against the baseline the difference of
+seed means with its bootstrap interval and the Welch test's p-value).
 
 - Table 1 (``tab:mesh``, noiseless) and Table 2 (the same under the ``table2`` noise): lower
   and upper mesh dimension and return of each task's baseline and the mesh post-processors.
@@ -84,6 +85,9 @@ CSV_COLUMNS = [
     "paper_mean",
     "paper_std",
     "paper_level",
+    "diff_ci_low",
+    "diff_ci_high",
+    "iqm",
 ]
 
 
@@ -164,6 +168,9 @@ def _row(
         "paper_mean": None if paper_cell is None else paper_cell[0],
         "paper_std": None if paper_cell is None else paper_cell[1],
         "paper_level": paper_level,
+        "diff_ci_low": None if test is None else test.diff_low,
+        "diff_ci_high": None if test is None else test.diff_high,
+        "iqm": cell.iqm,
     }
 
 
@@ -263,8 +270,16 @@ def _dims_markdown(
             cells.append(f"{ours} ({theirs})")
         label = f"{post} (baseline)" if post == base else post
         lines.append(f"| {env} | {label} | " + " | ".join(cells) + " |")
-    lines += ["", "Statistics over seeds (the unit of replication):", ""]
-    head = ["Environment", "Post-processor", "Metric", "Per-seed means", "95% CI", "vs baseline"]
+    lines += ["", f"Statistics over seeds (the unit of replication). {STATS_CAPTION}", ""]
+    head = [
+        "Environment",
+        "Post-processor",
+        "Metric",
+        "Per-seed means",
+        "IQM",
+        "95% CI",
+        "vs baseline",
+    ]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for env, post, base in layout:
         for metric in metrics:
@@ -273,7 +288,7 @@ def _dims_markdown(
                 continue
             lines.append(
                 f"| {env} | {post} | {METRIC_LABELS[metric]} | {_per_seed_text(metric, r)} | "
-                f"{_ci_text(metric, r)} | {_test_text(metric, r, base)} |"
+                f"{_iqm_text(metric, r)} | {_ci_text(metric, r)} | {_test_text(metric, r, base)} |"
             )
     return "\n".join(lines) + "\n"
 
@@ -306,13 +321,32 @@ def _ci_text(metric: str, r: object) -> str:
     return f"[{fmt_value(metric, low)}, {fmt_value(metric, high)}]"
 
 
+def _iqm_text(metric: str, r: object) -> str:
+    return fmt_value(metric, _none(getattr(r, "iqm", None)))
+
+
 def _test_text(metric: str, r: object, base: str) -> str:
+    """``-0.20 [-0.33, -0.08], p = 0.070``: the difference of seed means, its 95% bootstrap
+    interval (left out when there is none) and the Welch p-value (or why there is none)."""
     if r.post == base:  # type: ignore[attr-defined]
         return "(baseline)"
     diff = _none(r.diff_vs_baseline)  # type: ignore[attr-defined]
     sign = "+" if diff is not None and diff >= 0 else ""
-    shown = "" if diff is None else f"{sign}{fmt_value(metric, diff)}, "
+    shown = "" if diff is None else f"{sign}{fmt_value(metric, diff)}"
+    low = _none(getattr(r, "diff_ci_low", None))
+    high = _none(getattr(r, "diff_ci_high", None))
+    if shown and low is not None and high is not None:
+        shown += f" [{fmt_value(metric, low)}, {fmt_value(metric, high)}]"
+    shown += ", " if shown else ""
     return shown + format_p(_none(r.p_value), str(r.test_note))  # type: ignore[attr-defined]
+
+
+STATS_CAPTION = (
+    "*IQM*: the interquartile mean of the per-seed means (the mean of their middle half). "
+    "*vs baseline*: the difference of seed means from the baseline's, its 95% bootstrap "
+    "interval (paired by seed when both have the same seeds, the per-seed differences "
+    "resampled; 3+ seeds in both) and the Welch t-test's p-value on the per-seed means."
+)
 
 
 MESH_CAPTION = (
@@ -485,8 +519,11 @@ def _robust_markdown(title: str, frame: pd.DataFrame, store: Store) -> str:
     if frame.empty:
         return "\n".join(lines) + "No robustness rows (action/obs/push) in results.csv.\n"
     lines.append(
-        "Failure rate ± std over seeds x rollouts; the 95% CI is over per-seed rates; the test "
-        "compares per-seed rates with the baseline's. *calibrated*: the level where the baseline "
+        "Failure rate ± std over seeds x rollouts; *IQM*: the interquartile mean of the "
+        "per-seed rates; the 95% CI is over per-seed rates; *vs baseline*: the difference of "
+        "the mean per-seed rate from the baseline's, its 95% bootstrap interval (paired by seed "
+        "when both have the same seeds; 3+ seeds in both) and the Welch t-test's p-value on "
+        "the per-seed rates. *calibrated*: the level where the baseline "
         "failed about 20% of the time in this store's robustness study; *paper*: the paper's "
         "level. The paper's number is its own failure rate at its own (calibrated) level."
     )
@@ -498,6 +535,7 @@ def _robust_markdown(title: str, frame: pd.DataFrame, store: Store) -> str:
         "Post-processor",
         "Failure rate",
         "Per-seed rates",
+        "IQM",
         "95% CI",
         "vs baseline",
         "Paper",
@@ -514,7 +552,8 @@ def _robust_markdown(title: str, frame: pd.DataFrame, store: Store) -> str:
         lines.append(
             f"| {r.env} | {DISTURBANCE_LABELS[r.disturbance]} | {level} | {post} | "
             f"{fmt_cell('failed', r.mean, r.std)} | {_per_seed_text('failed', r)} | "
-            f"{_ci_text('failed', r)} | {_test_text('failed', r, r.baseline)} | {paper_text} |"
+            f"{_iqm_text('failed', r)} | {_ci_text('failed', r)} | "
+            f"{_test_text('failed', r, r.baseline)} | {paper_text} |"
         )
     cal_lines = []
     # The manifest is the store's text: its env and disturbance keys are known names (checked by
@@ -580,16 +619,33 @@ def _fmt_steps(value: float | None) -> str:
     return "∞" if math.isinf(value) else f"{value:.3g}" if value < 100 else f"{value:.0f}"
 
 
-def _seed_test(base: list[float], cand: list[float]) -> Comparison:
+def _seed_test(
+    base: list[float],
+    cand: list[float],
+    base_seeds: Sequence[int] | None = None,
+    cand_seeds: Sequence[int] | None = None,
+) -> Comparison:
     """Welch on per-seed values; n/a with fewer than :data:`MIN_SEEDS_TABLE5` seeds or an
-    infinite value (a mesh from which no failure is reachable)."""
+    infinite value (a mesh from which no failure is reachable). ``base_seeds``/``cand_seeds``
+    (the seeds of the values, in order) pair the difference's interval by seed when they are
+    the same; without them the groups are treated as independent."""
     difference = float(np.mean(cand) - np.mean(base)) if base and cand else math.nan
     method = "Welch t-test on per-seed values"
     if len(base) < MIN_SEEDS_TABLE5 or len(cand) < MIN_SEEDS_TABLE5:
         return Comparison(None, None, difference, method, "n/a (needs 3+ seeds in both)")
     if not all(math.isfinite(v) for v in base + cand):
         return Comparison(None, None, difference, method, "n/a (an infinite MFPT)")
-    stats = [cell_stats(pd.DataFrame({"seed": range(len(v)), "value": v})) for v in (base, cand)]
+    if (
+        base_seeds is None
+        or cand_seeds is None
+        or len(set(base_seeds)) != len(base)
+        or len(set(cand_seeds)) != len(cand)
+    ):  # unknown (or repeated) seeds: never paired, every value its own seed
+        base_seeds, cand_seeds = range(len(base)), range(len(base), len(base) + len(cand))
+    stats = [
+        cell_stats(pd.DataFrame({"seed": list(seeds), "value": v}))
+        for seeds, v in ((base_seeds, base), (cand_seeds, cand))
+    ]
     return compare(stats[0], stats[1])
 
 
@@ -652,8 +708,9 @@ def table5(store: Store) -> Table | None:
                 cells_test = mfpt_test = None
                 if post != base:
                     base_group = groups.get(base, [])
-                    cells_test = _seed_test([float(r.cells) for r in base_group], cells)  # type: ignore[arg-type]
-                    mfpt_test = _seed_test([float(r.mfpt_mesh) for r in base_group], mfpt)  # type: ignore[arg-type]
+                    seeds = ([r.seed for r in base_group], [r.seed for r in group])
+                    cells_test = _seed_test([float(r.cells) for r in base_group], cells, *seeds)  # type: ignore[arg-type]
+                    mfpt_test = _seed_test([float(r.mfpt_mesh) for r in base_group], mfpt, *seeds)  # type: ignore[arg-type]
                 first = (group or errors[post])[0]
                 records.append(
                     {
