@@ -35,6 +35,8 @@ PURE_MODULES = frozenset(
         "test_dims_boxmesh",
         "test_dims_correlation_mle",
         "test_dims_suite",  # reference sets of known dimension and the estimator suite
+        "test_layers",  # the import structure, read from the sources
+        "test_params",  # parameter rules; its CLI cases refuse before any simulation
         "test_report_stats",  # statistics of given numbers
         "test_dims_meshdim",
         "test_dims_properties",
@@ -148,7 +150,7 @@ def no_simulation(monkeypatch: pytest.MonkeyPatch) -> None:
     """Any simulation or training makes the test fail: refusals must come before them."""
     import lowdim.envs
     import lowdim.evaluate
-    import lowdim.experiment.local
+    import lowdim.experiment.store
     import lowdim.robustness
     import lowdim.run
     from lowdim import analysis
@@ -163,13 +165,14 @@ def no_simulation(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(lowdim.evaluate, "evaluate_policy", boom)
     monkeypatch.setattr(lowdim.robustness, "calibrate", boom)
     monkeypatch.setattr(lowdim.robustness, "failures", boom)
-    monkeypatch.setattr(lowdim.experiment.local, "run_local", boom)
+    # reproduce: a refusal comes before the store is claimed (nothing written, nothing run)
+    monkeypatch.setattr(lowdim.experiment.store, "claim_and_lock", boom)
 
 
 @pytest.fixture(scope="session")
 def shipped_cheetah():
     """The shipped HalfCheetah identity policy of seed 0 (a gait: it runs ~110 m in 400 steps)."""
-    from lowdim.experiment.grid import shipped_policy
+    from lowdim.experiment.tasks import shipped_policy
     from lowdim.policy import load_policy
 
     return load_policy(shipped_policy("HalfCheetah", 0), env="HalfCheetah")
@@ -178,7 +181,7 @@ def shipped_cheetah():
 @pytest.fixture(scope="session")
 def shipped_walker():
     """The shipped Walker2d identity policy of seed 0 (walks without falling)."""
-    from lowdim.experiment.grid import shipped_policy
+    from lowdim.experiment.tasks import shipped_policy
     from lowdim.policy import load_policy
 
     return load_policy(shipped_policy("Walker2d", 0), env="Walker2d")

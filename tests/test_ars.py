@@ -145,12 +145,12 @@ def test_non_finite_returns_raise_training_diverged():
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"directions": 5, "top": 6}, "top directions b=6 must be between 1 and .* N=5"),
-        ({"step_size": -0.02}, "step size must be a positive number"),
-        ({"noise": 0.0}, "exploration noise must be a positive number"),
-        ({"step_size": float("nan")}, "step size"),
-        ({"directions": 0}, "directions must be >= 1"),
-        ({"rollout_steps": 0}, "rollout steps"),
+        ({"directions": 5, "top": 6}, r"top \(b=6\) must be at most directions \(N=5\)"),
+        ({"step_size": -0.02}, "step_size must be a finite number > 0"),
+        ({"noise": 0.0}, "noise must be a finite number > 0"),
+        ({"step_size": float("nan")}, "step_size"),
+        ({"directions": 0}, "directions must be an integer >= 1"),
+        ({"rollout_steps": 0}, "rollout_steps"),
     ],
 )
 def test_bad_hyper_parameters_are_named(kwargs, message):

@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 import lowdim._io
 import lowdim.envs
 import lowdim.evaluate
-import lowdim.experiment.local
+import lowdim.experiment.scheduler
 import lowdim.robustness
 import lowdim.run
 from lowdim import limits
@@ -75,7 +75,7 @@ def test_mesh_analysis_counts_are_bounded(no_simulation, args, fragment):
 def test_a_box_size_below_the_smallest_is_refused_before_simulating(no_simulation):
     # 1e-300 was meshed: every box key overflowed and the policy was recorded as refused
     result = run("mesh-analysis", CHEETAH, "--box-size", "1e-300")
-    assert_one_line_error(result, "--box-size", "at least")
+    assert_one_line_error(result, "--box-size", ">= 1e-06")
 
 
 def test_mesh_analysis_that_cannot_fit_in_memory_is_refused(no_simulation, monkeypatch):
@@ -213,10 +213,14 @@ def test_config_counts_are_bounded_at_parse_time(keys, fragment):
 # Within each key's bound, but too large for memory together: refused by the check each stage's
 # library function runs, before the first run (not at the stage, after the training).
 MEMORY_CASES = [
-    ({"robustness": {"episodes": "1000000", "steps": "100000"}}, "robustness:"),
-    ({"evaluation": {"episodes": "1000000", "steps": "100000"}}, "evaluation:"),
-    ({"mesh_analysis": {"max_cells": "10000000", "samples_per_cell": "1024"}}, "mesh_analysis:"),
-    ({"ars": {"directions": "100000", "rollout_steps": "1000000"}}, "ars:"),
+    # the remedy names the config's keys, not the library's arguments or the CLI's options
+    ({"robustness": {"episodes": "1000000", "steps": "100000"}}, "robustness.episodes or"),
+    ({"evaluation": {"episodes": "1000000", "steps": "100000"}}, "evaluation.episodes or"),
+    (
+        {"mesh_analysis": {"max_cells": "10000000", "samples_per_cell": "1024"}},
+        "mesh_analysis.max_cells",
+    ),
+    ({"ars": {"directions": "100000", "rollout_steps": "1000000"}}, "(ars.directions)"),
     # each key in bounds, but the rollout seeds derived from them are not
     ({"evaluation": {"seed": str(2**31 - 1)}}, "evaluation.seed + the largest seed"),
     ({"robustness": {"seed": str(2**31 - 1)}}, "robustness.seed + the number of seeds"),
@@ -238,7 +242,7 @@ def test_reproduce_refuses_the_config_before_anything_is_trained(
 def test_tiny_config_itself_is_accepted(no_simulation, tmp_path):
     """The cases above are refused for their key, not for TINY: it passes every check."""
     config = parse_config(TINY)
-    lowdim.experiment.local.check_ready(config)
+    lowdim.experiment.scheduler.check_ready(config)
 
 
 def test_training_and_the_report_keep_the_same_seed_bound():

@@ -290,7 +290,8 @@ def test_held_push_rollout_equals_gymnasium_with_the_force_held_in_xfrc_applied(
 
 
 def test_pusher_by_hand_a_held_force_stays_and_only_a_new_push_replaces_it():
-    """Pushers on one env's xfrc_applied: rate 1 pushes every simulation, rate 0 none."""
+    """Pushers on one env's xfrc_applied: rate 1 pushes every simulation, a rate of 1e-12
+    (the rule refuses 0: no pushes is no push disturbance) none."""
     env = BatchEnv("Hopper", 3, 1)
     torso = env.xfrc_applied[:, env.torso_id]  # a live view
 
@@ -302,11 +303,11 @@ def test_pusher_by_hand_a_held_force_stays_and_only_a_new_push_replaces_it():
 
     first = draw(5.0, 1.0, True, seed=0)
     assert np.allclose(np.hypot(first[:, 0], first[:, 2]), 5.0)
-    assert np.array_equal(draw(5.0, 0.0, True, seed=1), first)  # no push: the force stays
+    assert np.array_equal(draw(5.0, 1e-12, True, seed=1), first)  # no push: the force stays
     second = draw(5.0, 1.0, True, seed=2)  # a push replaces it
     assert np.allclose(np.hypot(second[:, 0], second[:, 2]), 5.0)
     assert not np.isclose(second, first).all(axis=1).any()
-    assert not draw(5.0, 0.0, False, seed=3).any()  # not held: gone at the next step
+    assert not draw(5.0, 1e-12, False, seed=3).any()  # not held: gone at the next step
     assert not env.xfrc_applied.any()
 
 

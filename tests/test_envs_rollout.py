@@ -44,10 +44,11 @@ def same(a, b) -> bool:
 
 # ------------------------------------------------------------------------------ pushes
 @pytest.mark.parametrize("name", ["HalfCheetah", "Hopper"])
-def test_push_rate_zero_is_undisturbed_and_a_push_changes_the_trajectory(name):
+def test_a_push_of_no_force_is_undisturbed_and_a_push_changes_the_trajectory(name):
+    # (a rate of 0 is no push at all, push=None: Push refuses it, lowdim.envs.disturbances)
     plain = run(name)
-    assert same(plain, run(name, push=Push(magnitude=200.0, rate=0.0)))
-    assert same(plain, run(name, push=Push(magnitude=200.0, rate=0.0, hold=True)))
+    assert same(plain, run(name, push=Push(magnitude=0.0, rate=0.2)))
+    assert same(plain, run(name, push=Push(magnitude=0.0, rate=0.2, hold=True)))
     pushed = run(name, push=Push(magnitude=200.0, rate=0.2))
     assert not np.array_equal(plain.states, pushed.states, equal_nan=True)
     # the first state is the reset state either way: pushes act from step 0 on

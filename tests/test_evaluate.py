@@ -143,7 +143,7 @@ def test_cli_json_keys_and_policy_formats(tmp_path):
         (["--env", "Humanoid"], "HalfCheetah"),
         (["--push-magnitude", "10"], "go together"),
         (["--episodes", "0"], "--episodes"),
-        (["--action-std", "-1"], "noise std"),
+        (["--action-std", "-1"], "--action-std must be a finite number >= 0"),
     ],
 )
 def test_cli_bad_inputs_exit_2(tmp_path, extra, message):

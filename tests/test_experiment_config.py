@@ -183,7 +183,7 @@ def test_preset_and_config_together_are_refused(tmp_path):
 def test_shipped_identity_policy_is_installed_not_trained(tmp_path):
     import json
 
-    from lowdim.experiment.grid import shipped_policy
+    from lowdim.experiment.tasks import shipped_policy
 
     base = parse_config(TINY).to_dict()
     config = ExperimentConfig.from_dict(
@@ -193,23 +193,26 @@ def test_shipped_identity_policy_is_installed_not_trained(tmp_path):
     identity = {t.seed: t for t in grid.train if t.post == "identity"}
     assert identity[0].shipped == shipped_policy("HalfCheetah", 0)
     assert identity[99].shipped is None  # no shipped file: trained normally
-    identity[0].prepare(config, tmp_path)
-    folder = identity[0].folder(tmp_path)
+    from lowdim.experiment.store import Store
+
+    at = Store(tmp_path, config)
+    identity[0].prepare(at)
+    folder = identity[0].folder(at)
     assert (folder / "policy.npz").read_bytes() == identity[0].shipped.read_bytes()
     saved = json.loads((folder / "config.json").read_text())
     assert "lowdim train --env HalfCheetah" in saved["shipped"]["command"]
     assert saved["epochs"] == 100 and saved["ars"]["directions"] == 50
-    assert identity[0].done(config, tmp_path)
+    assert identity[0].done(at)
     # It carries the training record of the run that made it (the learning curves), but
     # simulated nothing here.
-    from lowdim.experiment.grid import shipped_metrics
+    from lowdim.experiment.tasks import shipped_metrics
     from lowdim.run import RunFolder
 
     assert (folder / "metrics.csv").read_bytes() == shipped_metrics(
         identity[0].shipped
     ).read_bytes()
     assert len(RunFolder(folder).read_metrics()) == 100
-    assert identity[0].env_steps(tmp_path) == 0
+    assert identity[0].env_steps(at) == 0
     # The authors' profile trains differently: the paper-profile policy does not stand in.
     authors = ExperimentConfig.from_dict({**config.to_dict(), "profile": "authors"})
     assert all(t.shipped is None for t in build_grid(authors).train)
@@ -221,7 +224,8 @@ def test_every_shipped_policy_installs_with_its_training_record(tmp_path):
     from importlib.resources import files
 
     from lowdim.experiment import store
-    from lowdim.experiment.grid import SHIPPED_COMMAND, TrainTask, shipped_metrics
+    from lowdim.experiment.store import Store
+    from lowdim.experiment.tasks import SHIPPED_COMMAND, TrainTask, shipped_metrics
     from lowdim.policy import load_policy
     from lowdim.run import RunFolder
 
@@ -239,7 +243,7 @@ def test_every_shipped_policy_installs_with_its_training_record(tmp_path):
             continue
         folder = tmp_path / path.stem
         task = TrainTask(env, post, seed, 100, shipped=path)
-        config = task.train_config(load_preset("study"), tmp_path)
+        config = task.train_config(Store(tmp_path, load_preset("study")))
         assert config.post == post
         command = SHIPPED_COMMAND.format(env=env, post=post, seed=seed)
         store.install_shipped_run(folder, config, path, command, metrics, root=tmp_path)
@@ -285,11 +289,17 @@ def test_new_mesh_settings_are_recorded_only_when_not_their_defaults():
     # section_steps means nothing on a gait section: not recorded there
     gait = parse_config(TINY + "[mesh_analysis]\nsection_steps = 30\n")
     assert gait == parse_config(TINY) and "mesh_analysis" not in gait.to_dict()
-    # the config's bounds are the analysis's
-    from lowdim.analysis import MeshOptions, mesh
-    from lowdim.experiment.config import MAX_SAMPLES_PER_CELL, MAX_SECTION_STEPS
+    # the config's bounds are the analysis's: its keys are checked by the analysis's own rules
+    from dataclasses import fields
 
-    assert MAX_SAMPLES_PER_CELL == mesh.MAX_SAMPLES_PER_CELL
+    from lowdim.analysis import MeshOptions, mesh, metastability
+    from lowdim.analysis.metastability import MAX_SECTION_STEPS
+    from lowdim.experiment.config import MeshAnalysisSettings
+    from lowdim.params import rule_of
+
+    rules = {f.name: rule_of(f) for f in fields(MeshAnalysisSettings)}
+    assert rules["samples_per_cell"] is mesh.SAMPLES_PER_CELL
+    assert rules["section_steps"] is metastability.SECTION_STEPS
 
     MeshOptions(env="Walker2d", section="time", section_steps=MAX_SECTION_STEPS).validated()
     with pytest.raises(ValueError, match="at most"):

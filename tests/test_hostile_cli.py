@@ -86,9 +86,9 @@ def test_a_refused_start_creates_no_folder_and_the_retry_works(tmp_path):
 @pytest.mark.parametrize(
     ("args", "fragments"),
     [
-        (["--step-size", "nan"], ["step size"]),
-        (["--step-size", "inf"], ["step size"]),
-        (["--noise", "inf"], ["exploration noise"]),
+        (["--step-size", "nan"], ["--step-size"]),
+        (["--step-size", "inf"], ["--step-size"]),
+        (["--noise", "inf"], ["--noise"]),
         (["--epochs", "-1"], ["--epochs"]),
         (["--threads", "0"], ["--threads"]),
         (["--checkpoint-every", "0"], ["--checkpoint-every"]),

@@ -194,7 +194,7 @@ def test_an_ars_noise_that_overflows_the_weights_is_refused_naming_the_key(tmp_p
     out = tmp_path / "store"
     result = runner.invoke(app, ["reproduce", "--config", str(config), "--out", str(out)])
     line = _one_error_line(result)
-    assert "ars.noise" in line and "<= 1000000" in line
+    assert "ars.noise" in line and "at most 1e+06" in line
     assert not out.exists()
 
 
@@ -202,7 +202,7 @@ def test_train_refuses_a_noise_that_overflows_the_weights(tmp_path):
     out = tmp_path / "run"
     result = runner.invoke(app, ["train", "--env", "HalfCheetah", "--noise", "1e308", "--out", out])
     line = _one_error_line(result)
-    assert "exploration noise" in line and "at most 1e+06" in line
+    assert "--noise" in line and "at most 1e+06" in line
     assert not out.exists()
 
 
@@ -216,7 +216,7 @@ def _closed_port() -> int:
 
 
 def test_an_address_where_nothing_listens_is_refused_at_once():
-    from lowdim.experiment.ray_backend import _check_reachable
+    from lowdim.experiment.ray_cluster import _check_reachable
 
     port = _closed_port()
     with pytest.raises(ValueError, match=rf"nothing answers at 127.0.0.1:{port}"):
@@ -286,7 +286,8 @@ def test_an_unmeasurable_dimension_leaves_out_its_row_not_the_whole_file(tmp_pat
     import lowdim.policy as policy_module
     from lowdim.evaluate import Evaluation
     from lowdim.experiment.config import parse_config
-    from lowdim.experiment.grid import EvalTask
+    from lowdim.experiment.store import Store
+    from lowdim.experiment.tasks import EvalTask
 
     def fake_evaluate(policy, env, *, episodes, **kw):
         values = np.array([1.5, np.nan])[:episodes]
@@ -304,7 +305,10 @@ def test_an_unmeasurable_dimension_leaves_out_its_row_not_the_whole_file(tmp_pat
         'envs = ["HalfCheetah"]\nposts = ["identity"]\n[evaluation]\nepisodes = 2\n'
     )
     task = EvalTask("HalfCheetah", "identity", 0, "table2")
-    rows = task.measure(config, tmp_path)["rows"]
+    at = Store(tmp_path, config)
+    task.run(at)
+    rows = json.loads(task.path(at).read_text())["rows"]
+    assert task.done(at)  # the rows left are a whole rows file
     assert {r[6] for r in rows if r[3] == 1} == {"return", "failed"}
     assert len([r for r in rows if r[3] == 0]) == len(store.METRICS)
     assert store.rows_are_valid(rows, {"env": "HalfCheetah", "post": "identity", "seed": 0})

@@ -22,7 +22,7 @@ from lowdim.analysis.mesh import OUTSIDE
 from lowdim.cli import app
 from lowdim.commands.demo import embedded_policy_path
 from lowdim.dims import BoxMesh
-from lowdim.experiment.grid import shipped_policy
+from lowdim.experiment.tasks import shipped_policy
 from lowdim.policy import LinearPolicy, load_policy
 
 CHEETAH = embedded_policy_path()
@@ -343,20 +343,20 @@ def test_mesh_mfpt_api_is_repeatable_and_thread_independent():
     one = analysis.mesh_mfpt(policy, "HalfCheetah", 4.0, magnitude=300.0, threads=1)
     two = analysis.mesh_mfpt(policy, "HalfCheetah", 4.0, magnitude=300.0, threads=2)
     assert one == two and isinstance(one[0], int) and math.isfinite(one[1])
-    with pytest.raises(ValueError, match="--box-size"):
+    with pytest.raises(ValueError, match=r"^box_size"):  # the API names its arguments
         analysis.mesh_mfpt(policy, "HalfCheetah", 0.0)
-    with pytest.raises(ValueError, match="--pushes"):
+    with pytest.raises(ValueError, match=r"^pushes"):
         analysis.mesh_mfpt(policy, "HalfCheetah", 1.0, pushes=0)
 
 
 @pytest.mark.parametrize(
     "kwargs,fragment",
     [
-        ({"box_size": 0.0}, "--box-size"),
-        ({"max_cells": 0}, "--max-cells"),
-        ({"samples_per_cell": 0}, "--samples-per-cell"),
-        ({"samples_per_cell": True}, "--samples-per-cell"),
-        ({"samples_per_cell": 2.0}, "--samples-per-cell"),
+        ({"box_size": 0.0}, "box_size"),
+        ({"max_cells": 0}, "max_cells"),
+        ({"samples_per_cell": 0}, "samples_per_cell"),
+        ({"samples_per_cell": True}, "samples_per_cell"),
+        ({"samples_per_cell": 2.0}, "samples_per_cell"),
         ({"samples_per_cell": 10**9}, "at most 1024"),
     ],
 )

@@ -117,7 +117,7 @@ def test_sigterm_stops_the_driver_in_order_and_the_same_command_continues(
 
 
 def test_a_worker_killed_mid_run_is_retried_from_its_checkpoint(ray_cluster, reference, tmp_path):
-    from lowdim.experiment.ray_backend import DIE_ONCE_ENV, run_ray
+    from lowdim.experiment.ray_backend import run_ray
 
     config_path, local = reference
     config = parse_config(config_path.read_text())
@@ -125,7 +125,10 @@ def test_a_worker_killed_mid_run_is_retried_from_its_checkpoint(ray_cluster, ref
     victim = store.run_dir(out, "HalfCheetah", "identity", 0)
     marker = tmp_path / "died"
     fault = json.dumps({"run": str(victim), "marker": str(marker)})
-    summary = run_ray(config, out, progress=False, worker_env={DIE_ONCE_ENV: fault})
+    faults = str(Path(__file__).parent / "ray_faults")  # its sitecustomize kills the worker
+    path = os.pathsep.join(filter(None, [faults, os.environ.get("PYTHONPATH")]))
+    env_vars = {"LOWDIM_TEST_DIE_ONCE": fault, "PYTHONPATH": path}
+    summary = run_ray(config, out, progress=False, runtime_env={"env_vars": env_vars})
     assert marker.is_file(), "the fault did not fire: the test tests nothing"
     _assert_same_store(local, out)
     tasks = json.loads((out / store.MANIFEST_NAME).read_text())["backend"]["tasks"]
@@ -146,8 +149,8 @@ def test_a_worker_killed_mid_run_is_retried_from_its_checkpoint(ray_cluster, ref
 def test_a_task_that_raises_stops_the_grid_and_names_itself(ray_cluster, reference, tmp_path):
     """A damaged run folder is a failure of the task, not of its worker: no retry, one
     StageFailed that names the run."""
-    from lowdim.experiment.local import StageFailed
     from lowdim.experiment.ray_backend import run_ray
+    from lowdim.experiment.scheduler import StageFailed
 
     config = parse_config(reference[0].read_text())
     out = tmp_path / "damaged"
@@ -161,8 +164,9 @@ def test_a_task_that_raises_stops_the_grid_and_names_itself(ray_cluster, referen
     # A checkpoint that is not one: found by the worker, reported, not retried.
     from lowdim.experiment.grid import build_grid
 
-    (task,) = [t for t in build_grid(config).train if t.folder(out) == folder]
-    task.prepare(config, out)
+    at = store.Store(out, config)
+    (task,) = [t for t in build_grid(config).train if t.folder(at) == folder]
+    task.prepare(at)
     (folder / "checkpoint.npz").write_bytes(b"not a checkpoint")
     with pytest.raises(StageFailed, match="training run of HalfCheetah identity seed 1 failed"):
         run_ray(config, out, progress=False)
@@ -172,7 +176,7 @@ def test_a_task_that_raises_stops_the_grid_and_names_itself(ray_cluster, referen
 
 def test_cpus_per_run_sizing_and_refusal():
     from lowdim.experiment.grid import build_grid
-    from lowdim.experiment.ray_backend import cpus_per_run
+    from lowdim.experiment.ray_cluster import cpus_per_run
 
     grid = build_grid(parse_config(TINY))  # widest stage: 2 runs
     assert cpus_per_run(grid, None, [2]) == 1
@@ -187,7 +191,7 @@ def test_cpus_per_run_sizing_and_refusal():
 
 
 def test_pinned_runtime_env_sets_every_blas_variable():
-    from lowdim.experiment.ray_backend import BLAS_THREAD_VARS, pinned_runtime_env
+    from lowdim.experiment.ray_cluster import BLAS_THREAD_VARS, pinned_runtime_env
 
     env = pinned_runtime_env(3, {"EXTRA": "x"})["env_vars"]
     assert {v: env[v] for v in BLAS_THREAD_VARS} == dict.fromkeys(BLAS_THREAD_VARS, "3")

@@ -328,10 +328,11 @@ def test_robustness_stage_uses_the_calibration_api(tmp_path, monkeypatch):
 
     monkeypatch.setattr(robustness, "calibrate", calibrate)
     monkeypatch.setattr(robustness, "failures", failures)
-    task.run(config, tmp_path)
+    at = store.Store(tmp_path, config)
+    task.run(at)
     paper = robustness.PAPER_LEVELS[("HalfCheetah", "action")]
     assert calls[0] == ("calibrate", 2, 2)
     assert sorted(c[2] for c in calls[1:]) == sorted([0.3, 0.3, paper, paper])
-    content = store.read_rows_file(task.path(tmp_path))
+    content = store.read_rows_file(task.path(at))
     assert content["calibration"]["level"] == 0.3 and content["calibration"]["paper_level"] == paper
     assert len(content["rows"]) == 2 * 2 * 2 * 2  # levels x posts x seeds x episodes

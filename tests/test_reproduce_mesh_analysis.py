@@ -227,13 +227,19 @@ def test_a_refused_policy_keeps_its_samples_per_cell():
 def test_the_stage_meshes_on_a_time_section_when_asked(tiny, tmp_path):
     # the measured file equals mesh_mfpt with section="time" on the run's policy
     from lowdim.experiment.config import parse_config
-    from lowdim.experiment.grid import MeshAnalysisTask
+    from lowdim.experiment.store import Store
+    from lowdim.experiment.tasks import MeshAnalysisTask
 
     config_path, out, _ = tiny
     timed = '[mesh_analysis]\nsection = "time"\nsection_steps = 10\n'
     text = config_path.read_text().replace("[mesh_analysis]\n", timed)
     config = parse_config(text)
-    measured = MeshAnalysisTask("HalfCheetah", "identity", 0).measure(config, out)["result"]
+    run = store.run_dir(out, "HalfCheetah", "identity", 0)
+    at = Store(tmp_path / "store", config)  # the shared store keeps its own file
+    shutil.copytree(run, store.run_dir(at.root, "HalfCheetah", "identity", 0))
+    task = MeshAnalysisTask("HalfCheetah", "identity", 0)
+    task.run(at)
+    measured = json.loads(task.path(at).read_text())
     assert measured["section"] == "time 10" and measured["error"] is None
     policy = load_policy(store.run_dir(out, "HalfCheetah", "identity", 0) / "policy.npz")
     cells, mfpt = mesh_mfpt(

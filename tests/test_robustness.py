@@ -51,7 +51,7 @@ def test_disturbance_kwargs():
     assert rb.disturbance_kwargs("push", 3, push_rate=0.5) == {"push": Push(3.0, 0.5, False)}
     held = rb.disturbance_kwargs("push", 3, profile="authors")["push"]
     assert held == Push(3.0, 0.2, hold=True)
-    with pytest.raises(ValueError, match="unknown disturbance 'wind'"):
+    with pytest.raises(ValueError, match="disturbance must be one of action, obs, push, got 'wind"):
         rb.disturbance_kwargs("wind", 1.0)
     with pytest.raises(ValueError, match=">= 0"):
         rb.disturbance_kwargs("action", -1.0)
@@ -174,7 +174,7 @@ def test_calibrate_explicit_bracket(monkeypatch):
         ({"tolerance": 0.0}, "tolerance"),
         ({"max_probes": 0}, "max_probes"),
         ({"lo": 1.0, "hi": 0.5}, "hi > lo"),
-        ({"push_rate": 0.0}, "push rate"),
+        ({"push_rate": 0.0}, "push_rate"),
     ],
 )
 def test_calibrate_refuses_bad_options_before_simulating(monkeypatch, kwargs, message):
@@ -190,7 +190,7 @@ def _never(*args, **kwargs):
 def test_halfcheetah_cannot_fail_by_termination(monkeypatch):
     monkeypatch.setattr(rb, "failures", _never)
     policy = load_policy(CHEETAH)
-    with pytest.raises(ValueError, match=r"never terminates.*--profile authors.*final-x"):
+    with pytest.raises(ValueError, match=r"never terminates.*profile to authors.*final-x"):
         rb.calibrate([policy], "HalfCheetah", "action")
     assert not rb.can_fail("HalfCheetah", "paper")
     assert rb.can_fail("HalfCheetah", FINAL_X) and rb.can_fail("Hopper", "paper")
@@ -335,7 +335,7 @@ def test_cli_all_disturbances_human_table(monkeypatch, hopper_files):
 @pytest.mark.parametrize(
     ("args", "fragment"),
     [
-        (["--disturbance", "wind"], "unknown disturbance 'wind'"),
+        (["--disturbance", "wind"], "--disturbance must be one of action, obs, push, got 'wind'"),
         (["--target", "0"], "target"),
         (["--target", "1.5"], "target"),
         (["--tolerance", "0"], "tolerance"),
@@ -343,7 +343,7 @@ def test_cli_all_disturbances_human_table(monkeypatch, hopper_files):
         (["--level", "0.1"], "--level needs --disturbance"),
         (["--disturbance", "obs", "--level", "-1"], "--level"),
         (["--episodes", "0"], "episodes"),
-        (["--push-rate", "0"], "push rate"),
+        (["--push-rate", "0"], "--push-rate"),
         (["--env", "Ant"], "unknown environment"),
         (["--profile", "nobody"], "unknown profile"),
     ],
@@ -372,7 +372,7 @@ def test_cli_bad_groups(monkeypatch, hopper_files, tmp_path):
         run("--env", "Hopper", "--baseline", tmp_path / "missing.npz"), "does not exist"
     )
     assert_one_line_error(
-        run("--env", "HalfCheetah", "--baseline", CHEETAH), "--profile authors", "final-x"
+        run("--env", "HalfCheetah", "--baseline", CHEETAH), "--profile to authors", "final-x"
     )
 
 

@@ -20,7 +20,8 @@ from lowdim.experiment.config import (
     only_env,
     parse_config,
 )
-from lowdim.experiment.grid import build_grid, shipped_policy
+from lowdim.experiment.grid import build_grid
+from lowdim.experiment.tasks import shipped_policy
 
 STUDY_POSTS = {
     "HalfCheetah": {"identity", "lower-mesh", "mle"},
@@ -39,9 +40,9 @@ def test_the_study_runs_each_envs_own_posts_from_its_shipped_baseline():
         assert {t.post for t in mine} == posts
         base = config.mesh_init_post(env)
         for task in mine:
-            if task.post == base:  # every baseline run is installed, none trained
-                assert task.shipped is not None
+            if task.post == base:  # a baseline run is installed wherever its policy ships
                 assert task.shipped == shipped_policy(env, task.seed, base)
+                assert task.shipped is not None or env != "HalfCheetah"
             else:  # the dimension posts continue the same seed's baseline
                 assert task.shipped is None and task.init_post == base
         [robustness] = {(t.baseline_post, tuple(t.posts)) for t in grid.robustness if t.env == env}
@@ -61,7 +62,7 @@ def test_env_posts_round_trip_and_leave_other_configs_markers_alone():
         ('Ant = ["identity"]', "env_posts.Ant: not one of envs"),
         ('Walker2d = ["identity"]', "env_posts.Walker2d: not one of envs"),
         ('Hopper = ["lower-mesh"]', "env_posts.Hopper does not list 'madogram'"),
-        ('Hopper = ["fractal"]', "env_posts.Hopper: unknown post-processor 'fractal'"),
+        ('Hopper = ["fractal"]', r"env_posts.Hopper\[0\] must be one of identity.*'fractal'"),
         ("Hopper = []", "env_posts.Hopper is empty"),
         ('Hopper = "madogram"', "env_posts.Hopper must be a list"),
     ],
@@ -106,7 +107,9 @@ def test_a_tiny_study_runs_end_to_end(tmp_path):
     command += ["--env", "Hopper", "--out", str(out), "--json", "--no-progress", "--no-report"]
     done = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
-    assert json.loads(done.stdout)["complete"] is True
+    assert json.loads(done.stdout)["runs_trained"] == 3  # madogram installed, 2 trained
+    manifest = json.loads((out / store.MANIFEST_NAME).read_text())
+    assert manifest["complete"] is True
     # The store holds Hopper alone, with its own posts; madogram came from the package.
     marker = json.loads((out / store.MARKER_NAME).read_text())
     assert marker["config"]["envs"] == ["Hopper"]
@@ -126,5 +129,4 @@ def test_a_tiny_study_runs_end_to_end(tmp_path):
     # The robustness stage calibrated on madogram (Hopper's baseline) and measured every post.
     disturbed = results[results["disturbance"] == "action"]
     assert set(disturbed["post"]) == STUDY_POSTS["Hopper"]
-    [calibration] = json.loads((out / "manifest.json").read_text())["robustness"]
-    assert calibration["baseline_post"] == "madogram"
+    assert manifest["robustness"]["Hopper"]["action"]["baseline_post"] == "madogram"

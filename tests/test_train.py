@@ -154,8 +154,8 @@ def test_init_from_a_run_folder_continues_its_policy(tmp_path):
         (["--env", "Ant"], "HalfCheetah"),
         (["--post", "box-count"], "unknown post-processor"),
         (["--directions", "4", "--top", "5"], "b=5"),
-        (["--step-size", "-0.1"], "step size must be a positive number"),
-        (["--noise", "-1"], "exploration noise"),
+        (["--step-size", "-0.1"], "--step-size must be a finite number > 0"),
+        (["--noise", "-1"], "--noise"),
         (["--rollout-steps", "100", "--transient", "200"], "fewer than 2"),
     ],
 )

@@ -29,70 +29,95 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
 
 from lowdim._io import simulation_warnings_counted
+from lowdim.limits import MAX_ARS_NOISE, MAX_DIRECTIONS, MAX_ROLLOUT_STEPS
+from lowdim.params import ParamError, Rule, check_field, ruled
 from lowdim.policy import LinearPolicy
 from lowdim.postprocess import TRANSIENT_STEPS, AfterTransient, PostProcessor
 from lowdim.profile import Profile, get_profile
 
+STEP_SIZE = Rule(
+    "step_size",
+    float,
+    low=0.0,
+    low_open=True,
+    # no upper bound: an absurd step diverges in its first epoch, which training reports as
+    # such (naming the epoch) and keeps the last good checkpoint
+    meaning="ARS step size alpha [paper 0.02]",
+)
+NOISE = Rule(
+    "noise",
+    float,
+    low=0.0,
+    low_open=True,
+    limit=MAX_ARS_NOISE,
+    meaning="ARS exploration noise sigma: std of the noise on the weights [0.025]",
+)
+DIRECTIONS = Rule(
+    "directions",
+    int,
+    low=1,
+    limit=MAX_DIRECTIONS,
+    meaning="ARS directions N, 2N rollouts an epoch [paper 50, authors 60]",
+)
+TOP = Rule(
+    "top",
+    int,
+    low=1,
+    limit=MAX_DIRECTIONS,
+    meaning="ARS top directions b that update the weights, at most N [20]",
+)
+ROLLOUT_STEPS = Rule(
+    "rollout_steps",
+    int,
+    low=1,
+    limit=MAX_ROLLOUT_STEPS,
+    meaning="steps of each training rollout [1000]",
+)
+BIAS = Rule("bias", bool, meaning="the policy has a bias term [true]")
+TRANSIENT = Rule(
+    "transient",
+    int,
+    low=0,
+    limit=MAX_ROLLOUT_STEPS,
+    meaning="Tr: states the mesh post-processors leave out of each rollout [200]",
+)
+
 
 @dataclass(frozen=True)
 class ARSConfig:
-    """Hyper-parameters of ARS V2-t; the defaults are the paper's (Appendix)."""
+    """Hyper-parameters of ARS V2-t; the defaults are the paper's (Appendix). Each field's rule
+    (:mod:`lowdim.params`) is in its metadata: ``lowdim train``'s options and a config's
+    ``[ars]`` table are checked by the same rules, by :meth:`validate`."""
 
-    step_size: float = 0.02  # alpha
-    noise: float = 0.025  # sigma: std of the exploration noise on the weights
-    directions: int = 50  # N: directions per epoch (2N rollouts)
-    top: int = 20  # b: directions that update the weights
-    rollout_steps: int = 1000  # episode length used for training
-    bias: bool = True  # the paper's policies have a bias term
-    transient: int = TRANSIENT_STEPS  # Tr for the mesh post-processors
+    step_size: float = field(default=0.02, metadata=ruled(STEP_SIZE))  # alpha
+    noise: float = field(default=0.025, metadata=ruled(NOISE))  # sigma
+    directions: int = field(default=50, metadata=ruled(DIRECTIONS))  # N (2N rollouts)
+    top: int = field(default=20, metadata=ruled(TOP))  # b: directions that update the weights
+    rollout_steps: int = field(default=1000, metadata=ruled(ROLLOUT_STEPS))  # training episodes
+    bias: bool = field(default=True, metadata=ruled(BIAS))  # the paper's policies have a bias
+    transient: int = field(default=TRANSIENT_STEPS, metadata=ruled(TRANSIENT))  # Tr (mesh posts)
 
     def validate(self) -> ARSConfig:
-        """Raise ``ValueError`` naming the first hyper-parameter that cannot work (wrong type,
-        e.g. from a hand-edited config.json, or out of range)."""
-        for name in ("step_size", "noise"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | float):
-                raise ValueError(f"ARS {name} must be a number, got {value!r}")
-        for name in ("directions", "top", "rollout_steps", "transient"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise ValueError(f"ARS {name} must be an integer, got {value!r}")
-        if not isinstance(self.bias, bool):
-            raise ValueError(f"ARS bias must be true or false, got {self.bias!r}")
-        from lowdim.limits import MAX_ARS_NOISE
-
-        if not (math.isfinite(self.step_size) and self.step_size > 0):
-            # no upper bound: an absurd step diverges in its first epoch, which training
-            # reports as such (naming the epoch) and keeps the last good checkpoint
-            raise ValueError(f"step size must be a positive number, got {self.step_size}")
-        if not (math.isfinite(self.noise) and 0 < self.noise <= MAX_ARS_NOISE):
-            raise ValueError(
-                f"exploration noise must be a positive number at most {MAX_ARS_NOISE:g}, "
-                f"got {self.noise}"
+        """This config with its numbers as their fields' types (a TOML ``step_size = 1`` is
+        1.0), or a :class:`~lowdim.params.ParamError` naming the first hyper-parameter that
+        cannot work (wrong type, e.g. from a hand-edited config.json, or out of its rule's
+        range), or a top larger than the number of directions."""
+        checked = replace(
+            self, **{f.name: check_field(f, getattr(self, f.name)) for f in fields(self)}
+        )
+        if checked.top > checked.directions:
+            raise ParamError(
+                f"{{top}} (b={self.top}) must be at most {{directions}} (N={self.directions}): "
+                "an epoch keeps the best b of its N directions",
+                ("top", "directions"),
             )
-        if self.directions < 1:
-            raise ValueError(f"the number of directions must be >= 1, got {self.directions}")
-        if not 1 <= self.top <= self.directions:
-            raise ValueError(
-                f"top directions b={self.top} must be between 1 and the number of directions "
-                f"N={self.directions}"
-            )
-        if self.rollout_steps < 1:
-            raise ValueError(f"rollout steps must be >= 1, got {self.rollout_steps}")
-        from lowdim.limits import MAX_DIRECTIONS, MAX_ROLLOUT_STEPS, check_count
-
-        check_count(self.directions, "ARS directions N (--directions)", 1, MAX_DIRECTIONS)
-        check_count(self.rollout_steps, "rollout steps (--rollout-steps)", 1, MAX_ROLLOUT_STEPS)
-        check_count(self.transient, "transient (--transient)", 0, MAX_ROLLOUT_STEPS)
-        if self.transient < 0:
-            raise ValueError(f"transient must be >= 0 steps, got {self.transient}")
-        return self
+        return checked
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -29,12 +29,31 @@ from typing import Any
 import numpy as np
 
 from lowdim._io import SimulationWarnings, simulation_warnings_counted
+from lowdim.limits import MAX_EPISODES, MAX_STEPS
+from lowdim.params import ParamError, Rule, check_memory, escape
 from lowdim.policy import LinearPolicy
 from lowdim.postprocess import TRANSIENT_STEPS
 from lowdim.profile import Profile, get_profile
 
 AUTHORS_FAILURE_FRACTION = 0.85
 """An episode fails (authors' criterion) when final x < 0.85 * mean undisturbed final x."""
+
+# The rules of an evaluation's sizes (lowdim.params), for every caller: lowdim evaluate and
+# lowdim robustness, the calibration, and the [evaluation] and [robustness] tables of a config.
+EPISODES = Rule(
+    "episodes", int, low=1, limit=MAX_EPISODES, meaning="rollouts, simulated as one batch"
+)
+STEPS = Rule("steps", int, low=1, limit=MAX_STEPS, meaning="control steps of each rollout")
+RETURN_STEPS = Rule(
+    "return_steps", int, low=1, limit=MAX_STEPS, meaning="returns sum the first K steps' rewards"
+)
+TRANSIENT = Rule(
+    "transient",
+    int,
+    low=0,
+    limit=MAX_STEPS + 1,
+    meaning="states left out at the start of each rollout before dimensions are measured",
+)
 
 
 @dataclass
@@ -156,49 +175,34 @@ def check_evaluation_options(
     env: str | None = None,
     d0: float | None = None,
 ) -> None:
-    """Raise ``ValueError`` naming the first option that cannot work, before any simulation:
-    counts must be integers within :mod:`lowdim.limits`, noise and push finite and
-    non-negative, the push rate a probability, and the recorded states (``episodes x steps x
+    """Raise :class:`~lowdim.params.ParamError` naming the first argument that cannot work,
+    before any simulation: counts within their rules (:data:`EPISODES`, ...), noise and push
+    by :mod:`lowdim.envs.disturbances`' rules (a push rate in (0, 1]; no push is None for both
+    ``push_magnitude`` and ``push_rate``), and the recorded states (``episodes x steps x
     n_obs``) with, given ``env``, the simulations themselves must fit in memory."""
-    import math
+    from lowdim.envs.disturbances import NOISE_STD, PUSH_MAGNITUDE, PUSH_RATE
+    from lowdim.limits import D0, SEED, THREADS
 
-    from lowdim._io import check_fits_in_memory
-    from lowdim.limits import (
-        MAX_EPISODES,
-        MAX_SEED,
-        MAX_STEPS,
-        MAX_THREADS,
-        MIN_MESH_D0,
-        check_count,
-    )
-
-    for name, value, low, high in (
-        ("episodes (--episodes)", episodes, 1, MAX_EPISODES),
-        ("steps (--steps)", steps, 1, MAX_STEPS),
-        ("return steps (--return-steps)", return_steps, 1, MAX_STEPS),
-        ("seed (--seed)", seed, 0, MAX_SEED),
-        ("transient", transient, 0, MAX_STEPS + 1),
-    ):
-        check_count(value, name, low, high)
+    EPISODES.check(episodes)
+    STEPS.check(steps)
+    RETURN_STEPS.check(return_steps)
+    SEED.check(seed)
+    TRANSIENT.check(transient)
     if threads is not None:
-        check_count(threads, "threads (--threads)", 1, MAX_THREADS)
-    if d0 is not None and not (
-        isinstance(d0, float | int) and not isinstance(d0, bool) and MIN_MESH_D0 <= d0 < math.inf
-    ):
-        raise ValueError(f"d0 (--d0) must be a finite number >= {MIN_MESH_D0:g}, got {d0!r}")
-    for name, value in (
-        ("action noise std (--action-std)", action_std),
-        ("observation noise std (--obs-std)", obs_std),
-        ("push magnitude (--push-magnitude)", push_magnitude),
-    ):
-        if value is not None and not (math.isfinite(value) and value >= 0):
-            raise ValueError(f"{name} must be a finite number >= 0, got {value}")
-    if push_rate is not None and not (math.isfinite(push_rate) and 0 <= push_rate <= 1):
-        raise ValueError(
-            f"push rate (--push-rate) is a probability per step, in [0, 1]; got {push_rate}"
-        )
+        THREADS.check(threads)
+    if d0 is not None:
+        D0.check(d0)
+    NOISE_STD.check(action_std, "action_std")
+    NOISE_STD.check(obs_std, "obs_std")
+    if push_magnitude is not None:
+        PUSH_MAGNITUDE.check(push_magnitude)
+    if push_rate is not None:
+        PUSH_RATE.check(push_rate)
     if (push_magnitude is None) != (push_rate is None):
-        raise ValueError("a push needs both a magnitude and a rate")
+        raise ParamError(
+            "{push_magnitude} and {push_rate} go together; give both (a push) or neither",
+            ("push_magnitude", "push_rate"),
+        )
     if n_obs is not None or env is not None:
         nbytes = 0.0
         if n_obs is not None:  # recorded states, their normalised copy, the reference run's
@@ -207,10 +211,11 @@ def check_evaluation_options(
             from lowdim.envs.memory import simulation_bytes
 
             nbytes += simulation_bytes(env, episodes, threads)
-        check_fits_in_memory(
+        check_memory(
             nbytes,
             f"{episodes} episodes of {steps} steps",
-            "use fewer episodes (--episodes) or steps (--steps)",
+            "use fewer {episodes} or {steps}",
+            ("episodes", "steps"),
         )
 
 
@@ -388,10 +393,13 @@ def _check_finite_returns(returns: Any, warned: SimulationWarnings, which: str) 
     bad = int(np.sum(~np.isfinite(returns)))
     if bad:
         mujoco = f" (MuJoCo: {warned.first})" if warned.first else ""
-        raise ValueError(
-            f"{bad} of {len(returns)} {which}episodes returned NaN or infinity: the simulation "
-            f"blew up{mujoco}; use a smaller --action-std, --obs-std or --push-magnitude, or "
-            "check the policy"
+        raise ParamError(
+            escape(
+                f"{bad} of {len(returns)} {which}episodes returned NaN or infinity: the "
+                f"simulation blew up{mujoco}"
+            )
+            + "; use a smaller {action_std}, {obs_std} or {push_magnitude}, or check the policy",
+            ("action_std", "obs_std", "push_magnitude"),
         )
 
 

@@ -8,14 +8,20 @@ values are in brackets) and low enough that no single value can ask for unbounde
 time; what several counts need together (an epoch's states, a batch of simulations) is then
 checked against the memory available (:func:`lowdim._io.check_fits_in_memory`).
 
-Pure Python, no imports from the rest of lowdim: the config parser uses it without loading
-MuJoCo.
+It also declares the :class:`~lowdim.params.Rule` of the counts no one module owns (seeds,
+threads, epochs, checkpoints; Algorithm 2's ``d0``); the others are declared beside the code
+that uses them (:mod:`lowdim.params` lists where).
+
+Pure Python, no imports from the rest of lowdim but :mod:`lowdim.params`: the config parser
+uses it without loading MuJoCo.
 """
 
 from __future__ import annotations
 
-from numbers import Integral
 from typing import Any
+
+from lowdim.params import Rule
+from lowdim.params import short_int as short_int  # re-exported: lowdim.run uses it
 
 MAX_SEED = 2**31 - 1
 """Seeds (training, evaluation, robustness, mesh analysis): ``results.csv`` and the report keep
@@ -90,18 +96,29 @@ Python's TOML reader takes time quadratic in a key's parts (one 50,000-part key 
 35-94 s to refuse), so longer keys are refused before the file is parsed."""
 
 
+# ------------------------------------------------------------------------- shared rules
+
+SEED = Rule(
+    "seed",
+    int,
+    low=0,
+    limit=MAX_SEED,
+    meaning="random seed (numpy seeds are >= 0; results.csv keeps them as int32)",
+)
+THREADS = Rule("threads", int, low=1, limit=MAX_THREADS, meaning="simulation threads")
+EPOCHS = Rule("epochs", int, low=0, limit=MAX_EPOCHS, meaning="ARS epochs of a training run")
+CHECKPOINT_EVERY = Rule(
+    "checkpoint_every", int, low=1, limit=MAX_EPOCHS, meaning="epochs between checkpoints"
+)
+D0 = Rule(
+    "d0",
+    float,
+    low=MIN_MESH_D0,
+    meaning="Algorithm 2's first box size (paper 1e-2, authors 1e-6)",
+)
+
+
 def check_count(value: Any, what: str, low: int, high: int) -> int:
-    """``value`` as an int in ``[low, high]``, or a ``ValueError`` naming ``what``."""
-    if isinstance(value, bool) or not isinstance(value, Integral) or value < low:
-        raise ValueError(f"{what} must be an integer >= {low}, got {value!r}")
-    if value > high:
-        raise ValueError(f"{what} must be at most {high}, got {short_int(value)}")
-    return int(value)
-
-
-def short_int(value: int) -> str:
-    """``value`` in at most about 20 characters (a count typed as 10**400 has 401 digits)."""
-    text = str(int(value))
-    if len(text) <= 20:
-        return text
-    return f"{text[0]}.{text[1:3]}e{len(text) - 1}"
+    """``value`` as an int in ``[low, high]``, or a :class:`~lowdim.params.ParamError`
+    naming ``what`` (a count with no rule of its own)."""
+    return Rule(what, int, low=low, limit=high).check(value)

@@ -50,11 +50,50 @@ from typing import Any
 
 import numpy as np
 
+from lowdim.envs.disturbances import PUSH_RATE
+from lowdim.limits import MAX_PROBES
+from lowdim.params import ParamError, Rule, check, escape
 from lowdim.policy import LinearPolicy, load_policy
 from lowdim.profile import Profile, get_profile
 
 DISTURBANCES: tuple[str, ...] = ("action", "obs", "push")
 """The three disturbances of Table 4: action noise std, observation noise std, push magnitude."""
+
+# The rules of the calibration's parameters (lowdim.params): lowdim robustness, calibrate and
+# failures, and the [robustness] table of a reproduce config check with these (the push rate's
+# is lowdim.envs.disturbances.PUSH_RATE; episodes, steps and seed are lowdim.evaluate's).
+DISTURBANCE = Rule(
+    "disturbance",
+    str,
+    choices=DISTURBANCES,
+    meaning="action (noise std), obs (noise std) or push (magnitude, N)",
+)
+TARGET = Rule(
+    "target",
+    float,
+    low=0.0,
+    high=1.0,
+    low_open=True,
+    high_open=True,
+    meaning="failure rate sought on the baseline group",
+)
+TOLERANCE = Rule(
+    "tolerance",
+    float,
+    low=0.0,
+    high=1.0,
+    low_open=True,
+    meaning="the search stops when |failure rate - target| <= this",
+)
+PROBES = Rule(
+    "max_probes", int, low=1, limit=MAX_PROBES, meaning="the search stops after this many levels"
+)
+LEVEL = Rule(
+    "level",
+    float,
+    low=0.0,
+    meaning="disturbance level: action or observation noise std, or push magnitude (N)",
+)
 
 DISTURBANCE_NAMES: dict[str, str] = {
     "action": "action noise std",
@@ -125,13 +164,9 @@ def _task(env: str) -> str:
 
 
 def check_disturbance(disturbance: str) -> str:
-    """``disturbance`` if it is one of :data:`DISTURBANCES`, else a ``ValueError`` naming them."""
-    if disturbance not in DISTURBANCES:
-        raise ValueError(
-            f"unknown disturbance {disturbance!r}; choose one of {', '.join(DISTURBANCES)} "
-            "(action noise std, observation noise std, push magnitude)"
-        )
-    return disturbance
+    """``disturbance`` if it is one of :data:`DISTURBANCES`, else a
+    :class:`~lowdim.params.ParamError` naming them (the rule :data:`DISTURBANCE`)."""
+    return check(DISTURBANCE, disturbance)
 
 
 def disturbance_kwargs(
@@ -146,18 +181,15 @@ def disturbance_kwargs(
     push_rate)}`` (held until the next push when the profile says so, as the authors' code did).
     """
     check_disturbance(disturbance)
-    level = float(level)
-    if not (math.isfinite(level) and level >= 0):
-        raise ValueError(f"a disturbance level must be a finite number >= 0, got {level}")
+    level = check(LEVEL, level)
     if disturbance == "action":
         return {"action_std": level}
     if disturbance == "obs":
         return {"obs_std": level}
     from lowdim.envs import Push
 
-    if not (math.isfinite(push_rate) and 0 < push_rate <= 1):
-        raise ValueError(f"push rate (--push-rate) must be in (0, 1], got {push_rate}")
-    return {"push": Push(level, float(push_rate), hold=get_profile(profile).push_hold)}
+    push_rate = check(PUSH_RATE, push_rate)
+    return {"push": Push(level, push_rate, hold=get_profile(profile).push_hold)}
 
 
 def can_fail(env: str, profile: Profile | str | None = None) -> bool:
@@ -178,11 +210,15 @@ def check_can_fail(env: str, profile: Profile | str | None = None) -> None:
     """Raise ``ValueError`` (saying what to use instead) when nothing can fail ``env``."""
     profile = get_profile(profile)
     if not can_fail(env, profile):
-        raise ValueError(
-            f"{env} never terminates, so under the failure rule {profile.failure!r} of profile "
-            f"{profile.name!r} no disturbance can make it fail and there is no level to "
-            "calibrate; use --profile authors, or a profile with failure='final-x' (final x "
-            "below 0.85 x the undisturbed runs' mean: the rule the authors used for HalfCheetah)"
+        raise ParamError(
+            escape(
+                f"{env} never terminates, so under the failure rule {profile.failure!r} of "
+                f"profile {profile.name!r} no disturbance can make it fail and there is no "
+                "level to calibrate; "
+            )
+            + "set {profile} to authors, or use a profile with failure='final-x' (final x "
+            "below 0.85 x the undisturbed runs' mean: the rule the authors used for HalfCheetah)",
+            ("profile",),
         )
 
 
@@ -388,25 +424,18 @@ def check_calibration_options(
     max_probes: int = 12,
     push_rate: float = PAPER_PUSH_RATE,
 ) -> None:
-    """Raise ``ValueError`` naming the first search option that cannot work (before any work)."""
-    if not (isinstance(target, int | float) and 0 < target < 1):
-        raise ValueError(
-            f"target (--target) is a failure rate strictly between 0 and 1, got {target}"
-        )
-    if not (isinstance(tolerance, int | float) and math.isfinite(tolerance) and tolerance > 0):
-        raise ValueError(f"tolerance (--tolerance) must be a number > 0, got {tolerance}")
-    from lowdim.limits import MAX_PROBES, check_count
-
-    check_count(max_probes, "max_probes (--max-probes)", 1, MAX_PROBES)
-    if not (math.isfinite(push_rate) and 0 < push_rate <= 1):
-        raise ValueError(
-            f"push rate (--push-rate) is a probability per step in (0, 1], got {push_rate}"
-        )
+    """Raise :class:`~lowdim.params.ParamError` naming the first search argument that cannot
+    work (before any work): :data:`TARGET`, :data:`TOLERANCE`, :data:`PROBES`, the push rate
+    (:data:`lowdim.envs.disturbances.PUSH_RATE`) and the bracket (:data:`LEVEL`)."""
+    check(TARGET, target)
+    check(TOLERANCE, tolerance)
+    check(PROBES, max_probes)
+    check(PUSH_RATE, push_rate)
     for name, value in (("lo", lo), ("hi", hi)):
-        if value is not None and not (math.isfinite(value) and value >= 0):
-            raise ValueError(f"{name} must be a finite level >= 0, got {value}")
+        if value is not None:
+            check(LEVEL, value, name)
     if hi is not None and hi <= (lo or 0.0):
-        raise ValueError(f"the bracket needs hi > lo, got lo={lo}, hi={hi}")
+        raise ParamError(f"the bracket needs {{hi}} > {{lo}}, got lo={lo}, hi={hi}", ("hi", "lo"))
 
 
 def calibrate(
@@ -486,9 +515,10 @@ def calibrate(
                 )
                 blown[level] = blown_up[0] if blown_up else np.zeros_like(seen[level])
             except ValueError as exc:
-                raise ValueError(
-                    f"calibrating {DISTURBANCE_NAMES[disturbance]} at {level:.6g}: {exc}"
-                ) from None
+                where = f"calibrating {DISTURBANCE_NAMES[disturbance]} at {level:.6g}: "
+                if isinstance(exc, ParamError):
+                    raise exc.prefixed(where) from None
+                raise ValueError(f"{where}{exc}") from None
         rate = float(np.mean(seen[level]))
         probes.append((level, rate))
         if on_probe is not None:

@@ -37,7 +37,6 @@ from lowdim._io import (
     atomic_save_npz,
     atomic_write_csv,
     atomic_write_json,
-    check_fits_in_memory,
     check_inside,
     check_writable_folder,
     remove_stale_temporaries,
@@ -492,12 +491,16 @@ def epoch_bytes(env: str, ars: ARSConfig, threads: int | None = None) -> float:
 
 
 def check_epoch_fits_in_memory(env: str, ars: ARSConfig, threads: int | None = None) -> None:
-    """``ValueError`` before anything is built when one epoch cannot fit in memory
-    (``--directions`` or ``--rollout-steps`` typed with a few zeros too many)."""
-    check_fits_in_memory(
+    """:class:`lowdim.params.ParamError` before anything is built when one epoch cannot fit
+    in memory (``directions`` or ``rollout_steps`` typed with a few zeros too many); it names
+    them so that the CLI shows its options and a config its keys."""
+    from lowdim.params import check_memory
+
+    check_memory(
         epoch_bytes(env, ars, threads),
         f"an epoch of {2 * ars.directions} rollouts of {ars.rollout_steps} steps",
-        "use fewer directions (--directions) or rollout steps (--rollout-steps)",
+        "use fewer directions ({directions}) or rollout steps ({rollout_steps})",
+        ("directions", "rollout_steps"),
     )
 
 

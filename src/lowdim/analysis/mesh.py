@@ -64,7 +64,6 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from numbers import Integral
 from typing import Protocol
 
 import numpy as np
@@ -78,9 +77,43 @@ from lowdim.analysis.markov import (
     transient_block,
 )
 from lowdim.limits import (
-    MAX_REFINE_ROUNDS,  # one bound for the CLI and the TOML config
-    MAX_SAMPLES_PER_CELL,  # re-exported: the bound lives in lowdim.limits
+    MAX_CELLS,
+    MAX_REFINE_ROUNDS,  # re-exported: the bounds live in lowdim.limits
+    MAX_SAMPLES_PER_CELL,
+    MIN_BOX_SIZE,
     check_count,
+)
+from lowdim.params import Rule, check
+
+# The rules of a mesh's settings (lowdim.params): grow_mesh, lowdim mesh-analysis and the
+# [mesh_analysis] table of a reproduce config check with these.
+BOX_SIZE = Rule(
+    "box_size",
+    float,
+    low=MIN_BOX_SIZE,
+    meaning="box size d of the mesh, in policy-normalised units [4]",
+    hint="box sizes are in policy-normalised units (the default is 4)",
+)
+CELL_CAP = Rule(
+    "max_cells",
+    int,
+    low=1,
+    limit=MAX_CELLS,
+    meaning="cap on the mesh's cells: a capped mesh's MFPT is a lower bound [5000]",
+)
+SAMPLES_PER_CELL = Rule(
+    "samples_per_cell",
+    int,
+    low=1,
+    limit=MAX_SAMPLES_PER_CELL,
+    meaning="states expanded per cell (Ulam averaging; cost x this) [the task's default, 32]",
+)
+REFINE_ROUNDS = Rule(
+    "refine_rounds",
+    int,
+    low=0,
+    limit=MAX_REFINE_ROUNDS,
+    meaning="occupation-weighted redraws of each cell's samples (0: the first to arrive) [10]",
 )
 
 OUTSIDE = -2
@@ -348,18 +381,16 @@ def grow_mesh(
     seed_features = np.atleast_2d(np.asarray(seed_features, dtype=np.float64))
     if len(seed_states) == 0 or len(seed_states) != len(seed_features):
         raise ValueError("give at least one seed, with one feature row per seed state")
-    if isinstance(max_cells, bool) or not isinstance(max_cells, Integral) or max_cells < 1:
-        raise ValueError(f"max_cells must be a positive integer, got {max_cells!r}")
-    m = check_count(samples_per_cell, "samples_per_cell", 1, MAX_SAMPLES_PER_CELL)
-    rounds = check_count(refine_rounds, "refine_rounds", 0, MAX_REFINE_ROUNDS)
+    max_cells = check(CELL_CAP, max_cells)
+    m = check(SAMPLES_PER_CELL, samples_per_cell)
+    rounds = check(REFINE_ROUNDS, refine_rounds)
     if burn_in is None:
         burn_in = rounds // 3
     burn_in = check_count(burn_in, "burn_in", 0, max(rounds - 1, 0))
-    max_cells = int(max_cells)
     if int(step.n_disturbances) < 1:
         raise ValueError(f"the step map needs at least one disturbance, got {step.n_disturbances}")
-    box_size = float(box_size)
-    box_keys(seed_features[:1], box_size)  # the box size is checked before any simulation
+    box_size = check(BOX_SIZE, box_size)
+    box_keys(seed_features[:1], box_size)  # keys that overflow: before any simulation
 
     g = _Grower(step, box_size, max_cells, m)
     seeds = g.arrive(seed_states, seed_features, np.full(len(seed_states), -1))

@@ -55,7 +55,14 @@ from typing import Any
 
 import numpy as np
 
-from lowdim.analysis.mesh import MAX_REFINE_ROUNDS, Mesh, grow_mesh
+from lowdim.analysis.mesh import (
+    BOX_SIZE,
+    CELL_CAP,
+    REFINE_ROUNDS,
+    SAMPLES_PER_CELL,
+    Mesh,
+    grow_mesh,
+)
 from lowdim.analysis.montecarlo import MonteCarlo, monte_carlo
 from lowdim.analysis.section import (
     NOMINAL_TRANSIENT,
@@ -66,19 +73,18 @@ from lowdim.analysis.section import (
     time_section,
 )
 from lowdim.envs import canonical_env_name, env_spec
+from lowdim.envs.disturbances import PUSH_MAGNITUDE
 from lowdim.limits import (
-    MAX_CELLS,
     MAX_EPISODES,
     MAX_MC_EPISODES,
     MAX_MC_MAX_STEPS,
     MAX_PUSHES,
     MAX_ROLLOUT_STEPS,
-    MAX_SAMPLES_PER_CELL,
-    MAX_SEED,
     MAX_STEPS,
-    MAX_THREADS,
-    check_count,
+    SEED,
+    THREADS,
 )
+from lowdim.params import ParamError, Rule, check, check_items, check_memory
 from lowdim.policy import LinearPolicy
 
 DEFAULT_REFINE_ROUNDS = 10
@@ -138,6 +144,65 @@ DEFAULT_MC_EPISODES = 200
 DEFAULT_MC_MAX_STEPS = 2000
 SECTION_KINDS = ("gait", "time")
 DEFAULT_SECTION_STEPS = 20
+DEFAULT_NOMINAL_STEPS = 1000
+MAX_SECTION_STEPS = (DEFAULT_NOMINAL_STEPS - NOMINAL_TRANSIENT) // 2
+"""The longest time-section step: 3 section states in each undisturbed episode's 800 steps
+after the transient (a shorter undisturbed run, ``nominal_steps``, allows less)."""
+
+# The rules of a mesh analysis's options (lowdim.params; the mesh's own are in
+# lowdim.analysis.mesh): MeshOptions, lowdim mesh-analysis and the [mesh_analysis] table of a
+# reproduce config check with these.
+PUSHES = Rule(
+    "pushes",
+    int,
+    low=1,
+    limit=MAX_PUSHES,
+    meaning="K push directions, one per sector of the circle (the mesh's disturbances) [8]",
+)
+PUSH_STEPS = Rule(
+    "push_steps",
+    int,
+    low=1,
+    limit=MAX_ROLLOUT_STEPS,
+    meaning="control steps each push is held, from the section crossing [1]",
+)
+NOMINAL_EPISODES = Rule(
+    "nominal_episodes", int, low=1, limit=MAX_EPISODES, meaning="undisturbed episodes [4]"
+)
+NOMINAL_STEPS = Rule(
+    "nominal_steps",
+    int,
+    low=300,
+    limit=MAX_STEPS,
+    meaning="steps of each undisturbed episode (the section's levels and the seeds) [1000]",
+)
+SECTION = Rule(
+    "section",
+    str,
+    choices=SECTION_KINDS,
+    meaning="gait: the task's Poincare section; time: every section_steps control steps",
+)
+SECTION_STEPS = Rule(
+    "section_steps",
+    int,
+    low=1,
+    limit=MAX_SECTION_STEPS,
+    meaning="control steps per section step of the time section [20]",
+)
+MC_EPISODES = Rule(
+    "mc_episodes",
+    int,
+    low=0,
+    limit=MAX_MC_EPISODES,
+    meaning="Monte Carlo episodes, one batch (0: no Monte Carlo) [200]",
+)
+MC_MAX_STEPS = Rule(
+    "mc_max_steps",
+    int,
+    low=1,
+    limit=MAX_MC_MAX_STEPS,
+    meaning="Monte Carlo censoring: section steps per episode at most [2000]",
+)
 
 
 @dataclass(frozen=True)
@@ -151,52 +216,51 @@ class MeshOptions:
     seed: int = 0
     threads: int | None = None
     nominal_episodes: int = 4
-    nominal_steps: int = 1000
+    nominal_steps: int = DEFAULT_NOMINAL_STEPS
     section: str = "gait"  # the task's Poincare section, or "time": every section_steps steps
     section_steps: int = DEFAULT_SECTION_STEPS  # used by section "time" only
 
     def validated(self) -> MeshOptions:
-        """A copy with the environment's canonical name and magnitude; ``ValueError`` naming
-        the option for anything out of range (checked before any simulation)."""
+        """A copy with the environment's canonical name and magnitude; a
+        :class:`~lowdim.params.ParamError` naming the field for anything out of its rule
+        (checked before any simulation)."""
         env = canonical_env_name(self.env)
         magnitude = ENV_DEFAULTS[env_spec(env).task].magnitude
         if self.magnitude is not None:
-            magnitude = float(self.magnitude)
-        if not (math.isfinite(magnitude) and magnitude >= 0):
-            raise ValueError(f"--magnitude must be a finite force >= 0 (N), got {magnitude}")
-        _check_int(self.pushes, "--pushes", 1, MAX_PUSHES)
-        _check_int(self.push_steps, "--push-steps", 1, MAX_ROLLOUT_STEPS)
-        _check_int(self.seed, "--seed", 0, MAX_SEED)
-        _check_int(self.nominal_episodes, "nominal_episodes", 1, MAX_EPISODES)
-        _check_int(self.nominal_steps, "nominal_steps", 300, MAX_STEPS)
+            magnitude = check(PUSH_MAGNITUDE, self.magnitude, "magnitude")
+        check(PUSHES, self.pushes)
+        check(PUSH_STEPS, self.push_steps)
+        check(SEED, self.seed)
+        check(NOMINAL_EPISODES, self.nominal_episodes)
+        check(NOMINAL_STEPS, self.nominal_steps)
         if self.threads is not None:
-            _check_int(self.threads, "--threads", 1, MAX_THREADS)
-        if self.section not in SECTION_KINDS:
-            raise ValueError(f"--section must be gait or time, got {self.section!r}")
-        _check_int(self.section_steps, "--section-steps", 1, MAX_STEPS)
+            check(THREADS, self.threads)
+        check(SECTION, self.section)
+        check(SECTION_STEPS, self.section_steps)
         room = (self.nominal_steps - NOMINAL_TRANSIENT) // 2  # 3 section states per episode
         if self.section == "time" and self.section_steps > room:
-            raise ValueError(f"--section-steps must be at most {room}, got {self.section_steps}")
+            raise ParamError(
+                f"{{section_steps}} must be at most {room} ({{nominal_steps}} "
+                f"{self.nominal_steps}), got {self.section_steps}",
+                ("section_steps", "nominal_steps"),
+            )
         if self.section == "time" and self.push_steps > self.section_steps:
-            raise ValueError(
-                f"--push-steps {self.push_steps} is longer than the section step "
-                f"(--section-steps {self.section_steps}); a push is released within its step"
+            raise ParamError(
+                f"{{push_steps}} ({self.push_steps}) must be at most {{section_steps}} "
+                f"({self.section_steps}): a push is released within its section step",
+                ("push_steps", "section_steps"),
             )
         return MeshOptions(**{**self.__dict__, "env": env, "magnitude": magnitude})
-
-
-def _check_int(value: Any, what: str, low: int, high: int) -> None:
-    check_count(value, what, low, high)
 
 
 def _check_mesh_settings(
     box_size: Any, max_cells: Any, samples_per_cell: Any, refine_rounds: Any = None
 ) -> float:
-    _check_int(max_cells, "--max-cells", 1, MAX_CELLS)
+    check(CELL_CAP, max_cells)
     if samples_per_cell is not None:
-        _check_int(samples_per_cell, "--samples-per-cell", 1, MAX_SAMPLES_PER_CELL)
+        check(SAMPLES_PER_CELL, samples_per_cell)
     if refine_rounds is not None:
-        _check_int(refine_rounds, "--refine-rounds", 0, MAX_REFINE_ROUNDS)
+        check(REFINE_ROUNDS, refine_rounds)
     return check_box_size(box_size)
 
 
@@ -248,8 +312,6 @@ def check_analysis_options(
     in the memory available; before any simulation. ``box_size`` None: the task's default.
     ``lowdim mesh-analysis``, :func:`analyze`, :func:`mesh_mfpt` and ``lowdim reproduce``'s
     mesh-analysis stage (checked before its first run) all use this."""
-    from lowdim._io import check_fits_in_memory
-
     options = options.validated()
     task = env_spec(options.env).task
     d = _check_mesh_settings(
@@ -258,10 +320,10 @@ def check_analysis_options(
         samples_per_cell,
         refine_rounds,
     )
-    _check_int(mc_episodes, "--mc-episodes", 0, MAX_MC_EPISODES)
-    _check_int(mc_max_steps, "--mc-max-steps", 1, MAX_MC_MAX_STEPS)
+    check(MC_EPISODES, mc_episodes)
+    check(MC_MAX_STEPS, mc_max_steps)
     if memory:
-        check_fits_in_memory(
+        check_memory(
             analysis_bytes(
                 options,
                 max_cells=max_cells,
@@ -271,28 +333,16 @@ def check_analysis_options(
             ),
             f"a mesh of up to {max_cells} cells under {options.pushes} pushes with "
             f"{mc_episodes} Monte Carlo episodes",
-            "lower max_cells, samples_per_cell, refine_rounds, pushes or mc_episodes "
-            "(--max-cells, --samples-per-cell, --refine-rounds, --pushes, --mc-episodes)",
+            "lower {max_cells}, {samples_per_cell}, {refine_rounds}, {pushes} or {mc_episodes}",
+            ("max_cells", "samples_per_cell", "refine_rounds", "pushes", "mc_episodes"),
         )
     return options, d
 
 
-def check_box_size(box_size: Any, what: str = "--box-size") -> float:
-    """A box size as a positive finite float, or a ``ValueError`` that says so."""
-    try:
-        d = float(box_size)
-    except (TypeError, ValueError):
-        raise ValueError(f"{what} must be a positive number, got {box_size!r}") from None
-    if not (math.isfinite(d) and d > 0):
-        raise ValueError(f"{what} must be a positive number (normalised units), got {box_size!r}")
-    from lowdim.limits import MIN_BOX_SIZE
-
-    if d < MIN_BOX_SIZE:
-        raise ValueError(
-            f"{what} must be at least {MIN_BOX_SIZE:g} (normalised units; the defaults are 1.4 "
-            f"to 2), got {box_size!r}"
-        )
-    return d
+def check_box_size(box_size: Any, what: str = "box_size") -> float:
+    """A box size (:data:`lowdim.analysis.mesh.BOX_SIZE`) as a float, or a
+    :class:`~lowdim.params.ParamError` naming ``what``."""
+    return check(BOX_SIZE, box_size, what)
 
 
 class PolicyMeshStudy:
@@ -359,7 +409,7 @@ class PolicyMeshStudy:
             self.map,
             self.nominal.states,
             self.nominal.features,
-            check_box_size(box_size),
+            box_size,  # grow_mesh checks it (lowdim.analysis.mesh.BOX_SIZE)
             max_cells=max_cells,
             samples_per_cell=self.defaults.samples_per_cell
             if samples_per_cell is None
@@ -564,7 +614,7 @@ def analyze(
         mc_max_steps=mc_max_steps,
         refine_rounds=refine_rounds,
     )
-    sizes = [check_box_size(x, "plot box size") for x in curve_box_sizes]
+    sizes = list(check_items(BOX_SIZE, list(curve_box_sizes), "curve_box_sizes", unique=False))
     say = on_stage or (lambda _: None)
     say("undisturbed run: section levels and seed states")
     study = PolicyMeshStudy(policy, options)

@@ -60,6 +60,7 @@ import numpy as np
 from lowdim._io import simulation_warnings_counted
 from lowdim.analysis.mesh import StepOutcome
 from lowdim.envs import BatchEnv, env_spec
+from lowdim.params import ParamError, escape
 from lowdim.policy import LinearPolicy
 
 
@@ -216,10 +217,14 @@ def nominal_run(
     times, which = np.nonzero(crossing)
     per_episode = np.bincount(which, minlength=kept.shape[1])
     if per_episode.min() < 3:
-        raise ValueError(
-            f"the undisturbed gait crosses the {task} section ({rule.description}) fewer than 3 "
-            f"times in {steps - transient} steps; it does not look periodic enough to mesh "
-            "(--section time meshes any policy every --section-steps control steps)"
+        raise ParamError(
+            escape(
+                f"the undisturbed gait crosses the {task} section ({rule.description}) fewer "
+                f"than 3 times in {steps - transient} steps; it does not look periodic enough "
+                "to mesh"
+            )
+            + "; use {section} time, which meshes any policy every {section_steps} control steps",
+            ("section", "section_steps"),
         )
     gaps = np.concatenate([np.diff(np.sort(times[which == e])) for e in range(kept.shape[1])])
     period = float(np.median(gaps))

@@ -22,6 +22,7 @@ from rich.table import Table
 from rich.text import Text
 
 from lowdim._text import terminal_safe
+from lowdim.params import ParamError
 
 app = typer.Typer(
     name="lowdim",
@@ -73,35 +74,33 @@ class UsageError(Exception):
 
 
 def timed_progress(label: str, enabled: bool) -> Any:
-    """A Rich progress display on stderr: ``label``, bar, done/total, elapsed, time left.
-    No refresh thread (``auto_refresh=False``): the caller refreshes it, so no thread holding
-    stderr's lock is ever inherited by a forked worker."""
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
+    """A Rich progress display on stderr (:func:`lowdim._progress.timed_progress`)."""
+    from lowdim._progress import timed_progress as on_console
 
-    return Progress(
-        TextColumn(label),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TextColumn("left"),
-        TimeRemainingColumn(),
-        console=stderr,
-        disable=not enabled,
-        auto_refresh=False,
-    )
+    return on_console(label, enabled, stderr)
 
 
-def fail(message: str, code: int = 2) -> NoReturn:
+def option_name(name: str) -> str:
+    """The option a command gives library argument ``name`` as: Typer names each option after
+    its parameter (``push_rate`` -> ``--push-rate``), and lowdim's commands name theirs after
+    the library arguments they pass on."""
+    return "--" + name.replace("_", "-")
+
+
+def fail(
+    message: str | Exception, code: int = 2, options: Mapping[str, str] | None = None
+) -> NoReturn:
     """Print ``lowdim: error: message`` on one line to stderr and exit with ``code``
     (2: bad input; 1: the work itself failed, e.g. training diverged). Control characters
-    from names in the message (a file name with ESC or a newline) are shown escaped."""
+    from names in the message (a file name with ESC or a newline) are shown escaped.
+
+    A library's :class:`~lowdim.params.ParamError` names its arguments (``push_rate``); here
+    each becomes the command's option for it (:func:`option_name`: ``--push-rate``; or as
+    ``options`` maps it), so a library function's check is the command's check, not repeated
+    in the command."""
+    if isinstance(message, ParamError):
+        given = options or {}
+        message = message.named(lambda name: given.get(name) or option_name(name))
     # whitespace first (a multi-line library message reads as one line), then the controls
     one_line = terminal_safe(" ".join(str(message).split()))
     typer.echo(f"lowdim: error: {one_line}", err=True)

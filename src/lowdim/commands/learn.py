@@ -25,7 +25,7 @@ def _env_name(env: str) -> str:
     try:
         return canonical_env_name(env)
     except ValueError as exc:
-        fail(str(exc))
+        fail(exc)
 
 
 PROFILE_HELP = (
@@ -40,7 +40,7 @@ def _profile(name: str):
     try:
         return Profile(name)
     except ValueError as exc:
-        fail(str(exc))
+        fail(exc)
 
 
 def _check_post(post: str) -> str:
@@ -49,7 +49,7 @@ def _check_post(post: str) -> str:
     try:
         return make_postprocessor(post).name
     except ValueError as exc:
-        fail(str(exc))
+        fail(exc)
 
 
 class _EpochProgress:
@@ -137,7 +137,7 @@ def train(
     try:
         check_writable_folder(out, "--out")
     except ValueError as exc:
-        fail(str(exc))
+        fail(exc)
     ars_given = {
         "step_size": step_size,
         "noise": noise,
@@ -187,7 +187,7 @@ def train(
         try:
             ars = ARSConfig(**ars_given).validate()
         except ValueError as exc:
-            fail(str(exc))
+            fail(exc)
         config = TrainConfig(
             env=_env_name(env),
             post=_check_post(post or "identity"),
@@ -199,26 +199,18 @@ def train(
         )
         if checkpoint_every is not None:
             config = replace(config, checkpoint_every=checkpoint_every)
-    if config.epochs < 0:
-        fail(f"--epochs must be >= 0, got {config.epochs}")
-    if config.checkpoint_every < 1:
-        fail(f"--checkpoint-every must be >= 1, got {config.checkpoint_every}")
-    if config.seed < 0:
-        fail(f"--seed must be >= 0 (numpy seeds are non-negative), got {config.seed}")
-    if threads is not None and threads < 1:
-        fail(f"--threads must be >= 1, got {threads}")
-    from lowdim.limits import MAX_EPOCHS, MAX_SEED, MAX_THREADS, check_count
+    from lowdim.limits import CHECKPOINT_EVERY, EPOCHS, SEED, THREADS
     from lowdim.run import check_epoch_fits_in_memory
 
-    try:  # the bounds, and one epoch's memory, before anything is built or written
-        check_count(config.epochs, "--epochs", 0, MAX_EPOCHS)
-        check_count(config.checkpoint_every, "--checkpoint-every", 1, MAX_EPOCHS)
-        check_count(config.seed, "--seed", 0, MAX_SEED)
+    try:  # the rules, and one epoch's memory, before anything is built or written
+        EPOCHS.check(config.epochs)
+        CHECKPOINT_EVERY.check(config.checkpoint_every)
+        SEED.check(config.seed)
         if threads is not None:
-            check_count(threads, "--threads", 1, MAX_THREADS)
+            THREADS.check(threads)
         check_epoch_fits_in_memory(config.env, config.ars, threads)
     except ValueError as exc:
-        fail(str(exc))
+        fail(exc)
     done = _check_start(config, folder, resume)
     if done > config.epochs:
         fail(
@@ -229,9 +221,9 @@ def train(
         with exit_on_signals("stopped"), _EpochProgress(config.epochs, done, progress) as bar:
             state = run_training(config, out, resume=resume, threads=threads, on_epoch=bar)
     except ValueError as exc:  # found only once the simulation exists (rare)
-        fail(str(exc))
+        fail(exc)
     except OSError as exc:  # lowdim._io.WriteError: disk full, permissions, ...
-        fail(str(exc))
+        fail(exc)
     except TrainingDiverged as exc:
         fail(str(exc), code=1)
     except TrainingInterrupted as exc:
@@ -291,7 +283,7 @@ def _load_for_eval(policy_path: Path, env: str | None):
         name = _env_name(env)
         return load_policy(path, env=name), name
     except ValueError as exc:
-        fail(str(exc))
+        fail(exc)
 
 
 @app.command()
@@ -330,10 +322,6 @@ def evaluate(
     chosen = _profile(profile)
     if push_hold is not None:
         chosen = replace(chosen, push_hold=push_hold)
-    if d0 is not None and not (math.isfinite(d0) and d0 > 0):
-        fail(f"--d0 must be a positive number, got {d0}")
-    if (push_magnitude is None) != (push_rate is None):
-        fail("--push-magnitude and --push-rate go together; give both or neither")
     options = dict(
         episodes=episodes,
         steps=steps,
@@ -349,12 +337,12 @@ def evaluate(
     try:
         check_evaluation_options(**options)
     except ValueError as exc:
-        fail(str(exc))
+        fail(exc)
     loaded, name = _load_for_eval(policy, env)
     try:
         check_evaluation_options(**options, n_obs=loaded.n_obs, env=chosen.env_id(name))
     except ValueError as exc:
-        fail(str(exc))
+        fail(exc)
     push = None
     if push_magnitude is not None and push_rate is not None:
         from lowdim.envs import Push
@@ -379,7 +367,7 @@ def evaluate(
                 set_dimensions=True,
             )
     except ValueError as exc:
-        fail(str(exc))
+        fail(exc)
     from lowdim.envs.batch_env import instability_note
 
     note = instability_note(
@@ -421,24 +409,20 @@ def bench_learn(
 
     # Everything is checked before the first epoch: a bad option must not cost the training.
     name = _env_name(env)
-    if epochs < 1 or seeds < 1 or timing_epochs < 1:
-        fail("--epochs, --seeds and --timing-epochs must be >= 1")
-    if threads is not None and threads < 1:
-        fail(f"--threads must be >= 1, got {threads}")
-    from lowdim.limits import MAX_EPOCHS, MAX_SEED, MAX_THREADS, check_count
+    from lowdim.limits import MAX_EPOCHS, MAX_SEED, THREADS, check_count
 
     try:
-        check_count(epochs, "--epochs", 1, MAX_EPOCHS)
-        check_count(seeds, "--seeds", 1, MAX_SEED)
-        check_count(timing_epochs, "--timing-epochs", 1, MAX_EPOCHS)
+        check_count(epochs, "epochs", 1, MAX_EPOCHS)
+        check_count(seeds, "seeds", 1, MAX_SEED)
+        check_count(timing_epochs, "timing_epochs", 1, MAX_EPOCHS)
         if threads is not None:
-            check_count(threads, "--threads", 1, MAX_THREADS)
+            THREADS.check(threads)
         ars = ARSConfig(directions=directions, top=top, rollout_steps=rollout_steps).validate()
         check_epoch_fits_in_memory(name, ars, threads)
         if save is not None:
             check_writable_folder(save, "--save")
     except ValueError as exc:
-        fail(str(exc))
+        fail(exc)
     try:  # the timing epochs after training run lower-mesh: its rollouts must be long enough
         posts = {
             p: prepare_postprocessor(make_postprocessor(p), ars) for p in ("identity", "lower-mesh")
@@ -467,7 +451,7 @@ def bench_learn(
             try:
                 state.policy.save(save / f"seed{seed}.npz")
             except OSError as exc:  # lowdim._io.WriteError: disk full, permissions, ...
-                fail(str(exc))
+                fail(exc)
         last = state.metrics[-1]["return_mean"]
         stderr.print(
             f"seed {seed}: final return {ret:.1f} (last epoch's mean {last:.1f}, "

@@ -132,7 +132,7 @@ def mesh_analysis(
             memory=False,  # the policy names the env: its memory is checked once it is read
         )
     except ValueError as exc:
-        fail(str(exc))
+        fail(exc)
     if plot is not None:
         if plot.suffix.lower() not in PLOT_SUFFIXES:
             fail(f"--plot {str(plot)!r}: name a {', '.join(PLOT_SUFFIXES)} file")
@@ -146,7 +146,7 @@ def mesh_analysis(
             **counts,
         )
     except ValueError as exc:
-        fail(str(exc))
+        fail(exc)
     task = env_spec(name).task
     d = ENV_DEFAULTS[task].box_size if box_size is None else box_size
     sizes = _plot_sizes(plot_sizes, d) if plot is not None else []
@@ -177,7 +177,7 @@ def mesh_analysis(
                 on_sweep=sweep,
             )
     except ValueError as exc:  # a policy that falls undisturbed, a gait with no section
-        fail(str(exc), code=1)
+        fail(exc, code=1)
     summary = result.summary()
     if plot is not None:
         from lowdim.analysis.figure import plot_mfpt_curve
@@ -185,7 +185,7 @@ def mesh_analysis(
         try:
             plot_mfpt_curve(result, plot)
         except OSError as exc:
-            fail(str(exc))
+            fail(exc)
         summary["plot"] = str(plot)
     if not result.mesh.complete:
         stderr.print(

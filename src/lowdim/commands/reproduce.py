@@ -23,7 +23,10 @@ def _config(preset: str | None, config: Path | None, env: str | None = None):
     if preset is not None and config is not None:
         fail("give --preset or --config, not both")
     try:
-        experiment = load_config(config) if config is not None else load_preset(preset or "smoke")
+        if config is not None:
+            experiment = load_config(config, where=f"--config {str(config)!r}")
+        else:
+            experiment = load_preset(preset or "smoke")
         return experiment if env is None else only_env(experiment, env)
     except ConfigError as exc:
         fail(str(exc))
@@ -119,20 +122,16 @@ def reproduce(
     if backend == "ray":
         if jobs is not None or threads is not None:
             fail("--jobs and --threads are --backend local options; use --cpus-per-run")
-        from lowdim.experiment.ray_backend import RayUnavailable, require_ray
+        from lowdim.experiment.ray_cluster import RayUnavailable, require_ray
 
         try:
             require_ray()
         except RayUnavailable as exc:
             fail(str(exc))
     from lowdim.experiment import store
-    from lowdim.experiment.local import StageFailed, check_ready, run_local
+    from lowdim.experiment.local import run_local
+    from lowdim.experiment.scheduler import StageFailed
 
-    try:
-        check_ready(experiment)
-        _check_out(out, experiment)
-    except ValueError as exc:
-        fail(str(exc))
     note = f"stopped; what finished is kept in {out}: run the same command again to continue"
     try:
         with exit_on_signals(note):
@@ -140,10 +139,17 @@ def reproduce(
                 from lowdim.experiment.ray_backend import run_ray
 
                 summary = run_ray(
-                    experiment, out, address=address, cpus=cpus_per_run, progress=progress
+                    experiment,
+                    out,
+                    address=address,
+                    cpus=cpus_per_run,
+                    progress=progress,
+                    console=stderr,
                 )
             else:
-                summary = run_local(experiment, out, jobs=jobs, threads=threads, progress=progress)
+                summary = run_local(
+                    experiment, out, jobs=jobs, threads=threads, progress=progress, console=stderr
+                )
     except StageFailed as exc:
         fail(f"{exc}; what finished is kept in {out}", code=1)
     except (ValueError, OSError) as exc:  # another reproduce holds the store, disk full, ...
@@ -177,22 +183,3 @@ def reproduce(
     if not as_json:
         stderr.print(plain_text(f"results in {out / store.RESULTS_NAME}"))
     emit(result, as_json, title="lowdim reproduce")
-
-
-def _check_out(out: Path, experiment) -> None:
-    """Refuse, before writing anything, an ``--out`` that is not (or cannot become) this
-    config's store: a file, a folder holding what lowdim did not write, another config."""
-    from lowdim.experiment import store
-
-    if out.is_symlink() or (out.exists() and not out.is_dir()):
-        raise ValueError(f"--out {str(out)!r} is not a folder; pass a new or empty folder")
-    if out.is_dir() and any(out.iterdir()):
-        marker = store.read_marker(out)
-        if marker is None:
-            raise ValueError(
-                f"--out {str(out)!r} is not empty and is not a lowdim reproduce store (no valid "
-                f"{store.MARKER_NAME}); reproduce writes only into a new or empty folder or one "
-                "it made: pick another --out"
-            )
-        if marker.get("config") != experiment.to_dict():
-            store.check_config_change(out, marker.get("config") or {}, experiment.to_dict())

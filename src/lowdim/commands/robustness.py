@@ -8,7 +8,6 @@ The work lives in :mod:`lowdim.robustness`; this module parses, validates and pr
 
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 from typing import Any
@@ -106,29 +105,28 @@ def robustness(
     from lowdim.evaluate import check_evaluation_options
     from lowdim.robustness import (
         DISTURBANCES,
+        LEVEL,
         check_calibration_options,
         check_can_fail,
         check_disturbance,
     )
 
     # Everything is checked before the first simulation: a typo must not cost a calibration.
+    # The checks are the library's (lowdim.params rules); fail() names their options.
     try:
         chosen = [check_disturbance(disturbance)] if disturbance else list(DISTURBANCES)
         check_calibration_options(
             target=target, tolerance=tolerance, max_probes=max_probes, push_rate=push_rate
         )
+        if level is not None:
+            LEVEL.check(level)
     except ValueError as exc:
-        fail(str(exc))
-    if level is not None:
-        if disturbance is None:
-            fail(
-                "--level needs --disturbance: a level is an action noise std, an observation "
-                "noise std or a push magnitude"
-            )
-        if not (math.isfinite(level) and level >= 0):
-            fail(f"--level must be a finite number >= 0, got {level}")
-    if seed < 0:
-        fail(f"--seed must be >= 0 (numpy seeds are non-negative), got {seed}")
+        fail(exc)
+    if level is not None and disturbance is None:
+        fail(
+            "--level needs --disturbance: a level is an action noise std, an observation "
+            "noise std or a push magnitude"
+        )
     if not baseline:
         fail("no --baseline policies; give at least one (e.g. --baseline A.npz B.npz)")
     name = _env_name(env)
@@ -143,7 +141,7 @@ def robustness(
             threads=threads,
         )
     except ValueError as exc:
-        fail(str(exc))
+        fail(exc)
     base = _load_group(list(baseline), name, "--baseline")
     cand = _load_group(list(candidate or []), name, "--candidate")
     try:
@@ -156,7 +154,7 @@ def robustness(
             env=chosen_profile.env_id(name),
         )
     except ValueError as exc:
-        fail(str(exc))
+        fail(exc)
 
     options = dict(
         profile=chosen_profile,
@@ -174,7 +172,7 @@ def robustness(
                     dist, name, base, cand, level, target, tolerance, max_probes, options, progress
                 )
     except ValueError as exc:  # found only once simulating (a disturbance that blows it up)
-        fail(str(exc), code=1)
+        fail(exc, code=1)
 
     out: dict[str, Any] = {
         "env": name,

@@ -11,14 +11,34 @@ Randomness comes from the caller's generator in a fixed order per control step: 
 noise ``(nsim, obs_dim)``, action noise ``(nsim, act_dim)``, then for pushes ``nsim`` uniforms
 (push or not) and ``nsim`` uniforms (angle). Every simulation draws, active or not, so results
 do not depend on which simulations have terminated, nor on the thread count.
+
+The rules of the disturbances' parameters (:mod:`lowdim.params`) are declared here, and every
+layer checks with them: :func:`lowdim.evaluate.check_evaluation_options`, the calibration of
+:mod:`lowdim.robustness`, the commands and the ``[robustness]`` table of a reproduce config. A
+push rate is a probability per step in ``(0, 1]``: a rate of 0 would push nothing, so "no
+pushes" is no :class:`Push` at all (``push=None``; ``lowdim evaluate`` without
+``--push-magnitude``/``--push-rate``), never a rate of 0.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from lowdim.params import Rule, check
+
+PUSH_RATE = Rule(
+    "push_rate",
+    float,
+    low=0.0,
+    high=1.0,
+    low_open=True,
+    meaning="pushes: probability of a push at each control step (the level is the magnitude)",
+    hint="a probability per step (for no pushes, leave the push disturbance out, not rate 0)",
+)
+PUSH_MAGNITUDE = Rule("push_magnitude", float, low=0.0, meaning="push force on the torso (N)")
+NOISE_STD = Rule("noise_std", float, low=0.0, meaning="std of zero-mean Gaussian noise (0: none)")
 
 
 @dataclass(frozen=True)
@@ -30,10 +50,8 @@ class Push:
     hold: bool = False
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.magnitude) and self.magnitude >= 0):
-            raise ValueError(f"push magnitude must be finite and >= 0, got {self.magnitude}")
-        if not (0.0 <= self.rate <= 1.0):
-            raise ValueError(f"push rate is a probability per step, in [0, 1]; got {self.rate}")
+        check(PUSH_MAGNITUDE, self.magnitude, "magnitude")
+        check(PUSH_RATE, self.rate, "rate")
 
 
 class Pusher:

@@ -4,7 +4,16 @@ A config is read with the standard library's :mod:`tomllib` and checked complete
 work starts: every unknown key, wrong type, out-of-range number and missing dependency is a
 :class:`ConfigError` that names the key (``train.scratch_epochs must be an integer >= 0, got
 -1``), so a bad config writes nothing. Every key has a default (the paper's protocol at the
-paper's size), so a config names only what it changes. The schema::
+paper's size), so a config names only what it changes.
+
+The schema is the dataclasses below: each field is a key, with its default and the
+:class:`~lowdim.params.Rule` that checks it (:func:`setting`), the rule of the library code that
+uses the value (``robustness.push_rate`` is :data:`lowdim.envs.disturbances.PUSH_RATE`,
+``evaluation.episodes`` :data:`lowdim.evaluate.EPISODES`, ``[ars]`` the fields of
+:class:`lowdim.ars.ARSConfig`, ...), so the TOML loader, the commands and the Python API refuse
+the same values with the same message, each naming the value as its user gave it. The listing
+here and the paper preset (``presets/paper.toml``) are tested against the dataclasses
+(tests/test_params.py)::
 
     envs = ["HalfCheetah", "Hopper", "Walker2d"]   # any of these (a -v5/-v4 suffix is accepted)
     posts = ["identity", "madogram", "variogram", "lower-mesh", "upper-mesh"]
@@ -77,7 +86,7 @@ so with it use ``profile.failure = "final-x"`` (the authors' rule, which Table 4
 
 Dependencies checked here, per env on the posts it runs (``env_posts`` or ``posts``): a mesh
 post needs its init post (Hopper's mesh runs need ``madogram``), the robustness stage needs each
-env's baseline post, and mesh posts need ``ars.rollout_steps >= ars.transient + 2``.
+env's baseline post, and mesh posts need ``ars.rollout_steps >= ars.transient + 3``.
 """
 
 from __future__ import annotations
@@ -85,31 +94,18 @@ from __future__ import annotations
 import math
 import re
 import tomllib
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import Field, asdict, dataclass, field, fields, replace
 from importlib.resources import files
 from pathlib import Path
 from typing import Any
 
 from lowdim.ars import ARSConfig
-from lowdim.limits import (
-    MAX_ARS_NOISE,
-    MAX_CELLS,
-    MAX_CONFIG_KEY_PARTS,
-    MAX_DIRECTIONS,
-    MAX_EPISODES,
-    MAX_EPOCHS,
-    MAX_MC_EPISODES,
-    MAX_MC_MAX_STEPS,
-    MAX_PROBES,
-    MAX_PUSHES,
-    MAX_REFINE_ROUNDS,
-    MAX_ROLLOUT_STEPS,
-    MAX_SAMPLES_PER_CELL,
-    MAX_SEED,
-    MAX_STEPS,
-    short_int,
-)
+from lowdim.envs.disturbances import PUSH_MAGNITUDE, PUSH_RATE
+from lowdim.evaluate import EPISODES, RETURN_STEPS, STEPS, TRANSIENT
+from lowdim.limits import CHECKPOINT_EVERY, EPOCHS, MAX_CONFIG_KEY_PARTS, SEED
+from lowdim.params import ParamError, Rule, check_field, ruled
 from lowdim.profile import MESH_INIT_POST, Profile
+from lowdim.robustness import DISTURBANCE, DISTURBANCES, PROBES, TARGET, TOLERANCE
 
 PRESET_NAMES: tuple[str, ...] = ("smoke", "demo", "study", "paper")
 ALL_POSTS: tuple[str, ...] = (
@@ -125,9 +121,37 @@ CONTINUED_POSTS: tuple[str, ...] = ("lower-mesh", "upper-mesh", "correlation", "
 """Posts trained for ``train.mesh_epochs`` from the seed's baseline policy (the paper's Table 1
 footnote for the mesh posts; correlation and mle, beyond the paper, the same way), measured on
 the states after ``ars.transient``."""
-ROBUSTNESS_DISTURBANCES: tuple[str, ...] = ("action", "obs", "push")
+ROBUSTNESS_DISTURBANCES: tuple[str, ...] = DISTURBANCES
 CONFIG_MAX_BYTES = 1 << 20
 """A config file larger than this is not a config (ours are well under 5 kB)."""
+
+# The rules of the keys only the protocol has (lowdim.params); every other key's rule is the
+# one its library code checks with, imported from where it lives (see the dataclasses below).
+ENV = Rule(
+    "env",
+    str,
+    meaning="a registered task: HalfCheetah, Hopper or Walker2d (a -v5/-v4 suffix is accepted)",
+)
+POST = Rule("post", str, choices=ALL_POSTS, meaning="a post-processor")
+SHIPPED_IDENTITY = Rule(
+    "shipped_identity",
+    bool,
+    meaning="identity runs (and each env's baseline post) use the package's shipped policy",
+)
+TABLE2 = Rule("table2", bool, meaning="also evaluate under the paper's Table 2 noise")
+PAPER_LEVELS = Rule("paper_levels", bool, meaning="also measure at the paper's Table 4 levels")
+ENABLED = Rule("enabled", bool, meaning="run the mesh-analysis stage (beyond the paper)")
+MONTE_CARLO = Rule("monte_carlo", bool, meaning="also the Monte Carlo MFPT of each policy")
+_METASTABILITY = "lowdim.analysis.metastability"  # imports scipy: its rules are read on use
+_MESH = "lowdim.analysis.mesh"
+
+
+def setting(default: Any, rule: Rule | str, *, many: bool = False, min_items: int = 0) -> Any:
+    """A config key: its default and the rule that checks it (:func:`lowdim.params.ruled`;
+    ``many``: a TOML list of such values, at least ``min_items``, each once)."""
+    if isinstance(default, tuple | list):
+        return field(default=tuple(default), metadata=ruled(rule, many=many, min_items=min_items))
+    return field(default=default, metadata=ruled(rule, many=many, min_items=min_items))
 
 
 DEFAULT_PROFILE: dict[str, Any] = {"name": "paper", "failure": "final-x"}
@@ -136,57 +160,68 @@ authors' final-x; termination cannot fail HalfCheetah), as in the paper preset."
 
 
 class ConfigError(ValueError):
-    """A config that cannot run; the message names the key and says what to do."""
+    """A config that cannot run; the message names the key and says what to do. ``rule``: the
+    :class:`~lowdim.params.Rule` the key's value broke, when it was one key's rule."""
+
+    rule: Rule | None = None
+
+    @classmethod
+    def of(cls, message: str, rule: Rule | None) -> ConfigError:
+        error = cls(message)
+        error.rule = rule
+        return error
 
 
 @dataclass(frozen=True)
 class TrainSettings:
-    scratch_epochs: int = 750
-    mesh_epochs: int = 250
-    shipped_identity: bool = False
-    checkpoint_every: int = 10
+    scratch_epochs: int = setting(750, EPOCHS)
+    mesh_epochs: int = setting(250, EPOCHS)
+    shipped_identity: bool = setting(False, SHIPPED_IDENTITY)
+    checkpoint_every: int = setting(10, CHECKPOINT_EVERY)
 
 
 @dataclass(frozen=True)
 class EvaluationSettings:
-    episodes: int = 5
-    steps: int = 10_000
-    return_steps: int = 1000
-    transient: int = 200
-    seed: int = 0
-    table2: bool = True
+    episodes: int = setting(5, EPISODES)
+    steps: int = setting(10_000, STEPS)
+    return_steps: int = setting(1000, RETURN_STEPS)
+    transient: int = setting(200, TRANSIENT)
+    seed: int = setting(0, SEED)
+    table2: bool = setting(True, TABLE2)
 
 
 @dataclass(frozen=True)
 class RobustnessSettings:
-    disturbances: tuple[str, ...] = ROBUSTNESS_DISTURBANCES
-    target: float = 0.2
-    tolerance: float = 0.05
-    episodes: int = 10
-    steps: int = 10_000
-    push_rate: float = 0.2
-    seed: int = 0
-    paper_levels: bool = True
-    max_probes: int = 12
+    disturbances: tuple[str, ...] = setting(DISTURBANCES, DISTURBANCE, many=True)
+    target: float = setting(0.2, TARGET)
+    tolerance: float = setting(0.05, TOLERANCE)
+    episodes: int = setting(10, EPISODES)
+    steps: int = setting(10_000, STEPS)
+    push_rate: float = setting(0.2, PUSH_RATE)
+    seed: int = setting(0, SEED)
+    paper_levels: bool = setting(True, PAPER_LEVELS)
+    max_probes: int = setting(12, PROBES)
 
 
 @dataclass(frozen=True)
 class MeshAnalysisSettings:
     """The optional mesh-analysis stage (module docstring; :mod:`lowdim.analysis`)."""
 
-    enabled: bool = False
-    box_sizes: tuple[float, ...] = (4.0,)  # lowdim mesh-analysis's default (every task)
-    pushes: int = 8
-    magnitude: float | None = None  # None: the task's default (lowdim.analysis.ENV_DEFAULTS)
-    max_cells: int = 5_000
-    samples_per_cell: int | None = None  # None: the task's default, as magnitude
-    refine_rounds: int | None = None  # None: the task's default, as magnitude
-    section: str = "gait"
-    section_steps: int = 20
-    monte_carlo: bool = True
-    mc_episodes: int = 200
-    mc_max_steps: int = 2000
-    seed: int = 0
+    enabled: bool = setting(False, ENABLED)
+    # lowdim mesh-analysis's default (every task)
+    box_sizes: tuple[float, ...] = setting((4.0,), f"{_MESH}:BOX_SIZE", many=True, min_items=1)
+    pushes: int = setting(8, f"{_METASTABILITY}:PUSHES")
+    # None: the task's default (lowdim.analysis.ENV_DEFAULTS); the rule MeshOptions checks with
+    magnitude: float | None = setting(None, PUSH_MAGNITUDE)
+    max_cells: int = setting(5_000, f"{_MESH}:CELL_CAP")
+    samples_per_cell: int | None = setting(None, f"{_MESH}:SAMPLES_PER_CELL")  # None: as magnitude
+    refine_rounds: int | None = setting(None, f"{_MESH}:REFINE_ROUNDS")  # None: as magnitude
+    section: str = setting("gait", f"{_METASTABILITY}:SECTION")
+    section_steps: int = setting(20, f"{_METASTABILITY}:SECTION_STEPS")
+    monte_carlo: bool = setting(True, MONTE_CARLO)
+    mc_episodes: int = setting(200, f"{_METASTABILITY}:MC_EPISODES")
+    mc_max_steps: int = setting(2000, f"{_METASTABILITY}:MC_MAX_STEPS")
+    seed: int = setting(0, SEED)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data; ``magnitude``, ``samples_per_cell`` and ``refine_rounds`` are left out
@@ -207,9 +242,11 @@ class ExperimentConfig:
     """One experiment (see the module docstring); build it with :func:`load_config`,
     :func:`parse_config` or :meth:`from_dict`, never by hand without :meth:`validate`."""
 
-    envs: tuple[str, ...] = ("HalfCheetah", "Hopper", "Walker2d")
-    posts: tuple[str, ...] = ALL_POSTS
-    seeds: tuple[int, ...] = tuple(range(10))
+    envs: tuple[str, ...] = setting(
+        ("HalfCheetah", "Hopper", "Walker2d"), ENV, many=True, min_items=1
+    )
+    posts: tuple[str, ...] = setting(ALL_POSTS, POST, many=True, min_items=1)
+    seeds: tuple[int, ...] = setting(tuple(range(10)), SEED, many=True, min_items=1)
     profile: Profile = field(default_factory=lambda: Profile(**DEFAULT_PROFILE))
     ars: ARSConfig = field(default_factory=ARSConfig)
     train: TrainSettings = field(default_factory=TrainSettings)
@@ -308,85 +345,43 @@ def _check_keys(table: Any, allowed: set[str], where: str) -> dict[str, Any]:
     return table
 
 
-def _int(value: Any, key: str, low: int, high: int | None = None) -> int:
-    """An integer ``>= low`` and, given ``high`` (a bound of :mod:`lowdim.limits`), at most it."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        raise ConfigError(f"{key} must be an integer >= {low}, got {value!r}")
-    if high is not None and value > high:
-        raise ConfigError(f"{key} must be at most {high}, got {short_int(value)}")
-    return value
+def _checked(f: Field, value: Any, key: str) -> Any:
+    """``value`` of config key ``key`` by field ``f``'s rule, refused naming the key."""
+    try:
+        return check_field(f, value, key)
+    except ParamError as exc:
+        raise ConfigError.of(str(exc), exc.rule) from None
 
 
-def _count(low: int, high: int) -> Any:
-    """The check of a count key: an integer from ``low`` to ``high``."""
-    return lambda v, k: _int(v, k, low, high)
+def _field(cls: type, name: str) -> Field:
+    return next(f for f in fields(cls) if f.name == name)
 
 
-def _float(value: Any, key: str, low: float, high: float = math.inf, *, open_low=False) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ConfigError(f"{key} must be a number, got {value!r}")
-    value = float(value)
-    ok = math.isfinite(value) and (value > low if open_low else value >= low) and value <= high
-    if not ok:
-        bound = f"> {low}" if open_low else f">= {low}"
-        upper = f" and <= {high}" if high < math.inf else ""
-        raise ConfigError(f"{key} must be a finite number {bound}{upper}, got {value!r}")
-    return value
-
-
-def _bool(value: Any, key: str) -> bool:
-    if not isinstance(value, bool):
-        raise ConfigError(f"{key} must be true or false, got {value!r}")
-    return value
-
-
-def _list(value: Any, key: str) -> list[Any]:
-    if not isinstance(value, list):
-        raise ConfigError(f"{key} must be a list, got {value!r}")
-    return value
-
-
-def _unique(items: list[Any], key: str) -> None:
-    seen = set()
-    for item in items:
-        if item in seen:
-            raise ConfigError(f"{key} lists {item!r} twice")
-        seen.add(item)
+def _parse_section(cls: type, value: Any, where: str) -> Any:
+    """Table ``[where]`` as a ``cls``: each key it gives checked by its field's rule."""
+    table = _check_keys(value, {f.name for f in fields(cls)}, where)
+    by_name = {f.name: f for f in fields(cls)}
+    return cls(**{key: _checked(by_name[key], raw, f"{where}.{key}") for key, raw in table.items()})
 
 
 def _parse_envs(value: Any) -> tuple[str, ...]:
     from lowdim.envs import ENV_NAMES, canonical_env_name
 
     envs = []
-    for item in _list(value, "envs"):
-        if not isinstance(item, str):
-            raise ConfigError(f"envs must list environment names, got {item!r}")
+    for i, item in enumerate(_checked(_field(ExperimentConfig, "envs"), value, "envs")):
         try:
-            name = canonical_env_name(item)
+            envs.append(canonical_env_name(item))
         except ValueError:
             raise ConfigError(
-                f"envs: unknown environment {item!r}; choose from {', '.join(ENV_NAMES)}"
+                f"envs[{i}]: unknown environment {item[:40]!r}; choose from {', '.join(ENV_NAMES)}"
             ) from None
-        envs.append(name)
-    if not envs:
-        raise ConfigError("envs is empty; name at least one environment")
-    _unique(envs, "envs")
+    if len(set(envs)) < len(envs):
+        raise ConfigError(f"envs names {next(e for e in envs if envs.count(e) > 1)} twice")
     return tuple(envs)
 
 
 def _parse_posts(value: Any, key: str = "posts") -> tuple[str, ...]:
-    posts = []
-    for item in _list(value, key):
-        if item not in ALL_POSTS:
-            raise ConfigError(
-                f"{key}: unknown post-processor {str(item)[:40]!r}; choose from "
-                f"{', '.join(ALL_POSTS)}"
-            )
-        posts.append(item)
-    if not posts:
-        raise ConfigError(f"{key} is empty; name at least one post-processor")
-    _unique(posts, key)
-    return tuple(posts)
+    return _checked(_field(ExperimentConfig, "posts"), value, key)
 
 
 def _parse_env_posts(value: Any, envs: tuple[str, ...]) -> tuple[tuple[str, tuple[str, ...]], ...]:
@@ -411,15 +406,6 @@ def _parse_env_posts(value: Any, envs: tuple[str, ...]) -> tuple[tuple[str, tupl
     return tuple(sorted(pairs, key=lambda pair: envs.index(pair[0])))
 
 
-def _parse_seeds(value: Any) -> tuple[int, ...]:
-    # < 2**31: results.csv and the report keep seeds as int32 (lowdim.limits.MAX_SEED)
-    seeds = [_int(s, "seeds (each)", 0, MAX_SEED) for s in _list(value, "seeds")]
-    if not seeds:
-        raise ConfigError("seeds is empty; give at least one seed")
-    _unique(seeds, "seeds")
-    return tuple(seeds)
-
-
 def _parse_profile(value: Any) -> Profile:
     switches = {f.name for f in fields(Profile)}
     if isinstance(value, str):
@@ -436,86 +422,14 @@ def _parse_profile(value: Any) -> Profile:
 
 
 def _parse_ars(value: Any, profile: Profile) -> ARSConfig:
-    names = {f.name for f in fields(ARSConfig)}
-    table = dict(_check_keys(value, names, "ars"))
-    for name, high in (("step_size", math.inf), ("noise", MAX_ARS_NOISE)):
-        if name in table:
-            table[name] = _float(table[name], f"ars.{name}", 0.0, high, open_low=True)
-    for name, high in (
-        ("directions", MAX_DIRECTIONS),
-        ("top", MAX_DIRECTIONS),
-        ("rollout_steps", MAX_ROLLOUT_STEPS),
-    ):
-        if name in table:
-            table[name] = _int(table[name], f"ars.{name}", 1, high)
-    if "transient" in table:
-        table["transient"] = _int(table["transient"], "ars.transient", 0, MAX_ROLLOUT_STEPS)
-    if "bias" in table:
-        _bool(table["bias"], "ars.bias")
+    """``[ars]`` as an :class:`~lowdim.ars.ARSConfig`, checked by its own
+    :meth:`~lowdim.ars.ARSConfig.validate` (its fields' rules), the keys named ``ars.KEY``."""
+    table = dict(_check_keys(value, {f.name for f in fields(ARSConfig)}, "ars"))
     table.setdefault("directions", profile.directions)
-    top = table.get("top", ARSConfig.top)
-    if top > table["directions"]:
-        raise ConfigError(f"ars.top ({top}) must be at most ars.directions ({table['directions']})")
     try:
         return ARSConfig(**table).validate()
-    except ValueError as exc:
-        raise ConfigError(f"ars: {exc}") from None
-
-
-def _parse_section(cls: type, value: Any, where: str, checks: dict[str, Any]) -> Any:
-    table = _check_keys(value, {f.name for f in fields(cls)}, where)
-    parsed = {}
-    for key, raw in table.items():
-        parsed[key] = checks[key](raw, f"{where}.{key}")
-    return cls(**parsed)
-
-
-def _parse_disturbances(value: Any, key: str) -> tuple[str, ...]:
-    items = _list(value, key)
-    for item in items:
-        if item not in ROBUSTNESS_DISTURBANCES:
-            raise ConfigError(
-                f"{key}: unknown disturbance {item!r}; choose from "
-                f"{', '.join(ROBUSTNESS_DISTURBANCES)} (or [] to skip the stage)"
-            )
-    _unique(items, key)
-    return tuple(items)
-
-
-def _parse_section_kind(value: Any, key: str) -> str:
-    if value not in ("gait", "time"):
-        raise ConfigError(f'{key} must be "gait" or "time", got {str(value)[:40]!r}')
-    return value
-
-
-def _parse_samples_per_cell(value: Any, key: str) -> int:
-    return _int(value, key, 1, MAX_SAMPLES_PER_CELL)
-
-
-def _parse_refine_rounds(value: Any, key: str) -> int:
-    return _int(value, key, 0, MAX_REFINE_ROUNDS)
-
-
-MAX_SECTION_STEPS = 400
-"""The longest time-section step: 3 section states in each undisturbed episode's 800 steps
-after the transient (``lowdim.analysis.MeshOptions`` checks the same)."""
-
-
-def _parse_section_steps(value: Any, key: str) -> int:
-    steps = _int(value, key, 1)
-    if steps > MAX_SECTION_STEPS:
-        raise ConfigError(f"{key} must be at most {MAX_SECTION_STEPS}, got {steps}")
-    return steps
-
-
-def _parse_box_sizes(value: Any, key: str) -> tuple[float, ...]:
-    from lowdim.limits import MIN_BOX_SIZE
-
-    sizes = [_float(v, f"{key} (each)", MIN_BOX_SIZE) for v in _list(value, key)]
-    if not sizes:
-        raise ConfigError(f"{key} is empty; give at least one box size (e.g. [1.4])")
-    _unique(sizes, key)
-    return tuple(sizes)
+    except ParamError as exc:
+        raise ConfigError.of(str(exc.named(lambda name: f"ars.{name}")), exc.rule) from None
 
 
 def _parse(data: Any) -> ExperimentConfig:
@@ -523,73 +437,22 @@ def _parse(data: Any) -> ExperimentConfig:
     data = _check_keys(data, top, "")
     defaults = ExperimentConfig()
     profile = _parse_profile(data.get("profile", DEFAULT_PROFILE))
-    train = _parse_section(
-        TrainSettings,
-        data.get("train", {}),
-        "train",
-        {
-            "scratch_epochs": _count(0, MAX_EPOCHS),
-            "mesh_epochs": _count(0, MAX_EPOCHS),
-            "shipped_identity": _bool,
-            "checkpoint_every": _count(1, MAX_EPOCHS),
-        },
-    )
-    evaluation = _parse_section(
-        EvaluationSettings,
-        data.get("evaluation", {}),
-        "evaluation",
-        {
-            "episodes": _count(1, MAX_EPISODES),
-            "steps": _count(1, MAX_STEPS),
-            "return_steps": _count(1, MAX_STEPS),
-            "transient": _count(0, MAX_STEPS),
-            "seed": _count(0, MAX_SEED),
-            "table2": _bool,
-        },
-    )
-    robustness = _parse_section(
-        RobustnessSettings,
-        data.get("robustness", {}),
-        "robustness",
-        {
-            "disturbances": _parse_disturbances,
-            "target": lambda v, k: _float(v, k, 0.0, 0.999, open_low=True),
-            "tolerance": lambda v, k: _float(v, k, 0.0, 1.0, open_low=True),
-            "episodes": _count(1, MAX_EPISODES),
-            "steps": _count(1, MAX_STEPS),
-            "push_rate": lambda v, k: _float(v, k, 0.0, 1.0, open_low=True),
-            "seed": _count(0, MAX_SEED),
-            "paper_levels": _bool,
-            "max_probes": _count(1, MAX_PROBES),
-        },
-    )
+    train = _parse_section(TrainSettings, data.get("train", {}), "train")
+    evaluation = _parse_section(EvaluationSettings, data.get("evaluation", {}), "evaluation")
+    robustness = _parse_section(RobustnessSettings, data.get("robustness", {}), "robustness")
     mesh_analysis = _parse_section(
-        MeshAnalysisSettings,
-        data.get("mesh_analysis", {}),
-        "mesh_analysis",
-        {
-            "enabled": _bool,
-            "box_sizes": _parse_box_sizes,
-            "pushes": _count(1, MAX_PUSHES),
-            "magnitude": lambda v, k: _float(v, k, 0.0),
-            "max_cells": _count(1, MAX_CELLS),
-            "samples_per_cell": _parse_samples_per_cell,
-            "refine_rounds": _parse_refine_rounds,
-            "section": _parse_section_kind,
-            "section_steps": _parse_section_steps,
-            "monte_carlo": _bool,
-            "mc_episodes": _count(1, MAX_MC_EPISODES),
-            "mc_max_steps": _count(1, MAX_MC_MAX_STEPS),
-            "seed": _count(0, MAX_SEED),
-        },
+        MeshAnalysisSettings, data.get("mesh_analysis", {}), "mesh_analysis"
     )
     if mesh_analysis.section != "time":  # section_steps means nothing on a gait section
         mesh_analysis = replace(mesh_analysis, section_steps=MeshAnalysisSettings.section_steps)
     envs = _parse_envs(data["envs"]) if "envs" in data else defaults.envs
+    seeds = defaults.seeds
+    if "seeds" in data:
+        seeds = _checked(_field(ExperimentConfig, "seeds"), data["seeds"], "seeds")
     config = ExperimentConfig(
         envs=envs,
         posts=_parse_posts(data["posts"]) if "posts" in data else defaults.posts,
-        seeds=_parse_seeds(data["seeds"]) if "seeds" in data else defaults.seeds,
+        seeds=seeds,
         profile=profile,
         ars=_parse_ars(data.get("ars", {}), profile),
         train=train,
@@ -635,12 +498,10 @@ def validate(config: ExperimentConfig) -> ExperimentConfig:
         )
     rb = config.robustness
     if rb.disturbances:
-        try:
-            from lowdim.robustness import can_fail
-        except ImportError:  # reported by the back end's check_ready, before any work
-            can_fail = None
+        from lowdim.robustness import can_fail
+
         for env in config.envs:
-            if can_fail is not None and not can_fail(env, config.profile):
+            if not can_fail(env, config.profile):
                 raise ConfigError(
                     f"robustness.disturbances: {env} never terminates, so under the failure "
                     f"rule {config.profile.failure!r} it cannot fail; set profile.failure = "
@@ -656,13 +517,17 @@ def validate(config: ExperimentConfig) -> ExperimentConfig:
                     f"policies, but {key} does not list {base!r}; add it or set "
                     "robustness.disturbances = []"
                 )
-    if config.mesh_analysis.enabled and not any(
-        mesh_analysis_posts(config, env) for env in config.envs
-    ):
+    ma = config.mesh_analysis
+    if ma.enabled and not any(mesh_analysis_posts(config, env) for env in config.envs):
         raise ConfigError(
             "mesh_analysis.enabled: the stage compares each env's baseline post (identity; "
             "Hopper: madogram) with lower-mesh, but posts lists neither; add one or set "
             "mesh_analysis.enabled = false"
+        )
+    if ma.monte_carlo and ma.mc_episodes == 0:
+        raise ConfigError(
+            "mesh_analysis.mc_episodes = 0 runs no Monte Carlo; set mesh_analysis.monte_carlo "
+            "= false for none, or give at least 1 episode"
         )
     return config
 
@@ -685,7 +550,7 @@ def only_env(config: ExperimentConfig, env: str) -> ExperimentConfig:
         name = None
     if name not in config.envs:
         raise ConfigError(
-            f"--env {str(env)[:40]!r} is not one of the config's envs ({', '.join(config.envs)})"
+            f"env {str(env)[:40]!r} is not one of the config's envs ({', '.join(config.envs)})"
         )
     return validate(replace(config, envs=(name,), posts=config.posts_for(name), env_posts=()))
 
@@ -735,21 +600,23 @@ def parse_config(text: str, where: str = "the config") -> ExperimentConfig:
     try:
         return _parse(data)
     except ConfigError as exc:
-        raise ConfigError(f"{where}: {exc}") from None
+        raise ConfigError.of(f"{where}: {exc}", exc.rule) from None
 
 
-def load_config(path: str | Path) -> ExperimentConfig:
-    """The config in TOML file ``path``."""
+def load_config(path: str | Path, where: str | None = None) -> ExperimentConfig:
+    """The config in TOML file ``path``; errors start with ``where`` (default: ``config
+    'PATH'``; ``lowdim reproduce`` may name its option, ``--config 'PATH'``)."""
     path = Path(path)
+    where = where or f"config {str(path)!r}"
     try:
         if not path.is_file():
-            raise ConfigError(f"--config {str(path)!r} is not a file")
+            raise ConfigError(f"{where} is not a file")
         if path.stat().st_size > CONFIG_MAX_BYTES:
-            raise ConfigError(f"--config {str(path)!r} is too large to be a config")
+            raise ConfigError(f"{where} is too large to be a config")
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"--config {str(path)!r} cannot be read ({exc})") from None
-    return parse_config(text, f"--config {str(path)!r}")
+        raise ConfigError(f"{where} cannot be read ({exc})") from None
+    return parse_config(text, where)
 
 
 def load_preset(name: str) -> ExperimentConfig:

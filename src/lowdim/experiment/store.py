@@ -49,7 +49,8 @@ A policy the analysis refuses (one that does not keep a gait undisturbed) has ``
 message) and empty ``meshes``, so one such policy does not fail the grid.
 
 A shipped run (``train.shipped_identity``) has ``config.json`` (with a ``shipped`` object: file,
-command) and ``policy.npz`` only: no metrics.csv, since it was not trained by this reproduce.
+command), ``policy.npz`` and the ``metrics.csv`` of the run that made it where the package ships
+one, but no checkpoint: it was not trained by this reproduce.
 
 Every path of the store is lowdim's own: no symbolic link, FIFO, device or socket may stand in
 place of one of its files or folders (:data:`OWN_FILES`, :data:`OWN_DIRS` and everything in
@@ -70,6 +71,10 @@ rule). An episode too short to measure (a blow-up stopped it) has no dimension r
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 RESULT_COLUMNS = ("env", "post", "seed", "episode", "disturbance", "level", "metric", "value")
 DISTURBANCES = ("none", "action", "obs", "push", "table2")
@@ -110,18 +115,56 @@ MANIFEST_KEYS = (
 )
 
 
+DIMENSION_METRICS = ("lower", "upper", "madogram", "variogram", "correlation", "mle")
+"""The dimension metrics of an evaluation, in the order its rows list them (after ``return``)."""
+
+
+@dataclass(frozen=True)
+class Store:
+    """A results store: its folder and the experiment config it holds (the marker's). Every
+    task of the grid reads and writes through one (:mod:`lowdim.experiment.tasks`)."""
+
+    root: Path
+    config: Any  # lowdim.experiment.config.ExperimentConfig
+
+
+def result_rows(
+    env: str, post: str, seed: int, disturbance: str, level: float, metrics: dict[str, Any]
+) -> list[list]:
+    """Rows in RESULT_COLUMNS order: for each episode, one row per metric of ``metrics``
+    (metric -> one value per episode), in the dict's order; a value that is not finite (an
+    episode too short to measure) has no row."""
+    import math
+
+    episodes = len(next(iter(metrics.values()))) if metrics else 0
+    rows = []
+    for episode in range(episodes):
+        for metric, values in metrics.items():
+            value = float(values[episode])
+            if math.isfinite(value):
+                rows.append([env, post, seed, episode, disturbance, level, metric, value])
+    return rows
+
+
 def run_dir(out, env: str, post: str, seed: int):
     """``DIR/runs/<env>/<post>/seed<k>``."""
-    from pathlib import Path
 
     return Path(out) / RUNS_DIR / env / post / f"seed{seed}"
 
 
 def eval_dir(out, env: str, post: str, seed: int):
     """``DIR/evals/<env>/<post>/seed<k>``."""
-    from pathlib import Path
 
     return Path(out) / EVALS_DIR / env / post / f"seed{seed}"
+
+
+def evaluation_path(out, env: str, post: str, seed: int, kind: str) -> Path:
+    """``DIR/evals/<env>/<post>/seed<k>/<kind>.json`` (kind ``none`` or ``table2``)."""
+    return eval_dir(out, env, post, seed) / f"{kind}.json"
+
+
+def mesh_curves_path(out, env: str, post: str, seed: int) -> Path:
+    return eval_dir(out, env, post, seed) / MESH_CURVES_NAME
 
 
 # ------------------------------------------------------------------------------------------
@@ -164,7 +207,6 @@ def check_store_paths(out, dirs=OWN_DIRS, files=OWN_FILES) -> None:
     """Refuse (:class:`lowdim._io.UnsafePathError`, a ``ValueError`` naming the path) a store
     with a link, FIFO, device or socket in place of one of its own ``files`` or in its own
     ``dirs`` (anywhere below them), or a manifest too large to be one of ours."""
-    from pathlib import Path
 
     from lowdim._io import FileTooLarge, check_inside, check_tree
 
@@ -180,14 +222,12 @@ def check_store_paths(out, dirs=OWN_DIRS, files=OWN_FILES) -> None:
 
 def robustness_path(out, env: str, disturbance: str):
     """``DIR/robustness/<env>/<disturbance>.json``."""
-    from pathlib import Path
 
     return Path(out) / ROBUSTNESS_DIR / env / f"{disturbance}.json"
 
 
 def mesh_analysis_path(out, env: str, post: str, seed: int):
     """``DIR/mesh_analysis/<env>/<post>/seed<k>.json``."""
-    from pathlib import Path
 
     return Path(out) / MESH_ANALYSIS_DIR / env / post / f"seed{seed}.json"
 
@@ -222,23 +262,20 @@ def is_store(out) -> bool:
 
 
 def read_marker(out) -> dict | None:
-    from pathlib import Path
-
     content = _read_json_object(Path(out) / MARKER_NAME)
     if content is not None and content.get("written_by") == "lowdim reproduce":
         return content
     return None
 
 
-def claim_store(out, config: dict) -> bool:
-    """Make ``out`` reproduce's store for ``config`` (a config dict), or raise ``ValueError``
-    before writing anything. Returns True when it continues an existing store.
+def check_claim(out, config: dict) -> bool:
+    """``ValueError`` unless ``out`` can be reproduce's store for ``config`` (a config dict);
+    writes nothing. Returns True when it is an existing store to continue.
 
-    A new or empty folder is claimed by writing :data:`MARKER_NAME`; a non-empty one must hold
-    the marker (so nothing lowdim did not create is ever overwritten) and the same config."""
-    from pathlib import Path
-
-    from lowdim._io import atomic_write_json, check_writable_folder
+    A new or empty folder can be claimed; a non-empty one must hold the marker (so nothing
+    lowdim did not create is ever overwritten) and the same config, or one that differs only
+    where :func:`check_config_change` allows."""
+    from lowdim._io import check_writable_folder
 
     out = Path(out)
     if out.is_symlink() or (out.exists() and not out.is_dir()):
@@ -256,9 +293,19 @@ def claim_store(out, config: dict) -> bool:
         if marker.get("config") != config:
             check_config_change(out, marker.get("config") or {}, config)
     check_store_paths(out)
+    return existing
+
+
+def claim_store(out, config: dict) -> bool:
+    """Make ``out`` reproduce's store for ``config`` (:func:`check_claim`, then the marker
+    :data:`MARKER_NAME` in a new folder), or raise ``ValueError`` before writing anything.
+    Returns True when it continues an existing store."""
+    from lowdim._io import atomic_write_json
+
+    existing = check_claim(out, config)
     if not existing:
         marker = {"written_by": "lowdim reproduce", "config": config}
-        atomic_write_json(out / MARKER_NAME, marker, root=out)
+        atomic_write_json(Path(out) / MARKER_NAME, marker, root=out)
     return existing
 
 
@@ -267,7 +314,6 @@ def claim_and_lock(out, config: dict):
     (:func:`check_config_change`) becomes the store's only once the lock is held, so a
     reproduce refused by the lock never changes the store of the one that holds it. Returns
     the open lock file."""
-    from pathlib import Path
 
     from lowdim._io import atomic_write_json
 
@@ -300,7 +346,6 @@ a corrected config, and the training is kept)."""
 def check_config_change(out, saved: dict, given: dict) -> None:
     """``ValueError`` unless ``given`` differs from the store's ``saved`` config only in the
     sections of stages that have written nothing yet (nor has any later stage)."""
-    from pathlib import Path
 
     out = Path(out)
     changed = sorted(k for k in set(saved) | set(given) if saved.get(k) != given.get(k))
@@ -329,7 +374,6 @@ def lock_store(out):
     """Hold an exclusive lock on the store; ``ValueError`` when another reproduce holds it.
     Returns the open lock file (the lock lasts while it is open)."""
     import fcntl
-    from pathlib import Path
 
     from lowdim._io import open_regular
 
@@ -371,7 +415,6 @@ def read_rows_file(path) -> dict | None:
 def _expected_by_path(path) -> dict[str, object]:
     """What the rows of the file at ``path`` must say: the env (and for an evaluation the post
     and seed, for robustness the disturbance) its place in the store names."""
-    from pathlib import Path
 
     path = Path(path)
     parts = path.parts
@@ -422,6 +465,31 @@ def rows_are_valid(rows: list, expected: dict[str, object] | None = None) -> boo
     return True
 
 
+def write_evaluation(out, path, rows: list, extra: dict, curves: dict | None) -> None:
+    """One evaluation's mesh curves (undisturbed ones; written first, since the rows file is
+    what marks the evaluation done) and rows file."""
+    if curves is not None:
+        write_mesh_curves(Path(path).parent / MESH_CURVES_NAME, curves, root=out)
+    write_rows_file(path, rows, extra, root=out)
+
+
+@contextmanager
+def run_lock(out, name: str):
+    """Hold ``DIR/.locks/<name>.lock`` exclusively while training that run: waits for another
+    process still training it (an orphan of a killed reproduce, another back end), so a run
+    folder is trained by one process at a time. The lock is never a link or a FIFO."""
+    import fcntl
+
+    from lowdim._io import open_regular, safe_dir
+
+    lock = Path(out) / LOCKS_DIR / f"{name}.lock"
+    safe_dir(out, lock.parent)
+    fd = open_regular(lock, os.O_WRONLY | os.O_CREAT | os.O_APPEND, root=out)
+    with os.fdopen(fd, "ab", buffering=0) as handle:  # the lock lasts while the file is open
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        yield
+
+
 def write_mesh_curves(path, curves: dict, *, root=None) -> None:
     from lowdim._io import atomic_save_npz
 
@@ -430,7 +498,6 @@ def write_mesh_curves(path, curves: dict, *, root=None) -> None:
 
 def rows_files(out) -> list:
     """Every evaluation and robustness rows file of the store, in a fixed order."""
-    from pathlib import Path
 
     from lowdim._io import check_inside
 
@@ -445,7 +512,6 @@ def rows_files(out) -> list:
 def assemble_results(out):
     """``results.csv`` from every rows file (pandas), sorted so that the same results give the
     same file whatever order tasks finished in; returns the DataFrame."""
-    from pathlib import Path
 
     import pandas as pd
 
@@ -544,7 +610,6 @@ def install_shipped_run(
     the ``metrics.csv`` of the run that made it where one is shipped (``metrics_file``; its
     learning curve), and a ``config.json`` whose ``shipped`` says where it came from and which
     command made it (no checkpoint: it was not trained here). ``root``: the store."""
-    from pathlib import Path
 
     from lowdim._io import atomic_write_bytes, atomic_write_json
     from lowdim.policy import load_policy
@@ -622,7 +687,6 @@ def read_manifest(out) -> dict | None:
     file in its place, or one larger than :data:`MANIFEST_MAX_BYTES`, is refused
     (``ValueError``): it is not one lowdim wrote, and is never read."""
     import json
-    from pathlib import Path
 
     from lowdim._io import read_regular
 
@@ -643,8 +707,6 @@ def read_manifest(out) -> dict | None:
 
 
 def write_manifest(out, manifest: dict) -> None:
-    from pathlib import Path
-
     from lowdim._io import atomic_write_json
 
     missing = [k for k in MANIFEST_KEYS if k not in manifest]
