@@ -107,14 +107,23 @@ def bootstrap_ci(per_seed: np.ndarray) -> tuple[float | None, float | None, str]
     if np.ptp(per_seed) == 0:  # every seed equal: the interval is that value
         value = float(per_seed[0])
         return value, value, ""
+    return _percentile_interval((per_seed,), np.mean)
+
+
+def _percentile_interval(
+    samples: tuple[np.ndarray, ...], statistic: object, **options: object
+) -> tuple[float | None, float | None, str]:
+    """The module's 95% percentile-bootstrap interval of ``statistic`` over ``samples``
+    (fixed random state, so a report is reproducible)."""
     result = sp_stats.bootstrap(
-        (per_seed,),
-        np.mean,
+        samples,
+        statistic,
         confidence_level=CONFIDENCE,
         n_resamples=N_RESAMPLES,
         method="percentile",
         random_state=np.random.default_rng(BOOTSTRAP_SEED),
         vectorized=True,
+        **options,
     )
     low, high = float(result.confidence_interval.low), float(result.confidence_interval.high)
     if not (math.isfinite(low) and math.isfinite(high)):
@@ -173,20 +182,7 @@ def difference_ci(
     if np.ptp(a) == 0 and np.ptp(b) == 0:  # both constant: the difference is that value
         value = float(b[0] - a[0])
         return value, value, ""
-    result = sp_stats.bootstrap(
-        (b, a),
-        _mean_difference,
-        paired=False,
-        confidence_level=CONFIDENCE,
-        n_resamples=N_RESAMPLES,
-        method="percentile",
-        random_state=np.random.default_rng(BOOTSTRAP_SEED),
-        vectorized=True,
-    )
-    low, high = float(result.confidence_interval.low), float(result.confidence_interval.high)
-    if not (math.isfinite(low) and math.isfinite(high)):
-        return None, None, "n/a (degenerate resamples)"
-    return low, high, ""
+    return _percentile_interval((b, a), _mean_difference, paired=False)
 
 
 def wilson_interval(failures: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, float]:
