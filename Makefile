@@ -16,14 +16,16 @@ demo: $(STAMP)
 	$(BIN)/lowdim reproduce --preset demo --out demo-output
 
 # The 10-seed study (presets/study.toml): each env in its own store under study-output/ (resumed
-# where a pass was stopped), then its report and results.csv copied into docs/results/<env>/.
+# where a pass was stopped), then its report, results.csv and manifest.json copied into
+# docs/results/<env>/.
 STUDY_ENVS ?= HalfCheetah Hopper Walker2d
 
 study: $(STAMP)
 	set -e; for env in $(STUDY_ENVS); do \
 	  $(BIN)/lowdim reproduce --preset study --env $$env --out study-output/$$env; \
 	  rm -rf docs/results/$$env.new; mkdir -p docs/results/$$env.new; \
-	  cp study-output/$$env/report/* study-output/$$env/results.csv docs/results/$$env.new/; \
+	  cp study-output/$$env/report/* study-output/$$env/results.csv study-output/$$env/manifest.json \
+	    docs/results/$$env.new/; \
 	  rm -rf docs/results/$$env; mv docs/results/$$env.new docs/results/$$env; \
 	done
 

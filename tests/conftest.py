@@ -91,7 +91,9 @@ def pytest_configure(config: pytest.Config) -> None:
         config._fp_jitter = jitter  # type: ignore[attr-defined]
 
 
-ONE_WORKER_MODULES = frozenset({"test_ray_backend", "test_reproduce_mesh_analysis"})
+ONE_WORKER_MODULES = frozenset(
+    {"test_ray_backend", "test_ray_multinode", "test_reproduce_mesh_analysis"}
+)
 """Modules whose module fixture is costly (a Ray cluster; a reproduce with its mesh stage):
 under ``pytest -n N --dist loadgroup`` (make test) their tests stay on one worker, so the
 fixture is made once; every other test goes to whichever worker is free."""

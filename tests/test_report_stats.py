@@ -220,3 +220,16 @@ def test_table5_seed_test_pairs_only_matching_seeds() -> None:
     assert not unpaired.paired and unpaired.diff_high - unpaired.diff_low > 5
     assert not _seed_test(base, cand).paired  # unknown seeds: independent
     assert paired.p_value == pytest.approx(unpaired.p_value)  # the Welch test is the same
+
+
+def test_findings_read_a_difference_by_its_interval():
+    """The report's sentences decide by the interval of the difference where there is one (a
+    paired interval can exclude 0 where an unpaired Welch test does not reach 0.05)."""
+    from lowdim.report.summary import _verdict
+
+    assert "excludes 0 (Welch p = 0.106)" in _verdict(0.106, "", (-0.25, -0.04), "failed")
+    assert "[-0.25, -0.04]" in _verdict(0.106, "", (-0.25, -0.04), "failed")
+    assert "includes 0: no difference is resolved" in _verdict(0.02, "", (-0.1, 0.3), "lower")
+    assert "excludes 0" in _verdict(0.5, "", (0.1, 0.3), "lower")  # above 0 too
+    assert _verdict(0.01, "") == "the seeds support the difference (p = 0.010)"
+    assert "do not support" in _verdict(0.2, "")

@@ -2,8 +2,10 @@
 of the run from the manifest.
 
 Each sentence is one comparison the paper makes, stated with the numbers that decide it: the
-direction and size of the change in per-seed means, and whether the seeds support it (Welch
-p < :data:`ALPHA`) or not. Nothing here is hand-written about a particular result, so the
+direction and size of the change, and whether the seeds resolve it: its 95% bootstrap interval
+over seeds (paired by seed where the runs are) excludes 0 or not, with the Welch test's p-value
+beside it (alone, p < :data:`ALPHA`, where there is no interval: fewer than 3 seeds).
+Nothing here is hand-written about a particular result, so the
 paragraph stays honest when the numbers change; where a comparison cannot be made (a post
 missing, too few seeds) it is left out or says "n/a".
 """
@@ -22,7 +24,22 @@ from lowdim.report.tables import METRIC_LABELS, Table, fmt_value
 ALPHA = 0.05
 
 
-def _verdict(p: float | None, note: str) -> str:
+def _verdict(
+    p: float | None, note: str, interval: tuple[float, float] | None = None, metric: str = ""
+) -> str:
+    """Whether the seeds resolve the difference: by its 95% bootstrap interval over seeds when
+    there is one (it excludes 0 or not), with the Welch test's p-value beside it."""
+    if interval is not None:
+        low, high = (fmt_value(metric, v) for v in interval)
+        test = f"Welch {format_p(p, note)}"
+        if interval[0] > 0 or interval[1] < 0:
+            return (
+                f"the seeds' 95% interval of the difference, [{low}, {high}], excludes 0 ({test})"
+            )
+        return (
+            f"the seeds' 95% interval of the difference, [{low}, {high}], includes 0: no "
+            f"difference is resolved ({test})"
+        )
     if p is None:
         return f"the test is {note or 'n/a'}"
     if p < ALPHA:
@@ -44,7 +61,12 @@ def _sentence(frame: pd.DataFrame, env: str, post: str, metric: str, what: str) 
     b_text, c_text = fmt_value(metric, float(base["mean"])), fmt_value(metric, float(cand["mean"]))
     seeds = f"{int(base['n_seeds'])} and {int(cand['n_seeds'])} seeds"
     p = None if pd.isna(cand["p_value"]) else float(cand["p_value"])
-    verdict = _verdict(p, str(cand["test_note"]))
+    interval = None
+    if "diff_ci_low" in cand and not (
+        pd.isna(cand["diff_ci_low"]) or pd.isna(cand["diff_ci_high"])
+    ):
+        interval = (float(cand["diff_ci_low"]), float(cand["diff_ci_high"]))
+    verdict = _verdict(p, str(cand["test_note"]), interval, metric)
     if b_text == c_text:
         return (
             f"{post} leaves {env}'s {what} at {c_text} ({cand['baseline']}: {b_text}; {seeds}); "
