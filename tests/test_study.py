@@ -100,6 +100,17 @@ def _tiny_study() -> str:
     return tiny.to_toml()
 
 
+def test_reproduce_refuses_an_env_the_config_does_not_run(tmp_path):
+    out = tmp_path / "store"
+    command = [sys.executable, "-m", "lowdim.cli", "reproduce", "--preset", "demo"]
+    done = subprocess.run(
+        [*command, "--env", "Hopper", "--out", str(out)], capture_output=True, text=True
+    )
+    assert done.returncode == 2
+    assert "--env 'Hopper' is not one of the config's envs (HalfCheetah)" in done.stderr
+    assert not out.exists()
+
+
 def test_a_tiny_study_runs_end_to_end(tmp_path):
     config, out = tmp_path / "tiny-study.toml", tmp_path / "store"
     config.write_text(_tiny_study())

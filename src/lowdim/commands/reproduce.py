@@ -27,7 +27,7 @@ def _config(preset: str | None, config: Path | None, env: str | None = None):
             experiment = load_config(config, where=f"--config {str(config)!r}")
         else:
             experiment = load_preset(preset or "smoke")
-        return experiment if env is None else only_env(experiment, env)
+        return experiment if env is None else only_env(experiment, env, "--env")
     except ConfigError as exc:
         fail(str(exc))
 

@@ -539,9 +539,10 @@ def mesh_analysis_posts(config: ExperimentConfig, env: str) -> list[str]:
     return [p for p in wanted if p in config.posts_for(env)]
 
 
-def only_env(config: ExperimentConfig, env: str) -> ExperimentConfig:
+def only_env(config: ExperimentConfig, env: str, where: str = "env") -> ExperimentConfig:
     """``config`` restricted to ``env``, one of its envs (``lowdim reproduce --env``): its
-    posts are the env's own (``env_posts`` folded into ``posts``)."""
+    posts are the env's own (``env_posts`` folded into ``posts``). ``where`` names the value
+    in the refusal (the CLI: ``--env``)."""
     from lowdim.envs import canonical_env_name
 
     try:
@@ -550,7 +551,8 @@ def only_env(config: ExperimentConfig, env: str) -> ExperimentConfig:
         name = None
     if name not in config.envs:
         raise ConfigError(
-            f"env {str(env)[:40]!r} is not one of the config's envs ({', '.join(config.envs)})"
+            f"{where} {str(env)[:40]!r} is not one of the config's envs "
+            f"({', '.join(config.envs)}); name one of them"
         )
     return validate(replace(config, envs=(name,), posts=config.posts_for(name), env_posts=()))
 
