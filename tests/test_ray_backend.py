@@ -44,6 +44,15 @@ def reference(tiny_reproduce):
     return config, out
 
 
+def fault_runtime_env(run: Path, marker: Path, action: str, seconds: float = 0.0) -> dict:
+    """The ``runtime_env`` that makes the training of ``run`` die or hold once, right after
+    its first checkpoint (tests/ray_faults/sitecustomize.py, first on the workers' path)."""
+    fault = {"run": str(run), "marker": str(marker), "action": action, "seconds": seconds}
+    faults = str(Path(__file__).parent / "ray_faults")
+    path = os.pathsep.join(filter(None, [faults, os.environ.get("PYTHONPATH")]))
+    return {"env_vars": {"LOWDIM_TEST_FAULT": json.dumps(fault), "PYTHONPATH": path}}
+
+
 def _assert_same_store(a: Path, b: Path) -> None:
     """results.csv byte for byte, every run's metrics (less timing) and policy, every rows
     file's rows and mesh curves."""
@@ -124,11 +133,8 @@ def test_a_worker_killed_mid_run_is_retried_from_its_checkpoint(ray_cluster, ref
     out = tmp_path / "killed"
     victim = store.run_dir(out, "HalfCheetah", "identity", 0)
     marker = tmp_path / "died"
-    fault = json.dumps({"run": str(victim), "marker": str(marker)})
-    faults = str(Path(__file__).parent / "ray_faults")  # its sitecustomize kills the worker
-    path = os.pathsep.join(filter(None, [faults, os.environ.get("PYTHONPATH")]))
-    env_vars = {"LOWDIM_TEST_DIE_ONCE": fault, "PYTHONPATH": path}
-    summary = run_ray(config, out, progress=False, runtime_env={"env_vars": env_vars})
+    runtime_env = fault_runtime_env(victim, marker, "die")
+    summary = run_ray(config, out, progress=False, runtime_env=runtime_env)
     assert marker.is_file(), "the fault did not fire: the test tests nothing"
     _assert_same_store(local, out)
     tasks = json.loads((out / store.MANIFEST_NAME).read_text())["backend"]["tasks"]

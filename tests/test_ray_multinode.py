@@ -21,58 +21,8 @@ import pytest
 from lowdim.experiment import store
 from lowdim.experiment.config import parse_config
 from lowdim.experiment.grid import build_grid
-from test_ray_backend import _assert_same_store
+from test_ray_backend import _assert_same_store, fault_runtime_env
 from test_reproduce import _command
-
-HOLD_VAR = "LOWDIM_TEST_HOLD_ONCE"
-
-# The sitecustomize.py the removal test writes to a folder of its own and puts first on its
-# tasks' PYTHONPATH (runtime_env): each Ray worker of those tasks imports it at start-up. With
-# HOLD_VAR = {"run", "marker", "seconds"} (JSON), the training of that run folder, right after
-# its first checkpoint past epoch 0 and before its last epoch, writes {"node", "pid"} to
-# "marker" and sleeps "seconds", once (the first worker to create the marker): the test removes
-# its node meanwhile. Then it runs tests/ray_faults/sitecustomize.py, which starts the
-# --fp-jitter perturbation when asked to (only one sitecustomize is imported).
-HOLD_SITE = f'''
-import json
-import os
-import runpy
-import time
-from pathlib import Path
-
-_HOLD = os.environ.get("{HOLD_VAR}")
-
-if _HOLD:
-    import lowdim.run as _training
-
-    _hold = json.loads(_HOLD)
-    _train = _training.train
-
-    def _train_held_once(config, out=None, **kwargs):
-        if out is None or Path(out).resolve() != Path(_hold["run"]).resolve():
-            return _train(config, out, **kwargs)
-
-        def on_epoch(state, row):
-            if not config.checkpoint_every <= state.epoch < config.epochs:
-                return
-            try:
-                fd = os.open(_hold["marker"] + ".claim", os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-            except FileExistsError:
-                return  # the retry: train on
-            os.close(fd)
-            import ray
-
-            facts = {{"node": ray.get_runtime_context().get_node_id(), "pid": os.getpid()}}
-            Path(_hold["marker"] + ".tmp").write_text(json.dumps(facts))
-            os.replace(_hold["marker"] + ".tmp", _hold["marker"])
-            time.sleep(_hold["seconds"])
-
-        return _train(config, out, **kwargs, on_epoch=on_epoch)
-
-    _training.train = _train_held_once
-
-runpy.run_path({str(Path(__file__).resolve().parent / "ray_faults" / "sitecustomize.py")!r})
-'''
 
 WAIT_S = 300.0
 """At most this long for anything the tests wait for (only so that a fault cannot hang the
@@ -181,12 +131,8 @@ def test_a_worker_node_removed_mid_run_is_retried_on_another_node(cluster, refer
     out = tmp_path / "removed"
     victim = store.run_dir(out, "HalfCheetah", "identity", 0)
     marker = tmp_path / "held.json"
-    site = tmp_path / "site"
-    site.mkdir()
-    (site / "sitecustomize.py").write_text(HOLD_SITE)
-    hold = {"run": str(victim), "marker": str(marker), "seconds": WAIT_S}
-    path = os.pathsep.join(filter(None, [str(site), os.environ.get("PYTHONPATH")]))
-    runtime_env = {"env_vars": {HOLD_VAR: json.dumps(hold), "PYTHONPATH": path}}
+    # tests/ray_faults: the run pauses after its epoch-1 checkpoint and says where it runs
+    runtime_env = fault_runtime_env(victim, marker, "hold", WAIT_S)
 
     outcome: dict = {}
 
