@@ -18,10 +18,22 @@ The paper's protocol (Section 3.4, DESIGN.md): every episode of an evaluation ru
 - An episode whose simulation blew up (``unstable``: MuJoCo found a NaN, infinite or huge state
   and reset it, :mod:`lowdim.envs.batch_env`) failed, under either rule: it stops there, and
   its reset state is no survival.
+
+Any policy, from Python (issue 21): the policy is a :class:`~lowdim.policy.LinearPolicy` (the
+batched ``einsum`` of :func:`lowdim.envs.rollout.rollout`) or any callable ``act(obs) ->
+actions`` (:data:`lowdim.policy.Act`, run by :func:`lowdim.envs.rollout.rollout_callable`), so a
+Stable-Baselines3 or PyTorch policy is measured with the same protocol, seeds and disturbances.
+``act`` sees the raw (under observation noise: noisy) observations, ``(episodes, obs_dim)``
+float64, once per step; its actions are clipped and disturbed as a linear policy's are. A
+callable has no running statistics of its own, so its states are normalised for the dimensions
+with ``state_mean``/``state_std`` when given (e.g. a ``VecNormalize``'s), else each episode's
+states with their own per-coordinate mean and std (floored at 1e-8): a result of that episode
+alone, like the linear path's. ``state_mean``/``state_std`` also replace a linear policy's own.
 """
 
 from __future__ import annotations
 
+import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
@@ -31,7 +43,7 @@ import numpy as np
 from lowdim._io import SimulationWarnings, simulation_warnings_counted
 from lowdim.limits import MAX_EPISODES, MAX_STEPS
 from lowdim.params import ParamError, Rule, check_memory, escape
-from lowdim.policy import LinearPolicy
+from lowdim.policy import DEFAULT_STD_FLOOR, LinearPolicy, Policy
 from lowdim.postprocess import TRANSIENT_STEPS
 from lowdim.profile import Profile, get_profile
 
@@ -256,7 +268,7 @@ def trajectory_dimensions(
 
 
 def evaluate_policy(
-    policy: LinearPolicy,
+    policy: Policy,
     env: str,
     *,
     episodes: int = 5,
@@ -275,24 +287,37 @@ def evaluate_policy(
     init_qvel: np.ndarray | None = None,
     keep_states: bool = False,
     set_dimensions: bool = False,
+    state_mean: np.ndarray | None = None,
+    state_std: np.ndarray | None = None,
 ) -> Evaluation:
-    """Run ``episodes`` rollouts of ``steps`` steps in one batch and measure them (see module).
+    """Run ``episodes`` rollouts of ``steps`` steps in one batch and measure them (paper
+    Section 3.4, robustness Section 4; see the module docstring).
 
-    ``profile`` (default paper, :mod:`lowdim.profile`) sets the environment version, the order of
-    noise and clipping, which states are recorded under observation noise, held pushes, the
-    failure rule, the mesh ``d0`` (``d0`` overrides it), returns past termination and the
-    variation norm. ``set_dimensions``: also the correlation and maximum-likelihood
-    dimensions of each episode (``lowdim evaluate`` and the reproduce evaluation stage; the
-    robustness probes need none of them).
+    ``policy`` is a :class:`~lowdim.policy.LinearPolicy` or a callable ``act(obs) -> actions``
+    (``(episodes, obs_dim)`` float64 in, ``(episodes, act_dim)`` out; checked every step, see
+    :func:`lowdim.envs.rollout.rollout_callable`). ``profile`` (default paper,
+    :mod:`lowdim.profile`) sets the environment version, the order of noise and clipping, which
+    states are recorded under observation noise, held pushes, the failure rule, the mesh ``d0``
+    (``d0`` overrides it), returns past termination and the variation norm. ``set_dimensions``:
+    also the correlation and maximum-likelihood dimensions of each episode (``lowdim evaluate``
+    and the reproduce evaluation stage; the robustness probes need none of them).
+    ``state_mean``/``state_std`` (``(obs_dim,)``, both or neither) normalise the recorded states
+    before their dimensions are measured; by default a linear policy's own statistics, and for a
+    callable each episode's own mean and std. Raises ``TypeError`` for a policy that is neither,
+    ``ValueError`` for a policy whose shapes do not fit ``env`` or a callable that fails or
+    returns wrong, non-finite actions (:func:`~lowdim.envs.rollout.rollout_callable`).
     """
-    from lowdim.envs import BatchEnv, Push, rollout
+    from lowdim.envs import BatchEnv, Push, env_spec
     from lowdim.envs.batch_env import available_cores
 
+    linear = _check_policy(policy)
     profile = get_profile(profile)
     name = profile.env_id(env)
     d0 = profile.mesh_d0 if d0 is None else d0
     if push is not None and profile.push_hold and not push.hold:
         push = Push(push.magnitude, push.rate, hold=True)
+    n_obs = policy.W.shape[1] if linear else env_spec(name).obs_dim
+    given = _state_stats(state_mean, state_std, n_obs)
     check_evaluation_options(
         episodes=episodes,
         steps=steps,
@@ -304,12 +329,12 @@ def evaluate_policy(
         push_rate=None if push is None else push.rate,
         threads=threads,
         transient=transient,
-        n_obs=policy.W.shape[1],
+        n_obs=n_obs,
         env=name,
         d0=d0,
     )
     batch = BatchEnv(name, episodes, nthread=threads)
-    if (batch.act_dim, batch.obs_dim) != policy.W.shape:
+    if linear and (batch.act_dim, batch.obs_dim) != policy.W.shape:
         raise ValueError(
             f"the policy's W has shape {policy.W.shape} but {name} needs "
             f"({batch.act_dim}, {batch.obs_dim}) (n_act, n_obs)"
@@ -323,11 +348,10 @@ def evaluate_policy(
         returns_past_termination=profile.returns_past_termination and continue_after_termination,
         action_noise_before_clip=profile.action_noise_before_clip,
     )
-    args = (policy.W, policy.b, policy.mean, policy.std)
     with simulation_warnings_counted() as warned:
-        result = rollout(
+        result = _rollout(
             batch,
-            *args,
+            policy,
             rng=np.random.default_rng(seed),
             record_states=True,
             action_std=action_std,
@@ -338,8 +362,15 @@ def evaluate_policy(
         )
     disturbed = action_std > 0 or obs_std > 0 or push is not None
     _check_finite_returns(result.returns, warned, "disturbed " if disturbed else "")
-    normalized = policy.normalize(result.states)
+    if given is not None:  # as LinearPolicy.normalize, with the given statistics
+        normalized = (np.asarray(result.states, dtype=np.float64) - given[0]) / given[1]
+    elif linear:
+        normalized = policy.normalize(result.states)
+    else:
+        normalized = result.states  # standardised below, episode by episode
     trajectories = [normalized[i, transient : int(_valid(result, i))] for i in range(episodes)]
+    if given is None and not linear:
+        trajectories = [_standardized(states) for states in trajectories]
     workers = max(1, min(episodes, threads or available_cores()))
     with ThreadPoolExecutor(max_workers=workers) as pool:
         dims = np.array(
@@ -358,7 +389,7 @@ def evaluate_policy(
     failed_authors = reference_x = None
     if disturbed:
         with simulation_warnings_counted() as reference_warned:
-            reference = rollout(batch, *args, rng=np.random.default_rng(seed), **common)
+            reference = _rollout(batch, policy, rng=np.random.default_rng(seed), **common)
         _check_finite_returns(reference.returns, reference_warned, "undisturbed ")
         reference_x = _nanmean(np.asarray(reference.final_x))  # NaN: unstable undisturbed
         failed_authors = np.asarray(result.final_x) < AUTHORS_FAILURE_FRACTION * reference_x
@@ -387,6 +418,67 @@ def evaluate_policy(
     )
 
 
+def _check_policy(policy: Any) -> bool:
+    """Whether ``policy`` is a :class:`LinearPolicy` (else a callable), or a ``TypeError``."""
+    if isinstance(policy, LinearPolicy):
+        return True
+    if callable(policy):
+        return False
+    hint = (
+        " (a policy file: lowdim.policy.load_policy(path, env=...))"
+        if isinstance(policy, str | os.PathLike)
+        else ""
+    )
+    raise TypeError(
+        f"policy must be a LinearPolicy or a callable act(obs) -> actions, got "
+        f"{type(policy).__name__}{hint}"
+    )
+
+
+def _rollout(batch: Any, policy: Policy, **options: Any) -> Any:
+    """The linear path (:func:`~lowdim.envs.rollout.rollout`) for a :class:`LinearPolicy`,
+    :func:`~lowdim.envs.rollout.rollout_callable` for a callable."""
+    from lowdim.envs.rollout import rollout, rollout_callable
+
+    if isinstance(policy, LinearPolicy):
+        return rollout(batch, policy.W, policy.b, policy.mean, policy.std, **options)
+    return rollout_callable(batch, policy, **options)
+
+
+def _state_stats(
+    mean: np.ndarray | None, std: np.ndarray | None, n_obs: int
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(state_mean, state_std)`` checked: both or neither, ``(n_obs,)``, finite, std > 0."""
+    if mean is None and std is None:
+        return None
+    if mean is None or std is None:
+        raise ValueError("give state_mean and state_std together, or neither")
+    out = []
+    for what, value in (("state_mean", mean), ("state_std", std)):
+        try:
+            array = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"{what} must be a vector of {n_obs} numbers") from None
+        if array.shape != (n_obs,):
+            raise ValueError(
+                f"{what} has shape {array.shape}; the environment's observations need ({n_obs},)"
+            )
+        if not np.isfinite(array).all():
+            raise ValueError(f"{what} contains NaN or inf")
+        out.append(array)
+    if not (out[1] > 0).all():
+        raise ValueError("state_std must be > 0 everywhere (it divides the states)")
+    return out[0], out[1]
+
+
+def _standardized(states: np.ndarray) -> np.ndarray:
+    """One episode's states, each coordinate by its own mean and std (floored at 1e-8)."""
+    if len(states) == 0:
+        return states
+    std = np.maximum(states.std(axis=0), DEFAULT_STD_FLOOR)
+    return (states - states.mean(axis=0)) / std
+
+
 def _check_finite_returns(returns: Any, warned: SimulationWarnings, which: str) -> None:
     """A NaN or infinite return is a simulation that blew up, not a result to report."""
     returns = np.asarray(returns, dtype=np.float64)
@@ -411,19 +503,13 @@ def _valid(result: Any, i: int) -> int:
 
 
 def mean_return(
-    policy: LinearPolicy, env: str, *, episodes: int = 5, steps: int = 1000, seed: int = 0
+    policy: Policy, env: str, *, episodes: int = 5, steps: int = 1000, seed: int = 0
 ) -> float:
-    """Mean Gymnasium return of ``episodes`` noiseless ``steps``-step rollouts (no dimensions)."""
-    from lowdim.envs import BatchEnv, rollout
+    """Mean Gymnasium return of ``episodes`` noiseless ``steps``-step rollouts (no dimensions)
+    of a :class:`LinearPolicy` or a callable ``act(obs) -> actions``."""
+    from lowdim.envs import BatchEnv
 
+    _check_policy(policy)
     batch = BatchEnv(env, episodes)
-    res = rollout(
-        batch,
-        policy.W,
-        policy.b,
-        policy.mean,
-        policy.std,
-        steps=steps,
-        rng=np.random.default_rng(seed),
-    )
+    res = _rollout(batch, policy, steps=steps, rng=np.random.default_rng(seed))
     return float(np.mean(res.returns))

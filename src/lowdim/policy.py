@@ -30,8 +30,10 @@ normaliser exactly. :func:`load_policy` also reads the reference ARS implementat
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -204,6 +206,16 @@ class LinearPolicy:
             m2=self.stats.m2,
             std_floor=np.array(self.stats.std_floor),
         )
+
+
+Act = Callable[[np.ndarray], Any]
+"""Any policy as a function (issue 21): ``act(obs) -> actions``, observations ``(n, n_obs)``
+float64 as the environment gives them (not normalised) to actions ``(n, n_act)``; e.g. a
+Stable-Baselines3 model's ``lambda obs: model.predict(obs, deterministic=True)[0]``. See
+:func:`lowdim.envs.rollout.rollout_callable` for what lowdim checks and does with them."""
+
+Policy = LinearPolicy | Act
+"""What :func:`lowdim.evaluate.evaluate_policy` and :mod:`lowdim.robustness` measure."""
 
 
 IMPORTED_STATE_COUNT = 1e7

@@ -28,6 +28,10 @@ their scale changes (common random numbers). The failure curve over the level is
 monotone, which a bracketing search needs, and two nearby levels differ by the disturbance, not
 by luck.
 
+A policy here is a :class:`~lowdim.policy.LinearPolicy`, a policy file, or any callable
+``act(obs) -> actions`` (a Stable-Baselines3 or PyTorch policy; see :mod:`lowdim.evaluate`), and
+one group may mix them: every policy sees the same seeds, disturbances and failure rule.
+
 Typical use::
 
     from lowdim.robustness import calibrate, failures, summarize_failures
@@ -53,7 +57,7 @@ import numpy as np
 from lowdim.envs.disturbances import PUSH_RATE
 from lowdim.limits import MAX_PROBES
 from lowdim.params import ParamError, Rule, check, escape
-from lowdim.policy import LinearPolicy, load_policy
+from lowdim.policy import LinearPolicy, Policy, load_policy
 from lowdim.profile import Profile, get_profile
 
 DISTURBANCES: tuple[str, ...] = ("action", "obs", "push")
@@ -222,17 +226,40 @@ def check_can_fail(env: str, profile: Profile | str | None = None) -> None:
         )
 
 
-def _as_policies(policies: Sequence[LinearPolicy | str | os.PathLike[str]], env: str):
-    if isinstance(policies, LinearPolicy | str | os.PathLike):
+PolicyLike = Policy | str | os.PathLike[str]
+"""One policy of a group: a :class:`LinearPolicy`, a policy file, or a callable ``act``."""
+
+
+def _as_policies(policies: Sequence[PolicyLike] | PolicyLike, env: str) -> list[Policy]:
+    """The group as policies, files read (safely); a ``TypeError`` for anything else, before
+    any simulation."""
+    if isinstance(policies, LinearPolicy | str | os.PathLike) or callable(policies):
         policies = [policies]
-    out = [p if isinstance(p, LinearPolicy) else load_policy(Path(p), env=env) for p in policies]
+    try:
+        group = list(policies)
+    except TypeError:
+        raise TypeError(
+            f"policies must be a list of policies (LinearPolicy, policy file or callable "
+            f"act(obs) -> actions), got {type(policies).__name__}"
+        ) from None
+    out: list[Policy] = []
+    for i, policy in enumerate(group):
+        if isinstance(policy, str | os.PathLike):
+            out.append(load_policy(Path(policy), env=env))
+        elif isinstance(policy, LinearPolicy) or callable(policy):
+            out.append(policy)
+        else:
+            raise TypeError(
+                f"policy {i} is a {type(policy).__name__}; expected a LinearPolicy, a policy "
+                "file or a callable act(obs) -> actions"
+            )
     if not out:
         raise ValueError("no policies given; a failure rate needs at least one policy")
     return out
 
 
 def failures(
-    policies: Sequence[LinearPolicy | str | os.PathLike[str]],
+    policies: Sequence[PolicyLike] | PolicyLike,
     env: str,
     disturbance: str,
     level: float,
@@ -247,12 +274,13 @@ def failures(
 ) -> np.ndarray:
     """Which episodes fail: a ``(n_policies, episodes)`` bool array, by the profile's rule.
 
-    Policy ``i`` (a :class:`LinearPolicy` or a path, read with the safe
-    :func:`lowdim.policy.load_policy`) runs ``episodes`` rollouts of ``steps`` steps in one batch
-    with seed ``seed + i``, so every level sees the same initial states and noise draws (see the
-    module docstring). Row ``i`` is :func:`lowdim.evaluate.evaluate_policy`'s ``terminated``
-    (rule ``termination``) or ``failed_authors`` (rule ``final-x``; at level 0 nothing is
-    disturbed and that rule has no reference, so termination counts, as in
+    Policy ``i`` (a :class:`LinearPolicy`, a path, read with the safe
+    :func:`lowdim.policy.load_policy`, or a callable ``act(obs) -> actions``, see
+    :func:`lowdim.evaluate.evaluate_policy`) runs ``episodes`` rollouts of ``steps`` steps in
+    one batch with seed ``seed + i``, so every level sees the same initial states and noise
+    draws (see the module docstring). Row ``i`` is :func:`lowdim.evaluate.evaluate_policy`'s
+    ``terminated`` (rule ``termination``) or ``failed_authors`` (rule ``final-x``; at level 0
+    nothing is disturbed and that rule has no reference, so termination counts, as in
     :attr:`lowdim.evaluate.Evaluation.failure_rate`); an episode whose simulation blew up
     failed under either rule. ``unstable_out``, a list, gets the ``(n_policies, episodes)``
     bool array of the episodes that blew up appended (MuJoCo found them unstable and reset
@@ -439,7 +467,7 @@ def check_calibration_options(
 
 
 def calibrate(
-    policies: Sequence[LinearPolicy | str | os.PathLike[str]],
+    policies: Sequence[PolicyLike] | PolicyLike,
     env: str,
     disturbance: str,
     *,
@@ -456,7 +484,8 @@ def calibrate(
     threads: int | None = None,
     on_probe: Callable[[int, float, np.ndarray], None] | None = None,
 ) -> Calibration:
-    """Find the level of ``disturbance`` at which ``policies`` fail at rate ``target``.
+    """Find the level of ``disturbance`` at which ``policies`` fail at rate ``target`` (paper
+    Section 4). ``policies`` as in :func:`failures` (callables included).
 
     The pooled failure rate of the group (:func:`failures`, common random numbers) is searched
     for ``|rate - target| <= tolerance`` by bracketing, deterministically:

@@ -10,6 +10,14 @@ computed with ``np.einsum`` into a preallocated buffer. The loop below is the wh
 training: every array it touches is allocated before it starts (recorded states included), and
 simulations that terminate stop stepping unless ``continue_after_termination``.
 
+:func:`rollout_callable` runs the same loop with any policy given as a function ``act(obs) ->
+actions`` (issue 21: a Stable-Baselines3 or PyTorch policy measured with the paper's protocol,
+Sections 3.4 and 4). Once per control step ``act`` gets a fresh copy of every simulation's
+(noisy, under observation noise) observation, ``(nsim, obs_dim)`` float64, unnormalised, and
+returns ``(nsim, act_dim)`` real finite actions, checked every step; they then take the place of
+``W z + b`` above (clipped, action noise, as for a linear policy). The linear path is untouched
+by it: the same operations on the same buffers, the same random numbers.
+
 Three switches reproduce what the paper's authors' released code did where it differs from the
 expression above (issue 8, items 3 to 5); each defaults to lowdim's behaviour:
 
@@ -30,8 +38,11 @@ None of the switches changes which random numbers are drawn, nor when.
 
 from __future__ import annotations
 
+import inspect
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -41,7 +52,7 @@ from lowdim.envs.disturbances import Push, Pusher, add_gaussian
 
 @dataclass
 class Rollout:
-    """What :func:`rollout` returns, one entry per policy (= simulation)."""
+    """What :func:`rollout` and :func:`rollout_callable` return, one entry per simulation."""
 
     returns: np.ndarray  # (P,) rewards summed until first termination or return_steps
     lengths: np.ndarray  # (P,) int: control steps until first termination (inclusive), else steps
@@ -107,6 +118,141 @@ def rollout(
     std = _policy_part(std, (P, n_obs), "std")
     if not (std > 0).all():
         raise ValueError("std must be > 0 everywhere (it divides the observation)")
+    z = np.zeros((P, n_obs))
+
+    def linear(observed: np.ndarray, actions: np.ndarray) -> None:  # W z + b into actions
+        np.subtract(observed, mean, out=z)
+        np.divide(z, std, out=z)
+        np.einsum("pao,po->pa", W, z, out=actions)
+        actions += b
+
+    return _closed_loop(
+        env,
+        linear,
+        steps=steps,
+        rng=rng,
+        record_states=record_states,
+        action_std=action_std,
+        obs_std=obs_std,
+        push=push,
+        continue_after_termination=continue_after_termination,
+        return_steps=return_steps,
+        init_qpos=init_qpos,
+        init_qvel=init_qvel,
+        clip_actions=clip_actions,
+        action_noise_before_clip=action_noise_before_clip,
+        record_noisy_obs=record_noisy_obs,
+        returns_past_termination=returns_past_termination,
+    )
+
+
+def rollout_callable(env: BatchEnv, act: Callable[[np.ndarray], Any], **options: Any) -> Rollout:
+    """:func:`rollout` with the policy ``act(obs) -> actions`` driving every simulation (any
+    policy measured by the paper's protocol, Sections 3.4 and 4; issue 21).
+
+    ``options`` are :func:`rollout`'s keyword arguments (``steps``, ``rng`` (required),
+    ``action_std``, ``obs_std``, ``push``, ...), with the same meaning, random numbers and
+    results. Each control step ``act`` is called once, with a fresh ``(env.nsim, env.obs_dim)``
+    float64 copy of the observations of every simulation (terminated ones included, their state
+    frozen): the noisy ones under ``obs_std``, never normalised (that is ``act``'s business). It
+    must return ``(env.nsim, env.act_dim)`` finite real numbers (any array-like, float32 or a
+    CPU tensor included), which are then clipped to ``[-1, 1]`` and disturbed as ``W z + b`` is
+    (``clip_actions``, ``action_noise_before_clip``). Anything else is a ``TypeError`` (not an
+    array of real numbers) or ``ValueError`` (shape, NaN or inf) that says what ``act`` returned
+    at which step; an exception from the first call (typically a policy made for another
+    environment's observations) comes back as a ``ValueError`` naming the environment, chained
+    to the original. ``act`` is called on the whole batch at once, so its results (and these)
+    do not depend on ``env.nthread``.
+    """
+    if not callable(act):
+        raise TypeError(f"act must be a callable act(obs) -> actions, got {type(act).__name__}")
+    unknown = sorted(set(options) - _OPTIONS)
+    if unknown:
+        raise TypeError(
+            f"rollout_callable() got unknown options {unknown}; it takes rollout()'s keyword "
+            f"arguments: {', '.join(sorted(_OPTIONS))}"
+        )
+    return _closed_loop(env, _checked_act(act, env), **options)
+
+
+def _checked_act(
+    act: Callable[[np.ndarray], Any], env: BatchEnv
+) -> Callable[[np.ndarray, np.ndarray], None]:
+    """``act`` as the loop's ``actions_into(observed, actions)``, checking what it returns."""
+    shape, name, step = (env.nsim, env.act_dim), env.spec.name, 0
+
+    def actions_into(observed: np.ndarray, actions: np.ndarray) -> None:
+        nonlocal step
+        obs = observed.copy()  # act may keep or change it; the env's buffers stay the env's
+        try:
+            returned = act(obs)
+        except Exception as exc:
+            if step:
+                raise
+            raise ValueError(
+                f"act failed on its first observations, shape {obs.shape} from {name} "
+                f"(obs_dim {env.obs_dim}, act_dim {env.act_dim}): {type(exc).__name__}: {exc}; "
+                f"is it a policy for {name}?"
+            ) from exc
+        np.copyto(actions, _checked_actions(returned, shape, step, name))
+        step += 1
+
+    return actions_into
+
+
+def _checked_actions(returned: Any, shape: tuple[int, int], step: int, name: str) -> np.ndarray:
+    """What ``act`` returned at ``step``, as a real finite array of ``shape``, or an error."""
+    n, n_act = shape
+    at = f"at step {step}"
+    try:
+        array = np.asarray(returned)
+    except Exception as exc:  # e.g. a CUDA tensor
+        raise TypeError(
+            f"act returned {type(returned).__name__} {at}, which numpy cannot read ({exc}); "
+            f"return a numpy array of shape {shape}"
+        ) from None
+    if array.dtype.kind not in "fiu":
+        raise TypeError(
+            f"act returned an array of dtype {array.dtype} {at}; expected real numbers, "
+            f"shape {shape}"
+        )
+    if array.shape != shape:
+        raise ValueError(
+            f"act returned shape {array.shape} for {n} observations {at}; expected {shape} "
+            f"({n} observations x act_dim {n_act} of {name})"
+        )
+    bad = np.flatnonzero(~np.isfinite(array).all(axis=1))
+    if bad.size:
+        rows = bad[:5].tolist()
+        raise ValueError(
+            f"act returned NaN or inf {at} for observation{'s' if bad.size > 1 else ''} "
+            f"{rows}{' ...' if bad.size > 5 else ''}; actions must be finite"
+        )
+    return array
+
+
+def _closed_loop(
+    env: BatchEnv,
+    actions_into: Callable[[np.ndarray, np.ndarray], None],
+    *,
+    steps: int = 1000,
+    rng: np.random.Generator,
+    record_states: bool = False,
+    action_std: float = 0.0,
+    obs_std: float = 0.0,
+    push: Push | None = None,
+    continue_after_termination: bool = False,
+    return_steps: int | None = None,
+    init_qpos: np.ndarray | None = None,
+    init_qvel: np.ndarray | None = None,
+    clip_actions: bool = True,
+    action_noise_before_clip: bool = False,
+    record_noisy_obs: bool = False,
+    returns_past_termination: bool = False,
+) -> Rollout:
+    """The loop of :func:`rollout`; ``actions_into(observed, actions)`` writes the policy's
+    actions (before clipping and action noise) into ``actions``."""
+    P, n_act, n_obs = env.nsim, env.act_dim, env.obs_dim
     steps = _positive_int(steps, "steps")
     return_steps = steps if return_steps is None else _positive_int(return_steps, "return_steps")
     action_std, obs_std = _noise_std(action_std, "action_std"), _noise_std(obs_std, "obs_std")
@@ -122,7 +268,7 @@ def rollout(
 
     obs, reward, terminated = env._obs, env._reward, env._terminated  # live env buffers
     seen, obs_noise = np.zeros((P, n_obs)), np.zeros((P, n_obs))
-    z, actions, action_noise = np.zeros((P, n_obs)), np.zeros((P, n_act)), np.zeros((P, n_act))
+    actions, action_noise = np.zeros((P, n_act)), np.zeros((P, n_act))
     states = np.full((P, steps, n_obs), np.nan) if record_states else None
     recorded = seen if record_noisy_obs and obs_std else obs  # the buffer states copies from
     returns, lengths = np.zeros(P), np.full(P, steps, dtype=np.int64)
@@ -139,10 +285,7 @@ def rollout(
         observed = add_gaussian(obs, obs_std, rng, obs_noise, out=seen) if obs_std else obs
         if states is not None:
             states[:, t] = recorded
-        np.subtract(observed, mean, out=z)
-        np.divide(z, std, out=z)
-        np.einsum("pao,po->pa", W, z, out=actions)
-        actions += b
+        actions_into(observed, actions)  # W z + b, or what act returned
         if noise_first:
             add_gaussian(actions, action_std, rng, action_noise, out=actions)
         if clip_actions:
@@ -184,6 +327,9 @@ def rollout(
         steps_taken=taken,
         unstable=seen_unstable if n_unstable else None,
     )
+
+
+_OPTIONS = frozenset(inspect.signature(_closed_loop).parameters) - {"env", "actions_into"}
 
 
 def _policy_part(value: np.ndarray, shape: tuple[int, ...], what: str) -> np.ndarray:
