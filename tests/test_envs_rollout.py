@@ -220,7 +220,7 @@ def test_unknown_environment_lists_the_valid_names():
     assert canonical_env_name("hopper-v5") == "Hopper"
     assert canonical_env_name("HALFCHEETAH") == "HalfCheetah"
     assert canonical_env_name("Walker2d-v5") == "Walker2d"
-    for bad in ("Ant", "Hopper-v3", ""):
+    for bad in ("Reacher", "Hopper-v3", ""):
         with pytest.raises(ValueError, match="HalfCheetah, Hopper, Walker2d"):
             BatchEnv(bad, 1)
     with pytest.raises(ValueError, match="nsim must be a positive integer"):
@@ -237,7 +237,7 @@ def test_bench_rollout_command():
     for key in ("rollout_steps_per_s", "raw_steps_per_s", "gymnasium_steps_per_s"):
         assert out[key] > 0
     assert out["env"] == "Hopper" and out["threads"] == 1 and 0 < out["env_steps"] <= 120
-    bad = runner.invoke(app, ["bench", "rollout", "--env", "Ant"])
+    bad = runner.invoke(app, ["bench", "rollout", "--env", "Reacher"])
     assert bad.exit_code == 2
     assert "HalfCheetah, Hopper, Walker2d" in bad.stderr
 

@@ -5,11 +5,17 @@ from __future__ import annotations
 import typer
 
 from lowdim.commands._common import bench_app, emit, exit_on_signals, fail
+from lowdim.envs.specs import TASK_NAMES, V4_TASKS
+
+ENV_HELP = (
+    f"{', '.join(TASK_NAMES[:-1])} or {TASK_NAMES[-1]} (Gymnasium v5; '-v4' for "
+    f"{', '.join(V4_TASKS)})."
+)
 
 
 @bench_app.command("rollout")
 def bench_rollout(
-    env: str = typer.Option("HalfCheetah", "--env", help="HalfCheetah, Hopper or Walker2d."),
+    env: str = typer.Option("HalfCheetah", "--env", help=ENV_HELP),
     policies: int = typer.Option(100, "--policies", help="Linear policies, one simulation each."),
     steps: int = typer.Option(1000, "--steps", help="Control steps per rollout."),
     threads: int | None = typer.Option(
@@ -29,7 +35,7 @@ def bench_rollout(
     from lowdim.envs.bench import bench_rollout as run
 
     try:
-        name = canonical_env_name(env)
+        name = canonical_env_name(env, TASK_NAMES)
     except ValueError as error:
         fail(str(error))
     for value, option in ((policies, "--policies"), (steps, "--steps"), (repeats, "--repeats")):

@@ -1,6 +1,7 @@
 """Batched MuJoCo locomotion with the exact semantics of Gymnasium v5 (HalfCheetah, Hopper,
-Walker2d) or, named with a ``-v4`` suffix, of Gymnasium v4 (the v2-era models the paper's
-authors used), built on ``mujoco.batch``.
+Walker2d, the paper's three tasks, :data:`ENV_NAMES`; and Swimmer, Ant, Humanoid: all six are
+:data:`TASK_NAMES`) or, for the paper's three named with a ``-v4`` suffix, of Gymnasium v4 (the
+v2-era models the paper's authors used), built on ``mujoco.batch``.
 
 - :mod:`~lowdim.envs.specs`: each task's constants per version, and its XML loaded from
   Gymnasium's package.
@@ -19,10 +20,18 @@ Typical use (ARS evaluates 2N perturbed policies per epoch)::
 from lowdim.envs.batch_env import BatchEnv
 from lowdim.envs.disturbances import Push
 from lowdim.envs.rollout import Rollout, rollout
-from lowdim.envs.specs import ENV_NAMES, VERSIONS, EnvSpec, canonical_env_name, env_spec
+from lowdim.envs.specs import (
+    ENV_NAMES,
+    TASK_NAMES,
+    VERSIONS,
+    EnvSpec,
+    canonical_env_name,
+    env_spec,
+)
 
 __all__ = [
     "ENV_NAMES",
+    "TASK_NAMES",
     "VERSIONS",
     "BatchEnv",
     "EnvSpec",

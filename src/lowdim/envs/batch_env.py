@@ -9,9 +9,23 @@ task semantics around it, vectorised over the simulations:
     obs = env.reset(np.random.default_rng(0))          # (64, 11), Gymnasium's reset noise
     obs, reward, terminated = env.step(actions)        # actions (64, 3)
 
-Everything a step needs is a state field (qpos, qvel): Gymnasium's observation, reward and
-health checks of these three tasks read nothing else, so no ``mj_forward`` is needed after the
-physics (derived fields such as ``xpos`` would be one substep behind, and are never read).
+For HalfCheetah, Hopper, Walker2d and Swimmer everything a step needs is a state field (qpos,
+qvel): Gymnasium's observation, reward and health checks read nothing else, so no
+``mj_forward`` is needed after the physics. Ant and Humanoid also read fields MuJoCo derives
+(``xpos``, ``xipos``, ``cinert``, ``cvel``, ``qfrc_actuator``, ``cfrc_ext``), and read them as
+Gymnasium does: as ``mj_step`` leaves them (computed before its last integration, at the last
+Runge-Kutta stage of these RK4 models; ``mj_forward`` at the reset state), which is what the
+batch's bound outputs hold after each call. ``cfrc_ext`` is computed by neither ``mj_step`` nor
+``mj_forward`` but by ``mj_rnePostConstraint``, which Gymnasium runs after every step from the
+contacts and constraint forces of that last stage, held only in the arena of the MjData that
+stepped; ``mujoco.batch`` can bind neither (``cfrc_ext`` as an output holds whatever the shared
+MjData held) nor run it. So these two tasks run a persistent batch (one MjData per simulation)
+and, after each control step, for each stepped simulation copy its MjData out
+(``Batch.get_data``) and run ``mj_rnePostConstraint`` on the copy: the one per-simulation
+Python loop of a step, on the calling thread, about 25 us per simulation (measured: about 9% of
+the CPU time of Ant's and of Humanoid's physics on one thread; its share grows with threads).
+After a reset they run ``Batch.forward`` (Gymnasium's ``set_state`` runs ``mj_forward``), and
+``cfrc_ext`` is zero, as ``mj_resetData`` leaves it.
 Simulations that terminate stop stepping: they leave :attr:`BatchEnv.active`, are no longer
 passed to ``Batch.step`` (``ids``), cost nothing, and report reward 0 and ``terminated`` from
 then on, their state frozen. All buffers are allocated once, here; a step writes into them.
@@ -35,6 +49,10 @@ import numpy as np
 
 from lowdim.envs.specs import EnvSpec, env_spec, load_model
 
+# observation extras: the rows of each field that Gymnasium leaves out (the world body; the free
+# joint's six dofs)
+_EXTRA_SKIP = {"cinert": 1, "cvel": 1, "cfrc_ext": 1, "qfrc_actuator": 6}
+
 
 class BatchEnv:
     """``nsim`` simulations of one task on ``nthread`` threads, with Gymnasium's semantics.
@@ -56,7 +74,8 @@ class BatchEnv:
         model = load_model(spec)
         self.spec: EnvSpec = spec
         self.model = model
-        self.batch = Batch(model, nsim, nthread)
+        # Ant, Humanoid: one MjData per simulation, for cfrc_ext (module docstring)
+        self.batch = Batch(model, nsim, nthread, persistent=spec.needs_cfrc_ext)
         self.nsim, self.nthread = nsim, nthread
         self.obs_dim, self.act_dim = spec.obs_dim, spec.act_dim
         self._dt = spec.dt
@@ -70,7 +89,10 @@ class BatchEnv:
         self.xfrc_applied = self.batch.bind("xfrc_applied")  # (nsim, nbody, 6), world frame
         # step buffers
         self._obs = np.zeros((nsim, spec.obs_dim))
-        self._obs_qpos, self._obs_qvel = self._obs[:, : model.nq - 1], self._obs[:, model.nq - 1 :]
+        n_pos = model.nq - spec.obs_skip_qpos  # qpos[1:] (qpos[2:]), then qvel, then extras
+        self._obs_qpos = self._obs[:, :n_pos]
+        self._obs_qvel = self._obs[:, n_pos : n_pos + model.nv]
+        self._init_derived(n_pos + model.nv)
         self._reward = np.zeros(nsim)
         self._terminated = np.zeros(nsim, dtype=bool)
         self._healthy = np.ones(nsim, dtype=bool)
@@ -83,6 +105,10 @@ class BatchEnv:
         self._state_checks = [
             (values, np.zeros(values.shape, bool), np.zeros(values.shape, bool))
             for values in (self._qpos[:, 2:], self._qvel)
+        ]
+        # (values, finite flags) for Ant's check that state_vector() is finite
+        self._finite_checks = [
+            (values, np.zeros(values.shape, bool)) for values in (self._qpos, self._qvel)
         ]
         # MuJoCo's per-simulation warning counters (number of BADQPOS, BADQVEL, BADQACC), live
         from mujoco import mjtWarning
@@ -97,14 +123,53 @@ class BatchEnv:
         self._n_active = nsim
         self._observe()
 
+    def _init_derived(self, at: int) -> None:
+        """Buffers and bound outputs of what Ant and Humanoid read beyond the state (the
+        observation's extras from column ``at``, the forward reward's x, ``cfrc_ext``)."""
+        spec, model, nsim = self.spec, self.model, self.nsim
+        self._x_now = self._qpos[:, 0]  # the x of the forward reward, now ("qpos": a view)
+        if spec.forward_position == "xpos":  # Ant: the torso's xpos
+            self._x_now = self.batch.bind("xpos")[:, self.torso_id, 0]
+        elif spec.forward_position == "mass_center":  # Humanoid: mass-weighted xipos
+            self._xipos = self.batch.bind("xipos")
+            self._body_mass = model.body_mass.copy()
+            self._total_mass = model.body_mass.sum()  # Gymnasium's denominator, summed alike
+            self._mass_moment = np.zeros((nsim, 3))
+            self._x_now = np.zeros(nsim)
+        elif spec.forward_position != "qpos":
+            raise ValueError(f"unknown forward_position {spec.forward_position!r}")
+        if spec.needs_cfrc_ext:
+            import mujoco
+
+            self._cfrc_ext = np.zeros((nsim, model.nbody, 6))  # after mj_rnePostConstraint
+            self._contact_forces = self._cfrc_ext  # what the cost and observation read
+            if spec.contact_force_range is not None:  # Ant: clipped
+                self._contact_forces = np.zeros((nsim, model.nbody, 6))
+            self._contact_squares = np.zeros((nsim, model.nbody * 6))
+            self._contact_cost = np.zeros(nsim)
+            self._rne_data = mujoco.MjData(model)  # each simulation's MjData is copied into it
+            self._rne_cfrc_ext = self._rne_data.cfrc_ext  # a live view of its buffer
+            self._rne = mujoco.mj_rnePostConstraint
+        self._extras: list[tuple[np.ndarray, np.ndarray]] = []  # (observation part, source)
+        for field in spec.obs_extras:
+            if field == "cfrc_ext":
+                source = self._contact_forces
+            else:
+                source = self.batch.bind(field)  # refreshed by every call, as with mj_step
+            rows = source[:, _EXTRA_SKIP[field] :].reshape(nsim, -1)
+            self._extras.append((self._obs[:, at : at + rows.shape[1]], rows))
+            at += rows.shape[1]
+        if at != spec.obs_dim:
+            raise RuntimeError(f"{spec.name}'s observation has {at} entries, not {spec.obs_dim}")
+
     # ----------------------------------------------------------------- state in and out
     def reset(self, rng: np.random.Generator) -> np.ndarray:
         """Gymnasium's reset of every simulation; returns the observations ``(nsim, obs_dim)``.
 
         Simulation by simulation (in order), as ``reset_model`` draws them: ``qpos = init_qpos +
-        U(-s, s)``, then ``qvel = init_qvel + s * N(0, 1)`` (HalfCheetah) or ``+ U(-s, s)``
-        (Hopper, Walker2d), with ``s = reset_noise_scale``. ``nsim`` Gymnasium resets with the
-        same generator draw the same numbers.
+        U(-s, s)``, then ``qvel = init_qvel + s * N(0, 1)`` (HalfCheetah, Ant) or ``+ U(-s, s)``
+        (Hopper, Walker2d, Swimmer, Humanoid), with ``s = reset_noise_scale``. ``nsim``
+        Gymnasium resets with the same generator draw the same numbers.
         """
         rng = _generator(rng)
         s, nq, nv = self.spec.reset_noise_scale, self.model.nq, self.model.nv
@@ -134,6 +199,11 @@ class BatchEnv:
         self.batch.reset(stage=mjtStage.mjSTAGE_NONE)  # mj_resetData: zero ctrl, forces, warm start
         self._qpos[...] = qpos
         self._qvel[...] = qvel
+        if self.spec.needs_derived:  # Gymnasium's set_state: mj_forward (derived fields)
+            self.batch.forward()
+        if self.spec.needs_cfrc_ext:  # zeroed by mj_resetData, not computed by mj_forward
+            self._cfrc_ext.fill(0.0)
+            self._contact_forces.fill(0.0)
         self.set_active(np.ones(self.nsim, dtype=bool))
         self._unstable.fill(False)  # the reset zeroed MuJoCo's warning counters too
         self._n_unstable = 0
@@ -237,15 +307,19 @@ class BatchEnv:
         ``stop_unstable`` (default: ``stop_terminated``): simulations that become unstable
         leave :attr:`active`."""
         self._ctrl[...] = actions
-        np.copyto(self._x_before, self._qpos[:, 0])
+        np.copyto(self._x_before, self._forward_x())
         if self._n_active:
-            self.batch.step(self._ids, nstep=self.spec.frame_skip)
+            stepped = self._ids
+            self.batch.step(stepped, nstep=self.spec.frame_skip)
             self._update_stability(stop_terminated if stop_unstable is None else stop_unstable)
+            if self.spec.needs_cfrc_ext:
+                self._post_constraint(stepped)
         self._observe()
         reward, spec = self._reward, self.spec
-        # Gymnasium's reward = forward_reward + healthy_reward - ctrl_cost, summed in that order:
+        # Gymnasium's reward = forward_reward + healthy_reward - ctrl_cost, summed in that order
+        # (Ant, Humanoid: - (ctrl_cost + contact_cost)):
         # forward_reward = forward_reward_weight * ((x_after - x_before) / dt)
-        np.subtract(self._qpos[:, 0], self._x_before, out=reward)
+        np.subtract(self._forward_x(), self._x_before, out=reward)
         reward /= self._dt
         reward *= spec.forward_reward_weight
         if spec.terminates:
@@ -260,6 +334,8 @@ class BatchEnv:
         np.square(actions, out=self._squares)
         np.sum(self._squares, axis=1, out=self._ctrl_cost)
         self._ctrl_cost *= spec.ctrl_cost_weight
+        if spec.contact_cost_weight:  # costs = ctrl_cost + contact_cost (Ant, Humanoid)
+            self._ctrl_cost += self._update_contact_cost()
         reward -= self._ctrl_cost
         if self._n_active < self.nsim:
             reward *= self._active  # not stepped: no reward
@@ -284,19 +360,58 @@ class BatchEnv:
             self._active &= ~self._unstable
             self._refresh_ids()
 
+    def _forward_x(self) -> np.ndarray:
+        """The x of the forward reward now: ``qpos[0]``, Ant's torso ``xpos`` or Humanoid's
+        centre of mass, as Gymnasium's ``mass_center`` computes it (a live view or buffer)."""
+        if self.spec.forward_position == "mass_center":
+            np.einsum("b,pbj->pj", self._body_mass, self._xipos, out=self._mass_moment)
+            np.divide(self._mass_moment[:, 0], self._total_mass, out=self._x_now)
+        return self._x_now
+
+    def _post_constraint(self, ids: np.ndarray | None) -> None:
+        """``cfrc_ext`` of the simulations just stepped, as Gymnasium's ``mj_rnePostConstraint``
+        after ``mj_step`` computes it: on a copy of each one's MjData (module docstring)."""
+        get_data, data, model = self.batch.get_data, self._rne_data, self.model
+        rne, source, cfrc_ext = self._rne, self._rne_cfrc_ext, self._cfrc_ext
+        for i in range(self.nsim) if ids is None else ids.tolist():
+            get_data(i, data)
+            rne(model, data)
+            cfrc_ext[i] = source
+        if self.spec.contact_force_range is not None:  # Ant's contact_forces
+            low, high = self.spec.contact_force_range
+            np.clip(cfrc_ext, low, high, out=self._contact_forces)
+
+    def _update_contact_cost(self) -> np.ndarray:
+        """``contact_cost = weight * sum(forces**2)`` over every body's six entries (Humanoid:
+        then clipped to at most ``contact_cost_max``), into ``_contact_cost``."""
+        spec, cost = self.spec, self._contact_cost
+        np.square(self._contact_forces.reshape(self.nsim, -1), out=self._contact_squares)
+        np.sum(self._contact_squares, axis=1, out=cost)
+        cost *= spec.contact_cost_weight
+        if spec.contact_cost_max is not None:
+            np.clip(cost, -np.inf, spec.contact_cost_max, out=cost)
+        return cost
+
     def _observe(self) -> None:
-        """Observation = qpos[1:] then qvel (clipped for Hopper/Walker2d), into ``_obs``."""
-        np.copyto(self._obs_qpos, self._qpos[:, 1:])
+        """Observation = qpos[1:] (Swimmer, Ant, Humanoid: qpos[2:]) then qvel (clipped for
+        Hopper/Walker2d), then the extras of Ant and Humanoid, into ``_obs``."""
+        np.copyto(self._obs_qpos, self._qpos[:, self.spec.obs_skip_qpos :])
         clip = self.spec.obs_qvel_clip
         if clip is None:
             np.copyto(self._obs_qvel, self._qvel)
         else:
             np.clip(self._qvel, -clip, clip, out=self._obs_qvel)
+        for part, source in self._extras:
+            np.copyto(part, source)
 
     def _update_health(self) -> None:
-        """Gymnasium's ``is_healthy`` for every simulation, into ``_healthy`` (strict bounds)."""
+        """Gymnasium's ``is_healthy`` for every simulation, into ``_healthy`` (strict bounds;
+        Ant's z range includes its bounds)."""
         spec, healthy, flags = self.spec, self._healthy, self._flags
         if not spec.terminates:
+            return
+        if spec.healthy_angle_range is None:  # Ant, Humanoid: z = qpos[2] only
+            self._update_z_health()
             return
         z, angle = self._qpos[:, 1], self._qpos[:, 2]
         (z_lo, z_hi), (a_lo, a_hi) = spec.healthy_z_range, spec.healthy_angle_range
@@ -310,6 +425,23 @@ class BatchEnv:
                 np.greater(values, lo, out=above)
                 above &= np.less(values, hi, out=below)
                 healthy &= np.all(above, axis=1, out=flags)
+
+    def _update_z_health(self) -> None:
+        """Ant's and Humanoid's ``is_healthy``: the height ``z`` in its range (Ant: bounds
+        included, and ``state_vector()`` finite), into ``_healthy``."""
+        spec, healthy, flags = self.spec, self._healthy, self._flags
+        z = self._qpos[:, spec.healthy_z_index]
+        z_lo, z_hi = spec.healthy_z_range
+        if spec.healthy_closed:
+            np.greater_equal(z, z_lo, out=healthy)
+            healthy &= np.less_equal(z, z_hi, out=flags)
+        else:
+            np.greater(z, z_lo, out=healthy)
+            healthy &= np.less(z, z_hi, out=flags)
+        if spec.healthy_finite:
+            for values, finite in self._finite_checks:
+                np.isfinite(values, out=finite)
+                healthy &= np.all(finite, axis=1, out=flags)
 
 
 def available_cores() -> int:

@@ -8,7 +8,11 @@ Scenario: ``policies`` linear policies with ``W`` entries drawn from N(0, 0.1^2)
     health, termination, returns, lengths);
 (b) raw: ``mujoco.batch`` stepping plus one numpy expression for the actions, reading the
     observation straight from the state rows, on the same simulations and threads, stepping at
-    each control step exactly the simulations that (a) stepped: the physics bound of the API;
+    each control step exactly the simulations that (a) stepped: the physics bound of the API.
+    For Ant and Humanoid the state rows hold only the observation's first part (qpos[2:],
+    qvel), which the raw policy reads (the first columns of each ``W``); what (a) adds beyond it
+    (``cfrc_ext`` by ``mj_rnePostConstraint``, the derived fields) is part of what the ratio
+    (a)/(b) measures. Both run on the env's batch (persistent for Ant and Humanoid);
 (c) Gymnasium: ``gym.make(spec.gymnasium_id)`` (``"<Env>-v5"``, or ``-v4``) and a plain
     ``step`` loop with the same policies (the first ``gym_policies`` of them), one episode each.
 
@@ -62,6 +66,7 @@ def time_raw(env: BatchEnv, W: np.ndarray, lengths: np.ndarray) -> Timer:
     env.reset(np.random.default_rng(1))  # the same initial states as (a)
     batch, nstep = env.batch, env.spec.frame_skip
     obs = raw_observation(env)
+    W = np.ascontiguousarray(W[:, :, : obs.shape[1]])  # all of W but for Ant and Humanoid
     ctrl, actions = batch.bind("ctrl"), np.zeros((env.nsim, env.act_dim))
     with Timer() as timer:
         for ids in schedule:
@@ -71,11 +76,13 @@ def time_raw(env: BatchEnv, W: np.ndarray, lengths: np.ndarray) -> Timer:
 
 
 def raw_observation(env: BatchEnv) -> np.ndarray:
-    """A view of the state rows that is the unclipped observation: ``qpos[1:]`` then ``qvel``
-    are adjacent in each ``mujoco.batch`` state row."""
+    """A view of the state rows that is the unclipped observation's state part: ``qpos[1:]``
+    (Swimmer, Ant, Humanoid: ``qpos[2:]``) then ``qvel`` are adjacent in each ``mujoco.batch``
+    state row (Ant's and Humanoid's observations go on with fields the rows do not hold)."""
     state = env.batch.state
     qpos_at = (env.batch.bind("qpos").ctypes.data - state.ctypes.data) // state.itemsize
-    return state[:, qpos_at + 1 : qpos_at + env.model.nq + env.model.nv]
+    skip = env.spec.obs_skip_qpos
+    return state[:, qpos_at + skip : qpos_at + env.model.nq + env.model.nv]
 
 
 def _active_schedule(lengths: np.ndarray) -> list[np.ndarray | None]:

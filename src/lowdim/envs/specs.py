@@ -1,11 +1,14 @@
-"""What each locomotion task is: Gymnasium's HalfCheetah, Hopper and Walker2d, v5 and v4, as data.
+"""What each locomotion task is: Gymnasium's HalfCheetah, Hopper, Walker2d (v5 and v4) and
+Swimmer, Ant, Humanoid (v5), as data.
 
-Every number here is a default of Gymnasium 1.4.0's ``half_cheetah_v5.py``, ``hopper_v5.py`` and
-``walker2d_v5.py`` (or their ``*_v4.py``); the physics comes from the XML files installed with
-Gymnasium, loaded from the package (nothing copied, nothing downloaded). One control step is
-``frame_skip`` MuJoCo steps, so ``dt = timestep * frame_skip``; the observation is ``qpos[1:]``
-(the x position is left out) followed by ``qvel``, clipped to ``[-10, 10]`` for Hopper and
-Walker2d; the reward is the sum of three named terms,
+Every number here is a default of Gymnasium 1.4.0's ``<task>_v5.py`` (or ``*_v4.py``); the
+physics comes from the XML files installed with Gymnasium, loaded from the package (nothing
+copied, nothing downloaded). One control step is ``frame_skip`` MuJoCo steps, so ``dt =
+timestep * frame_skip``.
+
+The paper's three tasks (:data:`ENV_NAMES`). The observation is ``qpos[1:]`` (the x position
+is left out) followed by ``qvel``, clipped to ``[-10, 10]`` for Hopper and Walker2d; the reward
+is the sum of three named terms,
 
     forward_reward = forward_reward_weight * (x_after - x_before) / dt
     healthy_reward = spec.healthy_reward * is_healthy     (v4: every step, healthy or not)
@@ -15,9 +18,39 @@ Walker2d; the reward is the sum of three named terms,
 
 and Hopper and Walker2d terminate as soon as they are unhealthy (HalfCheetah never does).
 
+Swimmer, Ant and Humanoid (v5 only; :data:`TASK_NAMES` lists all six). Their observation
+leaves out ``qpos[0:2]`` (x and y) and does not clip ``qvel``; Ant and Humanoid append fields
+of MuJoCo's data after the step (``obs_extras``, each without the world body's row, and
+``qfrc_actuator`` without the free joint's six dofs):
+
+- Swimmer: ``qpos[2:], qvel`` (8); ``reward = forward_reward - ctrl_cost`` with x from
+  ``qpos[0]``; never terminates.
+- Ant: ``qpos[2:], qvel, clip(cfrc_ext, -1, 1)[1:]`` (105); x is the torso's ``xpos``;
+  healthy while ``qpos``/``qvel`` are finite and ``0.2 <= z <= 1`` (bounds included);
+- Humanoid: ``qpos[2:], qvel, cinert[1:], cvel[1:], qfrc_actuator[6:], cfrc_ext[1:]`` (348);
+  x is the centre of mass (``body_mass``-weighted ``xipos``); healthy while ``1 < z < 2``;
+
+where z is ``qpos[2]``, and both terminate when unhealthy, with
+
+    forward_reward = forward_reward_weight * (x_after - x_before) / dt
+    healthy_reward = spec.healthy_reward * is_healthy
+    ctrl_cost      = ctrl_cost_weight * sum(action**2)    (Humanoid: of data.ctrl, the same
+                                                           numbers: MuJoCo does not clamp it)
+    contact_cost   = contact_cost_weight * sum(forces**2) (forces: Ant's clipped cfrc_ext, all
+                                                           bodies; Humanoid's cfrc_ext, the
+                                                           cost then clipped to at most 10)
+    reward = (forward_reward + healthy_reward) - (ctrl_cost + contact_cost)
+
+summed in that order. As in Gymnasium, these derived quantities are those MuJoCo's data holds
+after ``mj_step`` (computed before its last integration; all three XMLs integrate with RK4, so
+at the last Runge-Kutta stage) and, for ``cfrc_ext``, after ``mj_rnePostConstraint``, which
+Gymnasium calls after every step (see :mod:`lowdim.envs.batch_env`). All three XMLs give the
+actuators a control range of ``[-1, 1]`` but Humanoid's, which is ``[-0.4, 0.4]``.
+
 Two versions. The plain name (``"Hopper"``, or ``"Hopper-v5"``) is v5, lowdim's default;
 ``"Hopper-v4"`` is v4, the semantics of the v2-era models the paper's authors trained on
-(``--profile authors``, issue 8 item 10). v4 differs from v5 in exactly two ways here:
+(``--profile authors``, issue 8 item 10), offered for the paper's three tasks only. v4 differs
+from v5 in exactly two ways here:
 
 - the healthy reward of Hopper and Walker2d is paid on every step, the terminating one included
   (``float(is_healthy or terminate_when_unhealthy)``; v5 fixed that, Gymnasium issue 526);
@@ -33,13 +66,15 @@ from __future__ import annotations
 import importlib.util
 import re
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-ENV_NAMES: tuple[str, ...] = ("HalfCheetah", "Hopper", "Walker2d")
+ENV_NAMES: tuple[str, ...] = ("HalfCheetah", "Hopper", "Walker2d")  # the paper's three tasks
+TASK_NAMES: tuple[str, ...] = (*ENV_NAMES, "Swimmer", "Ant", "Humanoid")  # every task, v5
 VERSIONS: tuple[int, ...] = (5, 4)  # Gymnasium versions offered; the first is the default
+V4_TASKS: tuple[str, ...] = ENV_NAMES  # the tasks offered in v4 too (the others: v5 only)
 
 
 @dataclass(frozen=True)
@@ -71,11 +106,32 @@ class EnvSpec:
     healthy_angle_range: tuple[float, float] | None
     healthy_state_range: tuple[float, float] | None  # on state_vector()[2:] (Hopper only)
     healthy_reward_every_step: bool  # v4: paid even on the unhealthy (terminating) step
+    # Swimmer, Ant and Humanoid; the defaults are the values of the paper's three tasks
+    obs_skip_qpos: int = 1  # leading qpos left out of the observation (x; or x and y)
+    obs_extras: tuple[str, ...] = ()  # MjData fields after qvel (module docstring)
+    forward_position: str = "qpos"  # x of the forward reward: "qpos" (qpos[0]), "xpos" (the
+    # torso's, Ant), "mass_center" (Humanoid)
+    healthy_z_index: int = 1  # the qpos entry healthy_z_range bounds (Ant, Humanoid: 2)
+    healthy_closed: bool = False  # z range with its bounds included (Ant); else strict
+    healthy_finite: bool = False  # healthy only while qpos and qvel are finite (Ant)
+    contact_cost_weight: float = 0.0  # 0: no contact cost
+    contact_force_range: tuple[float, float] | None = None  # Ant: cfrc_ext clipped to it
+    contact_cost_max: float | None = None  # Humanoid: the contact cost clipped to at most it
 
     @property
     def dt(self) -> float:
         """Seconds per control step, computed as Gymnasium does (``timestep * frame_skip``)."""
         return self.timestep * self.frame_skip
+
+    @property
+    def needs_cfrc_ext(self) -> bool:
+        """Whether a step reads ``cfrc_ext`` (``mj_rnePostConstraint``): Ant, Humanoid."""
+        return "cfrc_ext" in self.obs_extras or self.contact_cost_weight != 0.0
+
+    @property
+    def needs_derived(self) -> bool:
+        """Whether a step reads fields MuJoCo derives from the state (not only qpos, qvel)."""
+        return bool(self.obs_extras) or self.forward_position != "qpos" or self.needs_cfrc_ext
 
     @property
     def gymnasium_id(self) -> str:
@@ -150,46 +206,147 @@ _V5: dict[str, EnvSpec] = {  # by task
         healthy_state_range=None,
         healthy_reward_every_step=False,
     ),
+    "Swimmer": EnvSpec(
+        name="Swimmer",
+        task="Swimmer",
+        version=5,
+        xml_file="swimmer.xml",
+        obs_dim=8,
+        act_dim=2,
+        frame_skip=4,
+        timestep=0.01,
+        torso_body="torso",
+        terminates=False,
+        forward_reward_weight=1.0,
+        ctrl_cost_weight=1e-4,
+        healthy_reward=0.0,
+        reset_noise_scale=0.1,
+        qvel_noise="uniform",
+        obs_qvel_clip=None,
+        healthy_z_range=None,
+        healthy_angle_range=None,
+        healthy_state_range=None,
+        healthy_reward_every_step=False,
+        obs_skip_qpos=2,
+    ),
+    "Ant": EnvSpec(
+        name="Ant",
+        task="Ant",
+        version=5,
+        xml_file="ant.xml",
+        obs_dim=105,
+        act_dim=8,
+        frame_skip=5,
+        timestep=0.01,
+        torso_body="torso",  # Gymnasium's main_body (body 1)
+        terminates=True,
+        forward_reward_weight=1.0,
+        ctrl_cost_weight=0.5,
+        healthy_reward=1.0,
+        reset_noise_scale=0.1,
+        qvel_noise="normal",
+        obs_qvel_clip=None,
+        healthy_z_range=(0.2, 1.0),
+        healthy_angle_range=None,
+        healthy_state_range=None,
+        healthy_reward_every_step=False,
+        obs_skip_qpos=2,
+        obs_extras=("cfrc_ext",),
+        forward_position="xpos",
+        healthy_z_index=2,
+        healthy_closed=True,
+        healthy_finite=True,
+        contact_cost_weight=5e-4,
+        contact_force_range=(-1.0, 1.0),
+    ),
+    "Humanoid": EnvSpec(
+        name="Humanoid",
+        task="Humanoid",
+        version=5,
+        xml_file="humanoid.xml",
+        obs_dim=348,
+        act_dim=17,
+        frame_skip=5,
+        timestep=0.003,
+        torso_body="torso",
+        terminates=True,
+        forward_reward_weight=1.25,
+        ctrl_cost_weight=0.1,
+        healthy_reward=5.0,
+        reset_noise_scale=1e-2,
+        qvel_noise="uniform",
+        obs_qvel_clip=None,
+        healthy_z_range=(1.0, 2.0),
+        healthy_angle_range=None,
+        healthy_state_range=None,
+        healthy_reward_every_step=False,
+        obs_skip_qpos=2,
+        obs_extras=("cinert", "cvel", "qfrc_actuator", "cfrc_ext"),
+        forward_position="mass_center",
+        healthy_z_index=2,
+        contact_cost_weight=5e-7,
+        contact_cost_max=10.0,
+    ),
 }
 
 
 # v4 = v5 but for the healthy reward's bug and Walker2d's v2-era feet (module docstring)
 _V4: dict[str, EnvSpec] = {
     task: replace(
-        spec,
+        _V5[task],
         name=f"{task}-v4",
         version=4,
-        healthy_reward_every_step=spec.terminates,  # HalfCheetah has no healthy reward
-        xml_file="walker2d.xml" if task == "Walker2d" else spec.xml_file,
+        healthy_reward_every_step=_V5[task].terminates,  # HalfCheetah has no healthy reward
+        xml_file="walker2d.xml" if task == "Walker2d" else _V5[task].xml_file,
     )
-    for task, spec in _V5.items()
+    for task in V4_TASKS
 }
 _SPECS: dict[str, EnvSpec] = {spec.name: spec for spec in (*_V5.values(), *_V4.values())}
 
 
-def canonical_env_name(name: str) -> str:
+def canonical_env_name(name: str, tasks: Sequence[str] = ENV_NAMES) -> str:
     """``"hopper-v5"`` -> ``"Hopper"``, ``"hopper-v4"`` -> ``"Hopper-v4"``: case-insensitive.
 
-    No suffix or ``-v5`` is Gymnasium v5 (named by the task alone, so names saved before v4
-    existed keep their meaning); ``-v4`` is v4. Raises ``ValueError`` listing the valid names
-    for anything else.
+    ``tasks`` are the tasks the caller takes: by default the paper's three (:data:`ENV_NAMES`),
+    which every command takes; :data:`TASK_NAMES` for all six (what :func:`env_spec`,
+    :class:`~lowdim.envs.BatchEnv`, :func:`~lowdim.envs.rollout` and ``lowdim bench rollout``
+    take). No suffix or ``-v5`` is Gymnasium v5 (named by the task alone, so names saved before
+    v4 existed keep their meaning); ``-v4`` is v4, offered for :data:`V4_TASKS` only. Raises
+    ``ValueError`` listing the valid names for anything else, and saying so for the ``-v4`` of
+    a v5-only task.
     """
     text = str(name).strip()
     match = re.fullmatch(r"(?P<task>.+?)(?:-v(?P<version>\d+))?", text.lower())
+    known = None
     if match is not None:
         version = int(match["version"] or VERSIONS[0])
-        for valid in ENV_NAMES:
-            if valid.lower() == match["task"] and version in VERSIONS:
-                return valid if version == VERSIONS[0] else f"{valid}-v{version}"
+        known = next((task for task in TASK_NAMES if task.lower() == match["task"]), None)
+        if known is not None and version in VERSIONS[1:] and known not in V4_TASKS:
+            raise ValueError(
+                f"{text!r}: lowdim offers {known} in Gymnasium v{VERSIONS[0]} only (name it "
+                f"{known!r} or '{known}-v{VERSIONS[0]}'); -v{version} exists for "
+                f"{', '.join(V4_TASKS)}"
+            )
+        if known in tasks and version in VERSIONS:
+            return known if version == VERSIONS[0] else f"{known}-v{version}"
+    offered = [task for task in tasks if task in V4_TASKS]
+    note = f", '-v4' selects Gymnasium v4 for {', '.join(offered)}" if offered else ""
+    hint = ""
+    if known is not None and known not in tasks:
+        hint = (
+            f"; {known} is one of lowdim's batched tasks (BatchEnv, rollout, bench rollout) "
+            "but not one this takes yet"
+        )
     raise ValueError(
-        f"unknown environment {text!r}; valid names are {', '.join(ENV_NAMES)} "
-        "(case-insensitive; an optional '-v5' suffix is accepted, '-v4' selects Gymnasium v4)"
+        f"unknown environment {text!r}; valid names are {', '.join(tasks)} "
+        f"(case-insensitive; an optional '-v5' suffix is accepted{note}){hint}"
     )
 
 
 def env_spec(name: str) -> EnvSpec:
-    """The :class:`EnvSpec` of ``name`` (any spelling :func:`canonical_env_name` accepts)."""
-    return _SPECS[canonical_env_name(name)]
+    """The :class:`EnvSpec` of ``name``: any spelling ``canonical_env_name(name, TASK_NAMES)``
+    accepts (any of the six tasks)."""
+    return _SPECS[canonical_env_name(name, TASK_NAMES)]
 
 
 def asset_path(spec: EnvSpec) -> Path:
