@@ -110,7 +110,8 @@ class Rule:
     too; never a bool or a float such as 2.0); a ``float`` any finite real number (ints
     accepted, returned as floats). ``low``/``high`` bound it, each end closed unless
     ``low_open``/``high_open``; ``limit`` is a safety cap above every sensible value (from
-    :mod:`lowdim.limits`), refused as "at most ...". ``choices`` lists the values of a ``str``.
+    :mod:`lowdim.limits`), refused as "at most ...". ``choices`` lists the values of a ``str``,
+    or is a function returning them (a registry's names, read when a value is checked).
     ``meaning`` is one line for documentation; ``hint``, when given, ends every refusal with
     what to do instead."""
 
@@ -121,7 +122,7 @@ class Rule:
     low_open: bool = False
     high_open: bool = False
     limit: float | None = None
-    choices: tuple[Any, ...] = ()
+    choices: tuple[Any, ...] | Callable[[], tuple[Any, ...]] = ()
     meaning: str = ""
     hint: str = ""
 
@@ -132,6 +133,10 @@ class Rule:
     def check(self, value: Any, where: str | None = None) -> Any:
         """:func:`check` with this rule."""
         return check(self, value, where)
+
+    def options(self) -> tuple[Any, ...]:
+        """The choices now (a registry's, when ``choices`` is a function)."""
+        return tuple(self.choices() if callable(self.choices) else self.choices)
 
     def describe(self) -> str:
         """What the rule accepts, in words: ``an integer >= 1 (at most 1024)``."""
@@ -151,8 +156,8 @@ class Rule:
     def _expected(self) -> str:
         if self.kind is bool:
             return "true or false"
-        if self.choices:
-            names = [str(c) for c in self.choices]
+        if self.options():
+            names = [str(c) for c in self.options()]
             if len(names) == 2:
                 return f"{names[0]} or {names[1]}"
             return "one of " + ", ".join(names)
@@ -209,7 +214,8 @@ def _check(rule: Rule, value: Any, param: str, item: str = "") -> Any:
             raise refuse(expected)
         return value
     if rule.kind is str:
-        if not isinstance(value, str) or (rule.choices and value not in rule.choices):
+        choices = rule.options()
+        if not isinstance(value, str) or (choices and value not in choices):
             raise refuse(expected)
         return value
     if rule.kind is int:

@@ -42,7 +42,7 @@ import pickle
 import signal
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -63,10 +63,22 @@ class PostProcessed:
 
 
 class PostProcessor:
-    """Divides each rollout's return by a dimension of its (normalised) states."""
+    """Divides each rollout's return by a dimension of its (normalised) states.
+
+    The class attributes are the post-processor's entry in the registry (:func:`register`),
+    which the rest of lowdim reads instead of lists of its own: the config's choices, the
+    experiment's training plan, the report's reader and tables, the CLI's help.
+    """
 
     name: ClassVar[str] = ""
     needs_states: ClassVar[bool] = True
+    continues_baseline: ClassVar[bool] = False
+    """Trained for ``train.mesh_epochs`` from the seed's baseline policy (identity; Hopper:
+    madogram), as the paper trains its mesh posts (Table 1 footnote), rather than from scratch
+    for ``train.scratch_epochs``."""
+    report_tables: ClassVar[tuple[str, ...]] = ()
+    """The report's tables that compare it with the baseline (:data:`REPORT_TABLES`); every
+    post appears in Table 4 (robustness) and the learning curves whatever this says."""
 
     def dimension(self, states: np.ndarray, terminated: bool) -> float:
         """``D`` for one rollout: ``states`` (length, n_obs), normalised, until termination."""
@@ -258,11 +270,15 @@ class MeshDimension(AfterTransient):
 class LowerMesh(MeshDimension):
     name = "lower-mesh"
     bound = "lower"
+    continues_baseline = True
+    report_tables = ("mesh", "set")
 
 
 class UpperMesh(MeshDimension):
     name = "upper-mesh"
     bound = "upper"
+    continues_baseline = True
+    report_tables = ("mesh",)
 
 
 class SetDimension(AfterTransient):
@@ -273,6 +289,8 @@ class SetDimension(AfterTransient):
 
     estimator: ClassVar[str] = ""
     min_states = 3
+    continues_baseline = True
+    report_tables = ("set",)
 
     def measure(self, states: np.ndarray) -> float:
         import lowdim.dims
@@ -302,6 +320,7 @@ class Variation(PostProcessor):
     """
 
     order: ClassVar[float] = 1.0
+    report_tables = ("variation",)
 
     def __init__(self, authors: bool = False) -> None:
         self.authors = bool(authors)
@@ -332,23 +351,77 @@ def _variant(authors: bool) -> dict[str, object]:
 
 
 POSTPROCESSORS: dict[str, Callable[..., PostProcessor]] = {}
-"""Registry: post-processor name -> factory (a :class:`PostProcessor` subclass)."""
+"""Registry: post-processor name -> factory (a :class:`PostProcessor` subclass), in the order
+the report lists them."""
+
+REPORT_TABLES: dict[str, str] = {
+    "mesh": "Tables 1 and 2: mesh dimensions and returns, noiseless and under noise",
+    "variation": "Table 3: variation dimensions beside the lower mesh dimension (vs identity)",
+    "set": "Table 6 (beyond the paper): correlation and MLE dimensions",
+}
+"""The report tables a post-processor can ask to be compared in (``report_tables``)."""
 
 
 def register(factory: Callable[..., PostProcessor], name: str | None = None) -> None:
-    """Make ``factory`` available to :func:`make_postprocessor` (and ``lowdim train --post``)."""
+    """Make ``factory`` available by name everywhere: :func:`make_postprocessor`, ``lowdim
+    train --post``, a reproduce config's ``posts`` and the report (one function and this call
+    are all a new post-processor needs; see the README's example). A factory that is not a
+    :class:`PostProcessor` subclass is trained from scratch and appears in no comparison table
+    but Table 4."""
     key = name or getattr(factory, "name", "")
-    if not key:
-        raise ValueError("a post-processor needs a non-empty name")
+    if not key or not isinstance(key, str) or key != key.strip().lower().replace("_", "-"):
+        raise ValueError(
+            f"a post-processor needs a non-empty lower-case name with '-' for spaces, got {key!r}"
+        )
+    unknown = set(getattr(factory, "report_tables", ())) - set(REPORT_TABLES)
+    if unknown:
+        raise ValueError(
+            f"{key}: unknown report tables {sorted(unknown)}; "
+            f"choose from {', '.join(REPORT_TABLES)}"
+        )
     POSTPROCESSORS[key] = factory
 
 
-for _cls in (Identity, LowerMesh, UpperMesh, Madogram, Variogram, Correlation, MaximumLikelihood):
+for _cls in (Identity, Madogram, Variogram, LowerMesh, UpperMesh, Correlation, MaximumLikelihood):
     register(_cls)
 
 
 def postprocessor_names() -> tuple[str, ...]:
+    """Every registered post-processor, in the report's order."""
     return tuple(POSTPROCESSORS)
+
+
+class _RegisteredNames(Sequence[str]):
+    """The registry's names as a sequence read at each use, so a module-level constant
+    (``lowdim.report.reader.POSTS``) includes a post registered after that module's import."""
+
+    def __getitem__(self, i):  # type: ignore[override]
+        return postprocessor_names()[i]
+
+    def __len__(self) -> int:
+        return len(POSTPROCESSORS)
+
+    def __contains__(self, name: object) -> bool:
+        return name in POSTPROCESSORS
+
+    def __repr__(self) -> str:
+        return f"REGISTERED_POSTS{postprocessor_names()}"
+
+
+REGISTERED_POSTS: Sequence[str] = _RegisteredNames()
+"""Every registered post-processor (a live view of :data:`POSTPROCESSORS`'s names)."""
+
+
+def continued_posts() -> tuple[str, ...]:
+    """The posts trained from the seed's baseline policy (``continues_baseline``)."""
+    return tuple(n for n, f in POSTPROCESSORS.items() if getattr(f, "continues_baseline", False))
+
+
+def posts_in_table(table: str) -> tuple[str, ...]:
+    """The posts that ask to be compared in the report's ``table`` (:data:`REPORT_TABLES`)."""
+    if table not in REPORT_TABLES:
+        raise ValueError(f"unknown report table {table!r}; choose from {', '.join(REPORT_TABLES)}")
+    return tuple(n for n, f in POSTPROCESSORS.items() if table in getattr(f, "report_tables", ()))
 
 
 def make_postprocessor(name: str | PostProcessor, **options: object) -> PostProcessor:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import math
 import signal
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from typing import Any, NoReturn
 
@@ -60,9 +60,25 @@ def _main(
         is_eager=True,
         help="Print the installed version of lowdim and exit.",
     ),
+    imports: list[str] = typer.Option(
+        [],
+        "--import",
+        metavar="MODULE",
+        show_default=False,
+        help="Import this Python module first (repeatable), so that what it registers (a "
+        "post-processor, a Gymnasium environment) is available to the command, its child "
+        "processes and Ray workers: lowdim --import mypkg train --post my-post ...",
+    ),
 ) -> None:
     """Train reinforcement-learning policies whose trajectories have a low fractional
     dimension, measure that dimension, and show what it buys (Gillen & Byl, CoRL 2020)."""
+    if imports:
+        from lowdim.plugins import PluginError, import_modules
+
+        try:
+            import_modules(imports)
+        except PluginError as exc:
+            fail(str(exc))
 
 
 stdout = Console()
@@ -78,6 +94,12 @@ def timed_progress(label: str, enabled: bool) -> Any:
     from lowdim._progress import timed_progress as on_console
 
     return on_console(label, enabled, stderr)
+
+
+def one_of(names: Sequence[str]) -> str:
+    """``a, b or c``: a registry's names for a help text."""
+    names = list(names)
+    return names[0] if len(names) == 1 else f"{', '.join(names[:-1])} or {names[-1]}"
 
 
 def option_name(name: str) -> str:

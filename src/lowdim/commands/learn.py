@@ -16,7 +16,16 @@ from typing import Any
 import typer
 
 from lowdim._text import terminal_safe
-from lowdim.commands._common import app, bench_app, emit, exit_on_signals, fail, stderr
+from lowdim.commands._common import (
+    app,
+    bench_app,
+    emit,
+    exit_on_signals,
+    fail,
+    one_of,
+    stderr,
+)
+from lowdim.postprocess import postprocessor_names
 
 
 def _env_name(env: str) -> str:
@@ -100,8 +109,7 @@ def train(
     env: str | None = typer.Option(None, help="HalfCheetah, Hopper or Walker2d (-v5 accepted)."),
     post: str | None = typer.Option(
         None,
-        help="identity, madogram, variogram, lower-mesh, upper-mesh, correlation or mle "
-        "[identity].",
+        help=f"{one_of(postprocessor_names())} [identity].",
     ),
     epochs: int | None = typer.Option(None, help="Epochs to train in total [100]."),
     seed: int | None = typer.Option(None, help="Random seed [0]."),

@@ -104,23 +104,16 @@ from lowdim.envs.disturbances import PUSH_MAGNITUDE, PUSH_RATE
 from lowdim.evaluate import EPISODES, RETURN_STEPS, STEPS, TRANSIENT
 from lowdim.limits import CHECKPOINT_EVERY, EPOCHS, MAX_CONFIG_KEY_PARTS, SEED
 from lowdim.params import ParamError, Rule, check_field, ruled
+from lowdim.postprocess import continued_posts, postprocessor_names
 from lowdim.profile import MESH_INIT_POST, Profile
 from lowdim.robustness import DISTURBANCE, DISTURBANCES, PROBES, TARGET, TOLERANCE
 
 PRESET_NAMES: tuple[str, ...] = ("smoke", "demo", "study", "paper")
-ALL_POSTS: tuple[str, ...] = (
-    "identity",
-    "madogram",
-    "variogram",
-    "lower-mesh",
-    "upper-mesh",
-    "correlation",
-    "mle",
-)
-CONTINUED_POSTS: tuple[str, ...] = ("lower-mesh", "upper-mesh", "correlation", "mle")
-"""Posts trained for ``train.mesh_epochs`` from the seed's baseline policy (the paper's Table 1
-footnote for the mesh posts; correlation and mle, beyond the paper, the same way), measured on
-the states after ``ars.transient``."""
+ALL_POSTS: tuple[str, ...] = postprocessor_names()
+"""The built-in post-processors (the default ``posts``); a config may name any registered one
+(:func:`lowdim.postprocess.register`), and those trained from the seed's baseline policy are
+the ones whose registry entry says so (``continues_baseline``: the mesh posts, as in the paper's
+Table 1 footnote, and correlation and mle beyond the paper)."""
 ROBUSTNESS_DISTURBANCES: tuple[str, ...] = DISTURBANCES
 CONFIG_MAX_BYTES = 1 << 20
 """A config file larger than this is not a config (ours are well under 5 kB)."""
@@ -132,7 +125,7 @@ ENV = Rule(
     str,
     meaning="a registered task: HalfCheetah, Hopper or Walker2d (a -v5/-v4 suffix is accepted)",
 )
-POST = Rule("post", str, choices=ALL_POSTS, meaning="a post-processor")
+POST = Rule("post", str, choices=postprocessor_names, meaning="a registered post-processor")
 SHIPPED_IDENTITY = Rule(
     "shipped_identity",
     bool,
@@ -470,13 +463,13 @@ def validate(config: ExperimentConfig) -> ExperimentConfig:
         posts = config.posts_for(env)
         for post in posts:
             init = config.mesh_init_post(env)
-            if post in CONTINUED_POSTS and init not in posts:
+            if post in continued_posts() and init not in posts:
                 key = _posts_key(config, env)
                 raise ConfigError(
                     f"{key}: {post} on {env} continues from the seed's {init} policy (paper "
                     f"Table 1 footnote), but {key} does not list {init!r}; add it to {key}"
                 )
-    for post in CONTINUED_POSTS:
+    for post in continued_posts():
         if not any(post in config.posts_for(env) for env in config.envs):
             continue
         if config.ars.rollout_steps < config.ars.transient + 3:

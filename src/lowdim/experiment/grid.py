@@ -28,7 +28,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from lowdim.experiment.config import CONTINUED_POSTS, ExperimentConfig, mesh_analysis_posts
+from lowdim.experiment.config import ExperimentConfig, mesh_analysis_posts
 from lowdim.experiment.tasks import (
     SHIPPED_EPOCHS,
     EvalTask,
@@ -38,6 +38,7 @@ from lowdim.experiment.tasks import (
     shipped_policy,
     trains_like_paper,
 )
+from lowdim.postprocess import continued_posts
 
 STAGES = ("train", "evaluate", "robustness", "mesh_analysis")
 """The stages in the order they run (a task depends only on tasks of earlier stages)."""
@@ -85,9 +86,8 @@ def build_grid(config: ExperimentConfig) -> Grid:
     depends on."""
     train: list[TrainTask] = []
     every = dict.fromkeys(p for env in config.envs for p in config.posts_for(env))
-    ordered = [p for p in every if p not in CONTINUED_POSTS] + [
-        p for p in every if p in CONTINUED_POSTS
-    ]
+    continued = continued_posts()
+    ordered = [p for p in every if p not in continued] + [p for p in every if p in continued]
     shipped_ok = config.train.shipped_identity and trains_like_paper(config.profile)
     for post in ordered:
         for env in config.envs:
@@ -95,7 +95,7 @@ def build_grid(config: ExperimentConfig) -> Grid:
                 continue
             for seed in config.seeds:
                 task = TrainTask(env, post, seed, config.train.scratch_epochs)
-                if post in CONTINUED_POSTS:
+                if post in continued:
                     task = replace(
                         task, epochs=config.train.mesh_epochs, init_post=config.mesh_init_post(env)
                     )

@@ -39,6 +39,7 @@ from lowdim.experiment.grid import Grid, build_grid
 from lowdim.experiment.scheduler import TASK_STAGES, Pass, StageFailed, Summary, run_grid
 from lowdim.experiment.store import Store
 from lowdim.experiment.tasks import Task, run_name
+from lowdim.plugins import child_environment, import_inherited
 
 POLL_S = 0.2
 
@@ -89,6 +90,7 @@ class _Child:
             # itself (in order, so that it can wait for their checkpoints).
             self.process = subprocess.Popen(
                 [sys.executable, "-m", "lowdim.experiment.local", *args],
+                env={**os.environ, **child_environment()},  # the user's --import modules
                 stdin=subprocess.DEVNULL,
                 stdout=log_file,
                 stderr=log_file,
@@ -269,6 +271,7 @@ def _child_main(argv: list[str]) -> None:
     signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     from lowdim.run import TrainingDiverged, TrainingInterrupted
 
+    import_inherited()  # what the parent registered (lowdim --import), before the grid
     marker = layout.read_marker(root)
     if marker is None:
         sys.exit(f"lowdim: error: {root} is not a reproduce store")

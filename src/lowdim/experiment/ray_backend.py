@@ -57,6 +57,7 @@ from lowdim.experiment.ray_cluster import (
 from lowdim.experiment.scheduler import Pass, StageFailed, Summary, run_grid
 from lowdim.experiment.store import Store
 from lowdim.experiment.tasks import Task
+from lowdim.plugins import child_environment, import_inherited
 
 MAX_RETRIES = 3
 """Times a task whose worker or node died is started again (from its run's checkpoint)."""
@@ -78,6 +79,7 @@ def run_task(store: Store, task: Task, *upstream: Any) -> dict[str, Any]:
     runs are finished). Returns where and how it ran, for the manifest."""
     import ray
 
+    import_inherited()  # the driver's lowdim --import modules (their registrations)
     assigned = ray.get_runtime_context().get_assigned_resources()
     cpus = max(1, int(assigned.get("CPU", 1)))
     facts = task.run(store, cpus)
@@ -126,7 +128,11 @@ class RayExecutor:
 
     def _options(self, cpus: int, name: str) -> dict[str, Any]:
         env = dict(self.extra)
-        env_vars = {**pinned_runtime_env(cpus)["env_vars"], **env.pop("env_vars", {})}
+        env_vars = {
+            **pinned_runtime_env(cpus)["env_vars"],
+            **child_environment(),
+            **env.pop("env_vars", {}),
+        }
         return {
             "num_cpus": cpus,
             "max_retries": MAX_RETRIES,  # the worker or its node died: start it again

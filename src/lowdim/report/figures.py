@@ -48,6 +48,14 @@ COLORS = {
     "correlation": "tab:orange",
     "mle": "tab:brown",
 }
+"""The built-in posts' colours; a post registered beyond them gets one of Matplotlib's cycle."""
+
+
+def _color(post: str) -> str:
+    if post in COLORS:
+        return COLORS[post]
+    names = list(POSTS)
+    return f"C{(names.index(post) if post in names else len(names)) % 10}"
 
 
 def _pyplot():
@@ -151,7 +159,7 @@ def learning_curves(store: Store, path: Path) -> Path | None:
                 values = pd.DataFrame({s: m[field] for s, m in by_seed.items()}).sort_index()
                 mean, low, high = _t_band(values)
                 x = values.index.to_numpy()
-                color = COLORS[post]
+                color = _color(post)
                 n = values.shape[1]
                 ax.plot(x, mean, color=color, label=f"{post} ({n} seed{'s' * (n != 1)})")
                 ax.fill_between(x, low, high, color=color, alpha=0.2, linewidth=0)
@@ -230,7 +238,7 @@ def mesh_sizes(store: Store, path: Path) -> Path | None:
     )
     for ax, (env, seed, fits) in zip(axes[0], panels, strict=True):
         for post, fit in fits.items():
-            color = COLORS[post]
+            color = _color(post)
             ax.loglog(fit.box_sizes, fit.mesh_sizes, "o", color=color, ms=3.5, label=post)
             d = fit.box_sizes[fit.fit_start :]
             ax.loglog(
@@ -305,7 +313,7 @@ def failure_rates(store: Store, table4: Table, path: Path) -> Path | None:
                 ys.append(float(r["mean"]))
                 lows.append(max(0.0, float(r["mean"]) - float(low)))
                 highs.append(max(0.0, float(high) - float(r["mean"])))
-            ax.bar(xs, ys, width, color=COLORS[post], label=post, yerr=[lows, highs], capsize=3)
+            ax.bar(xs, ys, width, color=_color(post), label=post, yerr=[lows, highs], capsize=3)
         labels = []
         for dist in dists:
             r = sub[sub["disturbance"] == dist].iloc[0]
@@ -346,7 +354,7 @@ def return_vs_lower(store: Store, path: Path) -> Path | None:
             if post not in sub.index.get_level_values("post"):
                 continue
             pts = sub.xs(post, level="post")
-            ax.scatter(pts["lower"], pts["return"], color=COLORS[post], label=post, s=25)
+            ax.scatter(pts["lower"], pts["return"], color=_color(post), label=post, s=25)
         ax.set_xlabel("lower mesh dimension (seed mean)")
         ax.set_ylabel("return (seed mean)")
         ax.set_title(env)

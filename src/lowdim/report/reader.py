@@ -51,6 +51,7 @@ from lowdim.experiment.store import (
     read_mesh_analysis,
 )
 from lowdim.limits import MAX_RESULT_MAGNITUDE, MAX_SEED
+from lowdim.postprocess import REGISTERED_POSTS
 
 MAX_RESULTS_BYTES = 512 * 2**20
 """Largest results.csv read. The paper's whole grid (3 tasks x 5 posts x 10 seeds, evaluation
@@ -63,8 +64,9 @@ MAX_INDEX = MAX_SEED
 """Largest seed or episode number: :data:`lowdim.limits.MAX_SEED`, the bound training and the
 config also keep (a larger one is damage)."""
 
-POSTS = ("identity", "madogram", "variogram", "lower-mesh", "upper-mesh", "correlation", "mle")
-"""Post-processors in the order the report lists them (lowdim.postprocess's names)."""
+POSTS = REGISTERED_POSTS
+"""Post-processors a store may hold, in the order the report lists them: every registered one
+(lowdim.postprocess's registry, read at each use)."""
 ENV_PATTERN = re.compile(r"^(HalfCheetah|Hopper|Walker2d)(-v[45])?$")
 """Environment names a store may hold (lowdim.envs.specs accepts these)."""
 
@@ -244,7 +246,7 @@ def read_results(path: Path) -> pd.DataFrame:
     bad_env = ~table["env"].str.fullmatch(ENV_PATTERN)
     _refuse_rows(where, table, bad_env, "env", "HalfCheetah, Hopper or Walker2d (-v5/-v4)")
     for column, choices in _TEXT_CHOICES.items():
-        _refuse_rows(where, table, ~table[column].isin(choices), column, ", ".join(choices))
+        _refuse_rows(where, table, ~table[column].isin(list(choices)), column, ", ".join(choices))
     for column in _INT_COLUMNS:
         numbers = pd.to_numeric(table[column], errors="coerce")
         bad = numbers.isna() | (numbers < 0) | (numbers > MAX_INDEX)
@@ -279,9 +281,15 @@ def _refuse_rows(where: str, table: pd.DataFrame, bad: pd.Series, column: str, w
     first = int(np.flatnonzero(bad.to_numpy())[0])
     value = str(table[column].iloc[first])
     shown = value if len(value) <= 40 else value[:40] + "..."
+    advice = "the store is damaged: run lowdim reproduce again with the same --out"
+    if column == "post" and re.fullmatch(r"[a-z0-9][a-z0-9-]{0,39}", value):
+        advice = (
+            "if a module of yours registers it, name that module: lowdim --import MODULE "
+            f"report ...; else {advice}"
+        )
     raise StoreError(
         f"{where!r} row {first + 2} (and {int(bad.sum()) - 1} more): {column} is {shown!r}, "
-        f"expected {want}; the store is damaged: run lowdim reproduce again with the same --out"
+        f"expected {want}; {advice}"
     )
 
 

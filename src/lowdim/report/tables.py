@@ -34,6 +34,7 @@ import numpy as np
 import pandas as pd
 
 from lowdim._text import markdown_safe
+from lowdim.postprocess import posts_in_table
 from lowdim.report import paper_numbers as paper
 from lowdim.report.reader import POSTS, MeshAnalysisRow, Store, read_mesh_analyses
 from lowdim.report.stats import CellStats, Comparison, cell_stats, compare, format_p
@@ -53,11 +54,6 @@ DISTURBANCE_LABELS = {
     "obs": "observation noise std",
     "push": "push magnitude",
 }
-MESH_POSTS = ("lower-mesh", "upper-mesh")
-VARIATION_POSTS = ("variogram", "madogram")
-SET_POSTS = ("lower-mesh", "correlation", "mle")
-"""Table 6: the posts that lower a dimension of the set of states (the mesh one, and the two
-the estimator validation found closer to the truth at 800 states, docs/estimators.md)."""
 ROBUSTNESS_DISTURBANCES = ("action", "obs", "push")
 
 CSV_COLUMNS = [
@@ -386,7 +382,7 @@ def table1(store: Store) -> Table:
         "none",
         ("lower", "upper", "return"),
         paper.TABLE1,
-        lambda env, present: (baseline_post(env, present), list(MESH_POSTS)),
+        lambda env, present: (baseline_post(env, present), list(posts_in_table("mesh"))),
         MESH_CAPTION,
     )
 
@@ -399,7 +395,7 @@ def table2(store: Store) -> Table:
         "table2",
         ("lower", "upper", "return"),
         paper.TABLE2,
-        lambda env, present: (baseline_post(env, present), list(MESH_POSTS)),
+        lambda env, present: (baseline_post(env, present), list(posts_in_table("mesh"))),
         MESH_CAPTION,
     )
 
@@ -412,7 +408,7 @@ def table3(store: Store) -> Table:
         "none",
         ("variogram", "madogram", "lower", "return"),
         paper.TABLE3,
-        lambda env, present: ("identity", list(VARIATION_POSTS)),
+        lambda env, present: ("identity", list(posts_in_table("variation"))),
         VARIATION_CAPTION,
     )
 
@@ -430,7 +426,7 @@ def table6(store: Store) -> Table | None:
         "none",
         ("correlation", "mle", "lower", "return"),
         {},
-        lambda env, present: (baseline_post(env, present), list(SET_POSTS)),
+        lambda env, present: (baseline_post(env, present), list(posts_in_table("set"))),
         SET_CAPTION,
     )
 

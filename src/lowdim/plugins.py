@@ -1,0 +1,72 @@
+"""Modules a user names so that their registrations exist: ``lowdim --import mypkg ...``.
+
+lowdim's registries (post-processors in :mod:`lowdim.postprocess`, tasks in :mod:`lowdim.envs`)
+are filled by importing the module that registers an entry. A user's own post-processor or
+Gymnasium environment therefore becomes available to every command by naming the module that
+registers it: ``lowdim --import mypkg train --post my-post ...``, ``lowdim --import mypkg
+reproduce ...`` (whose child processes and Ray workers import it too, before they rebuild the
+grid: :data:`IMPORTS_ENV`), ``lowdim --import mypkg report STORE``.
+
+Only module names are accepted (``mypkg`` or ``mypkg.sub``), imported from ``sys.path`` as
+``import mypkg`` would; lowdim never imports a module because a file or a store names it (a
+store from elsewhere is untrusted: its ``config.json`` may say anything).
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import re
+from collections.abc import Iterable
+
+IMPORTS_ENV = "LOWDIM_IMPORTS"
+"""Environment variable with the modules (comma-separated) a child process imports first."""
+MAX_IMPORTS = 32
+_MODULE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*")
+
+_imported: list[str] = []
+
+
+class PluginError(ValueError):
+    """A module that could not be imported, or a name that is not a module's."""
+
+
+def import_modules(names: Iterable[str]) -> list[str]:
+    """Import each of ``names`` (module names), in order; returns them. A bad name or a failed
+    import is one :class:`PluginError` that says which and why, raised before the next."""
+    names = [str(n).strip() for n in names if str(n).strip()]
+    if len(names) > MAX_IMPORTS:
+        raise PluginError(f"at most {MAX_IMPORTS} modules to import, got {len(names)}")
+    for name in names:
+        if len(name) > 200 or not _MODULE.fullmatch(name):
+            raise PluginError(
+                f"--import takes a module name such as mypkg or mypkg.plugins, got {name[:60]!r}"
+            )
+    for name in names:
+        if name in _imported:
+            continue
+        try:
+            importlib.import_module(name)
+        except Exception as exc:  # the user's module: any error it raises is theirs to see
+            raise PluginError(
+                f"--import {name}: the import failed ({type(exc).__name__}: {exc}); is it "
+                "installed in this Python environment, or on PYTHONPATH?"
+            ) from exc
+        _imported.append(name)
+    return names
+
+
+def imported() -> list[str]:
+    """The modules imported so far through :func:`import_modules`, in order."""
+    return list(_imported)
+
+
+def child_environment() -> dict[str, str]:
+    """``{IMPORTS_ENV: ...}`` for a child process or Ray worker (empty when nothing was
+    imported), so it registers what this process registered."""
+    return {IMPORTS_ENV: ",".join(_imported)} if _imported else {}
+
+
+def import_inherited() -> list[str]:
+    """In a child process: import the modules the parent passed in :data:`IMPORTS_ENV`."""
+    return import_modules(os.environ.get(IMPORTS_ENV, "").split(","))
