@@ -84,3 +84,15 @@ def test_no_default_is_shown_twice(path, command):
     for before, line in itertools.pairwise(lines):
         if line.startswith("[default:"):
             assert not re.search(r"\[[^\]]+\]\.?$", before), f"lowdim {' '.join(path)}: {before}"
+
+
+def test_mesh_analysis_help_states_each_tasks_defaults():
+    """The per-task defaults in --help are the ones lowdim.analysis.ENV_DEFAULTS applies (the
+    help once said Hopper 470 N after the default had become 30 N)."""
+    from lowdim.analysis import ENV_DEFAULTS
+
+    result = runner.invoke(app, ["mesh-analysis", "--help"], env={"COLUMNS": "200"})
+    shown = _words(result.output)
+    for field in ("box_size", "magnitude", "samples_per_cell"):
+        stated = ", ".join(f"{task} {getattr(d, field):g}" for task, d in ENV_DEFAULTS.items())
+        assert f"[{stated}" in shown, f"--help does not state {field} as [{stated}...]"

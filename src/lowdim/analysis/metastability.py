@@ -110,10 +110,12 @@ class EnvDefaults:
 # 903 cycles (seeds 0-2: 27-64); at 150 N Monte Carlo gives 14-90 cycles.
 # Walker2d (shipped identity, `lowdim train --env Walker2d --epochs 100 --seed 0`): 700 N;
 # Monte Carlo 52.1 [45.4, 60.2] steps, mesh 43.1 (57 cells).
-# Hopper: no policy with a hopping gait was at hand here (ARS runs of 60-100 epochs learned to
-# stand for the survival bonus); 30 N is where a hopping lower-mesh policy trained elsewhere
-# lasted 13.4 [11.7, 15.5] hops (issue 19), while Walker2d's push scaled by mass (470 N) felled
-# it in about 2.5: a starting point, not a calibration.
+# Hopper (shipped madogram seeds 0-1, `lowdim train --env Hopper --post madogram --epochs 100
+# --seed k`, both hopping, and lower-mesh continued 100 epochs from seed 0 with N 16, b 8, as
+# the study trains it): 200 N; Monte Carlo 55.6, 14.8 and 138 hops. At 30 N seed 0 outlived a
+# one-hour Monte Carlo; at 400 N it fell in 10. 64 samples per cell: at 32 the lower-mesh
+# policy's mesh, whose six cells see a failure in about 1 of 140 steps, gave 0.72x Monte Carlo
+# (64: 1.07x, 128: 0.92x): the refined rows need enough failures among their samples.
 # Box size 4 in every task: the rows are weighted by the chain's occupation measure, which makes
 # the mesh's MFPT right at any box size given enough samples (lowdim.analysis.mesh), so the box
 # only trades cells (a few dozen here) against samples per cell.
@@ -126,9 +128,10 @@ ENV_DEFAULTS: dict[str, EnvDefaults] = {
     ),
     "Hopper": EnvDefaults(
         box_size=4.0,
-        samples_per_cell=32,
-        magnitude=30.0,
-        note="not calibrated here: a hopping policy trained elsewhere lasted 13 hops at 30 N",
+        samples_per_cell=64,
+        magnitude=200.0,
+        note="shipped madogram seeds 0-1 and a lower-mesh policy: Monte Carlo MFPT 15-138 "
+        "hops, mesh within 1.3x",
     ),
     "Walker2d": EnvDefaults(
         box_size=4.0,

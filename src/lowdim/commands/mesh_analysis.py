@@ -38,13 +38,14 @@ def mesh_analysis(
     env: str | None = typer.Option(None, help="Environment [the one saved with the policy]."),
     box_size: float | None = typer.Option(
         None,
-        help="Box size d of the mesh, in policy-normalised units [HalfCheetah and Walker2d 4].",
+        help="Box size d of the mesh, in policy-normalised units [HalfCheetah 4, Hopper 4, "
+        "Walker2d 4].",
     ),
     pushes: int = typer.Option(
         8, show_default=False, help="K: push angles, one per sector of the circle [8]."
     ),
     magnitude: float | None = typer.Option(
-        None, help="Push force on the torso in N [HalfCheetah 100, Hopper 470, Walker2d 700]."
+        None, help="Push force on the torso in N [HalfCheetah 150, Hopper 200, Walker2d 700]."
     ),
     section: str = typer.Option(
         "gait",
@@ -70,7 +71,7 @@ def mesh_analysis(
         None,
         help="States kept and expanded per cell; a cell's transitions average them (Ulam's "
         "method), which shrinks a coarse mesh's bias at up to that many times the simulation "
-        "[HalfCheetah 32, Walker2d 32, Hopper 32; at most 1024].",
+        "[HalfCheetah 32, Hopper 64, Walker2d 32; at most 1024].",
     ),
     refine_rounds: int | None = typer.Option(
         None,
