@@ -4,11 +4,13 @@ ARS (paper, Section 3; Mania et al. 2018) evaluates hundreds of perturbed linear
 epoch. Here policy ``p`` drives simulation ``p`` of a :class:`~lowdim.envs.BatchEnv`, and the
 actions of all of them are one vectorised expression per control step,
 
-    action[p] = clip(W[p] @ ((obs_seen[p] - mean[p]) / std[p]) + b[p], -1, 1)  (+ action noise),
+    action[p] = clip(W[p] @ ((obs_seen[p] - mean[p]) / std[p]) + b[p], low, high)  (+ noise),
 
-computed with ``np.einsum`` into a preallocated buffer. The loop below is the whole inner loop of
-training: every array it touches is allocated before it starts (recorded states included), and
-simulations that terminate stop stepping unless ``continue_after_termination``.
+computed with ``np.einsum`` into a preallocated buffer, ``[low, high]`` the actuators' control
+range (Gymnasium's action space: ``[-1, 1]``, Humanoid ``[-0.4, 0.4]``). The loop below is the
+whole inner loop of training: every array it touches is allocated before it starts (recorded
+states included), and simulations that terminate stop stepping unless
+``continue_after_termination``.
 
 :func:`rollout_callable` runs the same loop with any policy given as a function ``act(obs) ->
 actions`` (issue 21: a Stable-Baselines3 or PyTorch policy measured with the paper's protocol,
@@ -22,11 +24,11 @@ Three switches reproduce what the paper's authors' released code did where it di
 expression above (issue 8, items 3 to 5); each defaults to lowdim's behaviour:
 
 - ``clip_actions=False`` (item 3): step with the unclipped ``W z + b``. MuJoCo still clamps the
-  control to ``[-1, 1]`` (the actuators are ``ctrllimited``), so the motion is the same, but the
+  control to its range (the actuators are ``ctrllimited``), so the motion is the same, but the
   reward's control cost is charged on the unclipped action, as Gymnasium charges what it is
   given. The authors trained so.
 - ``action_noise_before_clip=True`` (item 4): add the action noise to ``W z + b``, then clip
-  (lowdim: clip, then add, and the noisy action may leave ``[-1, 1]``).
+  (lowdim: clip, then add, and the noisy action may leave ``[low, high]``).
 - ``record_noisy_obs=True`` (item 5): the recorded states (what dimensions are measured on) are
   the noisy observations the policy saw, not the true ones.
 - ``returns_past_termination=True`` (item 9, with ``continue_after_termination``): a return sums
@@ -104,12 +106,12 @@ def rollout(
     that step on, its length ends at that step, its later rows are NaN, its ``final_x`` is NaN
     and ``unstable`` marks it (a failure; ``terminated`` stays Gymnasium's flag).
 
-    The action is ``W z + b`` clipped to ``[-1, 1]``, then action noise is added; MuJoCo clamps
-    the noisy action to the control range and the control cost is charged on it, as Gymnasium
-    would. ``action_noise_before_clip`` adds the noise first, then clips (the authors' code,
-    item 4). ``clip_actions=False`` does not clip at all: the env gets the (noisy) ``W z + b``,
-    MuJoCo clamps it, and the control cost is charged on the unclipped value (the authors'
-    training, item 3).
+    The action is ``W z + b`` clipped to ``[low, high]`` (:func:`action_bounds`), then action
+    noise is added; MuJoCo clamps the noisy action to the control range and the control cost is
+    charged on it, as Gymnasium would. ``action_noise_before_clip`` adds the noise first, then
+    clips (the authors' code, item 4). ``clip_actions=False`` does not clip at all: the env gets
+    the (noisy) ``W z + b``, MuJoCo clamps it, and the control cost is charged on the unclipped
+    value (the authors' training, item 3).
     """
     P, n_act, n_obs = env.nsim, env.act_dim, env.obs_dim
     W = _policy_part(W, (P, n_act, n_obs), "W")
@@ -156,7 +158,7 @@ def rollout_callable(env: BatchEnv, act: Callable[[np.ndarray], Any], **options:
     float64 copy of the observations of every simulation (terminated ones included, their state
     frozen): the noisy ones under ``obs_std``, never normalised (that is ``act``'s business). It
     must return ``(env.nsim, env.act_dim)`` finite real numbers (any array-like, float32 or a
-    CPU tensor included), which are then clipped to ``[-1, 1]`` and disturbed as ``W z + b`` is
+    CPU tensor included), which are then clipped to ``[low, high]`` and disturbed as ``W z + b`` is
     (``clip_actions``, ``action_noise_before_clip``). Anything else is a ``TypeError`` (not an
     array of real numbers) or ``ValueError`` (shape, NaN or inf) that says what ``act`` returned
     at which step; an exception from the first call (typically a policy made for another
@@ -278,6 +280,7 @@ def _closed_loop(
     rows_end, taken = np.full(P, steps, dtype=np.int64), 0  # rows_end: first row not a state
     pusher = None if push is None else Pusher(push, env.xfrc_applied, env.torso_id)
     stop = not continue_after_termination
+    low, high = action_bounds(env)
     noise_first = bool(action_std) and action_noise_before_clip  # noise on W z + b (authors)
     noise_last = bool(action_std) and not action_noise_before_clip  # noise on the clipped action
 
@@ -289,7 +292,7 @@ def _closed_loop(
         if noise_first:
             add_gaussian(actions, action_std, rng, action_noise, out=actions)
         if clip_actions:
-            np.clip(actions, -1.0, 1.0, out=actions)
+            np.clip(actions, low, high, out=actions)
         if noise_last:
             add_gaussian(actions, action_std, rng, action_noise, out=actions)
         if pusher is not None:
@@ -327,6 +330,16 @@ def _closed_loop(
         steps_taken=taken,
         unstable=seen_unstable if n_unstable else None,
     )
+
+
+def action_bounds(env: BatchEnv) -> tuple[float | np.ndarray, float | np.ndarray]:
+    """What actions are clipped to: the actuators' control range, Gymnasium's action space.
+    ``(-1.0, 1.0)`` for every task but Humanoid (``[-0.4, 0.4]``); a model with other ranges
+    gets per-actuator arrays."""
+    ranges = np.asarray(env.model.actuator_ctrlrange, dtype=np.float64)
+    if not len(ranges) or bool((ranges == (-1.0, 1.0)).all()):
+        return -1.0, 1.0
+    return ranges[:, 0].copy(), ranges[:, 1].copy()
 
 
 _OPTIONS = frozenset(inspect.signature(_closed_loop).parameters) - {"env", "actions_into"}
