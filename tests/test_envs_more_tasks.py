@@ -48,9 +48,11 @@ def test_task_names():
         assert canonical_env_name(name.lower(), TASK_NAMES) == name
         assert canonical_env_name(f"{name.upper()}-v5", TASK_NAMES) == name
         assert env_spec(name).gymnasium_id == f"{name}-v5"
-        # by default the paper's three only, which every command but bench rollout takes
+        # by default every registered task, which every command takes (issue 21)
+        assert canonical_env_name(name) == name
+        # a caller that takes fewer says which tasks it takes
         with pytest.raises(ValueError, match=f"HalfCheetah, Hopper, Walker2d .*{name} is one"):
-            canonical_env_name(name)
+            canonical_env_name(name, ENV_NAMES)
     assert canonical_env_name("hopper-v4", TASK_NAMES) == "Hopper-v4"  # v4 stays for these
 
 
@@ -168,7 +170,9 @@ def test_linear_policies_equal_gymnasium(name, nthread):
         for t in range(STEPS):
             assert np.abs(res.states[i, t] - obs).max() <= TOL, (t, i)
             z = ((obs - mean[i]) / std[i])[None]
-            action = np.clip(np.einsum("pao,po->pa", W[i][None], z)[0] + b[i], -1.0, 1.0)
+            action = np.einsum("pao,po->pa", W[i][None], z)[0] + b[i]
+            ctrlrange = env.model.actuator_ctrlrange  # float64 (the action space's is float32)
+            action = np.clip(action, ctrlrange[:, 0], ctrlrange[:, 1])
             obs, reward, terminated = gym_step(env, action)
             if not done:
                 ret += reward

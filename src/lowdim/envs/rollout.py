@@ -335,7 +335,8 @@ def _closed_loop(
 def action_bounds(env: BatchEnv) -> tuple[float | np.ndarray, float | np.ndarray]:
     """What actions are clipped to: the actuators' control range, Gymnasium's action space.
     ``(-1.0, 1.0)`` for every task but Humanoid (``[-0.4, 0.4]``); a model with other ranges
-    gets per-actuator arrays."""
+    gets per-actuator arrays, in float64 as the model has them (Gymnasium's float32 action
+    space would clip to 0.4000000059604645, which MuJoCo clamps but the control cost charges)."""
     ranges = np.asarray(env.model.actuator_ctrlrange, dtype=np.float64)
     if not len(ranges) or bool((ranges == (-1.0, 1.0)).all()):
         return -1.0, 1.0
