@@ -140,7 +140,7 @@ def test_cli_json_keys_and_policy_formats(tmp_path):
     ("extra", "message"),
     [
         (["--env", "Walker2d"], "Hopper"),
-        (["--env", "Humanoid"], "HalfCheetah"),
+        (["--env", "Reacher"], "HalfCheetah"),
         (["--push-magnitude", "10"], "go together"),
         (["--episodes", "0"], "--episodes"),
         (["--action-std", "-1"], "--action-std must be a finite number >= 0"),

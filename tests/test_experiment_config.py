@@ -104,7 +104,7 @@ BAD = [
     ("[evaluation]\nepisode = 1", "evaluation.episode"),
     ("[robustness]\ntargets = 0.2", "robustness.targets"),
     ("[profile]\nname = 'paper'\nwobble = true", "wobble"),
-    ('envs = ["Ant"]', "envs"),
+    ('envs = ["Reacher"]', "envs"),
     ('posts = ["identity", "spline"]', "posts"),
     ("[train]\nscratch_epochs = -1", "train.scratch_epochs"),
     ("[train]\nmesh_epochs = -5", "train.mesh_epochs"),

@@ -157,7 +157,7 @@ def test_init_of_another_environment_names_both(tmp_path):
         ({"env": "HalfCheetah", "authors_variation": "no"}, "--profile authors"),
         ({"env": "HalfCheetah", "profile": "mine"}, "unknown profile"),
         ({"env": "HalfCheetah", "profile": {"name": "paper", "push_hold": 1}}, "push_hold"),
-        ({"env": "Ant"}, "unknown environment"),
+        ({"env": "Reacher"}, "unknown environment"),
         ({"env": ["HalfCheetah"]}, "env must be"),
         ({"post": "identity"}, "no env"),
         ("[" * 100_000, "damaged"),  # deep nesting: RecursionError in json

@@ -278,7 +278,7 @@ def assert_one_line_error(result, *fragments: str, code: int = 2) -> None:
         (["--mc-max-steps", "0"], "--mc-max-steps"),
         (["--seed", "-1"], "--seed"),
         (["--threads", "0"], "--threads"),
-        (["--env", "Ant"], "unknown environment"),
+        (["--env", "Reacher"], "unknown environment"),
         (["--env", "Hopper"], "made for HalfCheetah"),
         (["--section", "apex"], "--section"),
         (["--section", "time", "--section-steps", "0"], "--section-steps"),

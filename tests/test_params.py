@@ -367,7 +367,7 @@ def test_no_message_from_the_toml_path_names_an_option():
         "[mesh_analysis]\nbox_sizes = []",
         "[mesh_analysis]\nmc_episodes = 0",
         'seeds = [0, 0]\nposts = ["identity", "spline"]',
-        'envs = ["Ant"]',
+        'envs = ["Reacher"]',
     ]
     for text in texts:
         with pytest.raises(ConfigError) as caught:

@@ -344,7 +344,7 @@ def test_cli_all_disturbances_human_table(monkeypatch, hopper_files):
         (["--disturbance", "obs", "--level", "-1"], "--level"),
         (["--episodes", "0"], "episodes"),
         (["--push-rate", "0"], "--push-rate"),
-        (["--env", "Ant"], "unknown environment"),
+        (["--env", "Reacher"], "unknown environment"),
         (["--profile", "nobody"], "unknown profile"),
     ],
 )

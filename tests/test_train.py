@@ -151,7 +151,7 @@ def test_init_from_a_run_folder_continues_its_policy(tmp_path):
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--env", "Ant"], "HalfCheetah"),
+        (["--env", "Reacher"], "HalfCheetah"),
         (["--post", "box-count"], "unknown post-processor"),
         (["--directions", "4", "--top", "5"], "b=5"),
         (["--step-size", "-0.1"], "--step-size must be a finite number > 0"),

@@ -15,6 +15,7 @@ table has one row per field below.
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Mapping
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Literal
 
@@ -27,13 +28,31 @@ TABLE2_ACTION_STD = 0.01
 authors' code used 0.01 on actions and 0.001 on observations."""
 TABLE2_OBS_STD = 0.001
 """Table 2's observation noise (std), on 1000-step rollouts (see :data:`TABLE2_ACTION_STD`)."""
-MESH_INIT_POST: dict[str, str] = {
-    "HalfCheetah": "identity",
-    "Hopper": "madogram",
-    "Walker2d": "identity",
-}
-"""Which seed's policy the mesh post-processors continue from (paper Table 1 footnote: Hopper's
-mesh runs start from its madogram policies). The same in both profiles: it is the protocol."""
+
+
+class _BaselinePosts(Mapping[str, str]):
+    """Task -> its baseline post, read from the task registry at each use."""
+
+    def _posts(self) -> dict[str, str]:
+        from lowdim.envs.tasks import TASKS
+
+        return {name: task.baseline_post for name, task in TASKS.items()}
+
+    def __getitem__(self, task: str) -> str:
+        return self._posts()[task]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._posts())
+
+    def __len__(self) -> int:
+        return len(self._posts())
+
+
+MESH_INIT_POST: Mapping[str, str] = _BaselinePosts()
+"""Which seed's policy the mesh post-processors continue from, by task (paper Table 1 footnote:
+Hopper's mesh runs start from its madogram policies): each registered task's ``baseline_post``
+(:func:`lowdim.envs.baseline_post`; identity unless its entry says otherwise). The same in both
+profiles: it is the protocol."""
 
 
 @dataclass(frozen=True)

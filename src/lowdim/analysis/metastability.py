@@ -49,7 +49,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -74,6 +74,8 @@ from lowdim.analysis.section import (
 )
 from lowdim.envs import canonical_env_name, env_spec
 from lowdim.envs.disturbances import PUSH_MAGNITUDE
+from lowdim.envs.tasks import DEFAULT_REFINE_ROUNDS as DEFAULT_REFINE_ROUNDS
+from lowdim.envs.tasks import TASKS, MeshDefaults, get_task, live_mapping
 from lowdim.limits import (
     MAX_EPISODES,
     MAX_MC_EPISODES,
@@ -87,59 +89,25 @@ from lowdim.limits import (
 from lowdim.params import ParamError, Rule, check, check_items, check_memory
 from lowdim.policy import LinearPolicy
 
-DEFAULT_REFINE_ROUNDS = 10
-"""Occupation-weighted refinement rounds of a mesh (:func:`lowdim.analysis.mesh.grow_mesh`)."""
+EnvDefaults = MeshDefaults
+"""Per task: the default box size, samples per cell and push magnitude, and why (the task
+registry's :class:`lowdim.envs.tasks.MeshDefaults`)."""
+
+ENV_DEFAULTS: Mapping[str, EnvDefaults] = live_mapping(
+    lambda: {n: t.mesh_defaults for n, t in TASKS.items() if t.mesh_defaults is not None},
+    "ENV_DEFAULTS",
+)
+"""The calibrated mesh defaults of each task that has them, from the task registry
+(:attr:`lowdim.envs.Task.mesh_defaults`; the calibration is documented beside the entries in
+:mod:`lowdim.envs.tasks`). A task without them meshes at
+:func:`mesh_defaults`'s (:data:`lowdim.envs.tasks.UNCALIBRATED`) and needs a magnitude."""
 
 
-@dataclass(frozen=True)
-class EnvDefaults:
-    """Per task: the default box size (normalised units), samples per cell and push magnitude
-    (N), and why."""
+def mesh_defaults(env: str) -> MeshDefaults:
+    """The mesh defaults of ``env`` (any accepted spelling): its calibrated ones, else
+    :data:`lowdim.envs.tasks.UNCALIBRATED` (whose magnitude is ``None``)."""
+    return get_task(env).mesh
 
-    box_size: float
-    samples_per_cell: int
-    magnitude: float
-    note: str
-    refine_rounds: int = DEFAULT_REFINE_ROUNDS
-
-
-# Chosen by experiment on this project's 2-core machine (issue 19), so that Monte Carlo fails in
-# tens of section steps (seconds to measure) and the default mesh, refined from its own
-# occupation measure, comes within 1.3x of it in a minute or a few:
-# HalfCheetah (shipped identity seeds 0-3): 150 N for one control step. At 100 N seed 3 lasted
-# 903 cycles (seeds 0-2: 27-64); at 150 N Monte Carlo gives 14-90 cycles.
-# Walker2d (shipped identity, `lowdim train --env Walker2d --epochs 100 --seed 0`): 700 N;
-# Monte Carlo 52.1 [45.4, 60.2] steps, mesh 43.1 (57 cells).
-# Hopper (shipped madogram seeds 0-1, `lowdim train --env Hopper --post madogram --epochs 100
-# --seed k`, both hopping, and lower-mesh continued 100 epochs from seed 0 with N 16, b 8, as
-# the study trains it): 200 N; Monte Carlo 55.6, 14.8 and 138 hops. At 30 N seed 0 outlived a
-# one-hour Monte Carlo; at 400 N it fell in 10. 64 samples per cell: at 32 the lower-mesh
-# policy's mesh, whose six cells see a failure in about 1 of 140 steps, gave 0.72x Monte Carlo
-# (64: 1.07x, 128: 0.92x): the refined rows need enough failures among their samples.
-# Box size 4 in every task: the rows are weighted by the chain's occupation measure, which makes
-# the mesh's MFPT right at any box size given enough samples (lowdim.analysis.mesh), so the box
-# only trades cells (a few dozen here) against samples per cell.
-ENV_DEFAULTS: dict[str, EnvDefaults] = {
-    "HalfCheetah": EnvDefaults(
-        box_size=4.0,
-        samples_per_cell=32,
-        magnitude=150.0,
-        note="shipped identity seeds 0-3: Monte Carlo MFPT 14-90 gait cycles, mesh within 1.3x",
-    ),
-    "Hopper": EnvDefaults(
-        box_size=4.0,
-        samples_per_cell=64,
-        magnitude=200.0,
-        note="shipped madogram seeds 0-1 and a lower-mesh policy: Monte Carlo MFPT 15-138 "
-        "hops, mesh within 1.3x",
-    ),
-    "Walker2d": EnvDefaults(
-        box_size=4.0,
-        samples_per_cell=32,
-        magnitude=700.0,
-        note="shipped identity policy: Monte Carlo MFPT 52 steps, mesh 43 (57 cells)",
-    ),
-}
 
 DEFAULT_PUSHES = 8
 DEFAULT_MAX_CELLS = 5_000
@@ -228,9 +196,16 @@ class MeshOptions:
         :class:`~lowdim.params.ParamError` naming the field for anything out of its rule
         (checked before any simulation)."""
         env = canonical_env_name(self.env)
-        magnitude = ENV_DEFAULTS[env_spec(env).task].magnitude
+        task = get_task(env)
+        magnitude = task.mesh.magnitude
         if self.magnitude is not None:
             magnitude = check(PUSH_MAGNITUDE, self.magnitude, "magnitude")
+        elif magnitude is None:
+            raise ParamError(
+                f"{{magnitude}} is required for {task.name}: lowdim has no calibrated push "
+                "magnitude for it; give one in N",
+                ("magnitude",),
+            )
         check(PUSHES, self.pushes)
         check(PUSH_STEPS, self.push_steps)
         check(SEED, self.seed)
@@ -240,6 +215,12 @@ class MeshOptions:
             check(THREADS, self.threads)
         check(SECTION, self.section)
         check(SECTION_STEPS, self.section_steps)
+        if self.section == "gait" and task.section is None:
+            raise ParamError(
+                f"{{section}} gait: {task.name} has no Poincare section in lowdim's task "
+                "registry; use {section} time (a sample every {section_steps} control steps)",
+                ("section", "section_steps"),
+            )
         room = (self.nominal_steps - NOMINAL_TRANSIENT) // 2  # 3 section states per episode
         if self.section == "time" and self.section_steps > room:
             raise ParamError(
@@ -286,7 +267,7 @@ def analysis_bytes(
     from lowdim.envs.memory import simulation_bytes
 
     spec = env_spec(options.env)
-    defaults = ENV_DEFAULTS[spec.task]
+    defaults = mesh_defaults(spec.task)
     m = defaults.samples_per_cell if samples_per_cell is None else samples_per_cell
     rounds = defaults.refine_rounds if refine_rounds is None else refine_rounds
     row = 8 * (2 * spec.obs_dim + 1)  # a full state (x, then the observation's q, v) + features
@@ -318,7 +299,7 @@ def check_analysis_options(
     options = options.validated()
     task = env_spec(options.env).task
     d = _check_mesh_settings(
-        ENV_DEFAULTS[task].box_size if box_size is None else box_size,
+        mesh_defaults(task).box_size if box_size is None else box_size,
         max_cells,
         samples_per_cell,
         refine_rounds,
@@ -364,7 +345,7 @@ class PolicyMeshStudy:
             )
         self.policy, self.options = policy, options
         self.task = env_spec(options.env).task
-        self.defaults = ENV_DEFAULTS[self.task]
+        self.defaults = mesh_defaults(self.task)
         started = time.perf_counter()
         self.nominal: NominalRun = nominal_run(
             policy,

@@ -53,71 +53,35 @@ own statistics (``policy.normalize``, paper Appendix), as the dimension estimato
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from collections.abc import Mapping
+from dataclasses import dataclass
 
 import numpy as np
 
 from lowdim._io import simulation_warnings_counted
 from lowdim.analysis.mesh import StepOutcome
 from lowdim.envs import BatchEnv, env_spec
+from lowdim.envs.tasks import TASKS, SectionRule, live_mapping
 from lowdim.params import ParamError, escape
 from lowdim.policy import LinearPolicy
 
-
-@dataclass(frozen=True)
-class SectionRule:
-    """Where the section is: ``sign * state[signal]`` crosses ``level`` upwards (module doc).
-
-    Columns index the state vector ``[qpos, qvel]``. ``level``/``gate_level`` ``None``: the mean
-    of that column over the undisturbed run (:func:`nominal_run` resolves them).
-    """
-
-    description: str
-    signal: int
-    sign: float = 1.0
-    level: float | None = None
-    gate: int | None = None  # the crossing counts only while state[gate] > gate_level
-    gate_level: float | None = None
-    flip_angle: float | None = None  # failure when |qpos[2]| exceeds it (HalfCheetah)
-    every: int | None = None  # a time section: every ``every`` control steps, no signal
-
-    def resolved(self, nominal: np.ndarray) -> SectionRule:
-        """Levels left open, filled in with the means of the undisturbed ``(n, state)`` run."""
-        if self.every is not None:
-            return self
-        level = self.level
-        if level is None:  # the level is on sign * state[signal], like value()
-            level = float(self.value(nominal).mean())
-        gate_level = self.gate_level
-        if self.gate is not None and gate_level is None:
-            gate_level = float(nominal[:, self.gate].mean())
-        return replace(self, level=level, gate_level=gate_level)
-
-    def value(self, states: np.ndarray) -> np.ndarray:
-        return self.sign * states[:, self.signal]
+SECTIONS: Mapping[str, SectionRule] = live_mapping(
+    lambda: {name: task.section for name, task in TASKS.items() if task.section is not None},
+    "SECTIONS",
+)
+"""Each task's Poincare section, from the task registry (:attr:`lowdim.envs.Task.section`:
+apex for Hopper and Walker2d, thigh phase for HalfCheetah); a task without one is not here."""
 
 
-def _apex(nq: int) -> SectionRule:
-    """The apex section of a hopper or walker whose qvel starts at state column ``nq``."""
-    return SectionRule(
-        "apex: torso vertical velocity qvel[1] turns non-positive above the mean torso height",
-        signal=nq + 1,
-        sign=-1.0,
-        level=0.0,
-        gate=1,
-    )
-
-
-# state columns: qpos then qvel; Hopper nq = 6, Walker2d and HalfCheetah nq = 9
-SECTIONS: dict[str, SectionRule] = {
-    "Hopper": _apex(6),
-    "Walker2d": _apex(9),
-    "HalfCheetah": SectionRule(
-        "gait phase: back thigh angle qpos[3] crosses its undisturbed mean upwards",
-        signal=3,
-        flip_angle=1.0,
-    ),
-}
+def gait_section(task: str) -> SectionRule:
+    """``task``'s own section, or a ``ValueError`` saying to use a time section."""
+    rule = TASKS[task].section
+    if rule is None:
+        raise ValueError(
+            f"{task} has no Poincare section in lowdim's task registry; use --section time "
+            "(every --section-steps control steps)"
+        )
+    return rule
 
 
 NOMINAL_TRANSIENT = 200
@@ -133,7 +97,7 @@ def time_section(task: str, steps: int) -> SectionRule:
         f"time: every {int(steps)} control steps",
         signal=0,
         level=0.0,
-        flip_angle=SECTIONS[task].flip_angle,
+        flip_angle=None if TASKS[task].section is None else TASKS[task].section.flip_angle,
         every=int(steps),
     )
 
@@ -180,7 +144,7 @@ def nominal_run(
     to mesh), or when every episode terminated.
     """
     task = env_spec(env_name).task
-    rule = SECTIONS[task] if rule is None else rule
+    rule = gait_section(task) if rule is None else rule
     if rule.every is not None and steps - transient < 2 * rule.every:
         raise ValueError(
             f"--section-steps {rule.every} leaves fewer than 3 section states in the "

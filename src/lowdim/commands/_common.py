@@ -102,6 +102,19 @@ def one_of(names: Sequence[str]) -> str:
     return names[0] if len(names) == 1 else f"{', '.join(names[:-1])} or {names[-1]}"
 
 
+def env_help(default: str | None = None) -> str:
+    """``--env``'s help: the task registry's names (:mod:`lowdim.envs.tasks`, at import time),
+    then ``[default]`` when given."""
+    from lowdim.envs.tasks import task_names, v4_task_names
+
+    v4 = v4_task_names()
+    v4_text = f"; -v4 for {', '.join(v4)}" if v4 else ""
+    return (
+        f"{one_of(task_names())}, or a task a module registers (lowdim --import MODULE); "
+        f"-v5 accepted{v4_text}" + (f" [{default}]." if default else ".")
+    )
+
+
 def option_name(name: str) -> str:
     """The option a command gives library argument ``name`` as: Typer names each option after
     its parameter (``push_rate`` -> ``--push-rate``), and lowdim's commands name theirs after

@@ -4,13 +4,9 @@ from __future__ import annotations
 
 import typer
 
-from lowdim.commands._common import bench_app, emit, exit_on_signals, fail
-from lowdim.envs.specs import TASK_NAMES, V4_TASKS
+from lowdim.commands._common import bench_app, emit, env_help, exit_on_signals, fail
 
-ENV_HELP = (
-    f"{', '.join(TASK_NAMES[:-1])} or {TASK_NAMES[-1]} (Gymnasium v5; '-v4' for "
-    f"{', '.join(V4_TASKS)})."
-)
+ENV_HELP = env_help()
 
 
 @bench_app.command("rollout")
@@ -35,7 +31,7 @@ def bench_rollout(
     from lowdim.envs.bench import bench_rollout as run
 
     try:
-        name = canonical_env_name(env, TASK_NAMES)
+        name = canonical_env_name(env)
     except ValueError as error:
         fail(str(error))
     for value, option in ((policies, "--policies"), (steps, "--steps"), (repeats, "--repeats")):

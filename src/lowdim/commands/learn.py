@@ -20,6 +20,7 @@ from lowdim.commands._common import (
     app,
     bench_app,
     emit,
+    env_help,
     exit_on_signals,
     fail,
     one_of,
@@ -106,7 +107,7 @@ class _EpochProgress:
 
 @app.command()
 def train(
-    env: str | None = typer.Option(None, help="HalfCheetah, Hopper or Walker2d (-v5 accepted)."),
+    env: str | None = typer.Option(None, help=env_help()),
     post: str | None = typer.Option(
         None,
         help=f"{one_of(postprocessor_names())} [identity].",
@@ -184,7 +185,9 @@ def train(
             config = replace(config, checkpoint_every=checkpoint_every)
     else:
         if env is None:
-            fail("--env is required (HalfCheetah, Hopper or Walker2d)")
+            from lowdim.envs import task_names
+
+            fail(f"--env is required ({one_of(task_names())})")
         if folder.exists():
             fail(
                 f"{str(out)!r} already holds a run; pass --resume to continue it "
@@ -297,7 +300,7 @@ def _load_for_eval(policy_path: Path, env: str | None):
 @app.command()
 def evaluate(
     policy: Path = typer.Argument(..., help="Policy .npz, lin_policy_plus.npz or run folder."),
-    env: str | None = typer.Option(None, help="Environment [the one saved with the policy]."),
+    env: str | None = typer.Option(None, help=env_help("the one saved with the policy")),
     episodes: int = typer.Option(5, help="Episodes, simulated as one batch."),
     steps: int = typer.Option(10_000, help="Steps per episode (dimensions use all of them)."),
     return_steps: int = typer.Option(1000, help="Returns sum rewards over the first K steps."),
@@ -394,7 +397,7 @@ def evaluate(
 
 @bench_app.command("learn")
 def bench_learn(
-    env: str = typer.Option("HalfCheetah", help="Environment."),
+    env: str = typer.Option("HalfCheetah", help=env_help()),
     epochs: int = typer.Option(100, help="Training epochs per seed."),
     seeds: int = typer.Option(3, help="Seeds 0..K-1."),
     directions: int = typer.Option(50, help="ARS directions N (paper: 50)."),

@@ -14,9 +14,40 @@ from pathlib import Path
 
 import typer
 
-from lowdim.commands._common import app, emit, exit_on_signals, fail, stderr
+from lowdim.commands._common import app, emit, env_help, exit_on_signals, fail, stderr
 
 PLOT_SUFFIXES = (".png", ".pdf", ".svg")
+
+
+def _per_task(field: str, others: str) -> str:
+    """``HalfCheetah 4, Hopper 4, Walker2d 4; <others>``: each registered task's calibrated
+    mesh default (:attr:`lowdim.envs.Task.mesh_defaults`), then what the other tasks get."""
+    from lowdim.envs.tasks import TASKS, UNCALIBRATED
+
+    stated = ", ".join(
+        f"{name} {getattr(task.mesh_defaults, field):g}"
+        for name, task in TASKS.items()
+        if task.mesh_defaults is not None
+    )
+    if any(task.mesh_defaults is None for task in TASKS.values()):
+        value = getattr(UNCALIBRATED, field)
+        stated += "; " + others.format(value if value is None else f"{value:g}")
+    return stated
+
+
+def _sections() -> str:
+    """``HalfCheetah gait phase, Hopper/Walker2d apex``: the registry's sections by kind."""
+    from lowdim.envs.tasks import TASKS
+
+    kinds: dict[str, list[str]] = {}
+    for name, task in TASKS.items():
+        if task.section is not None:
+            kinds.setdefault(task.section.description.split(":")[0], []).append(name)
+    text = ", ".join(f"{'/'.join(names)} {kind}" for kind, names in kinds.items())
+    without = [name for name, task in TASKS.items() if task.section is None]
+    if without:
+        text += f"; none for {', '.join(without)}: use time"
+    return text
 
 
 def _plot_sizes(text: str, d: float) -> list[float]:
@@ -35,22 +66,24 @@ def _plot_sizes(text: str, d: float) -> list[float]:
 @app.command("mesh-analysis")
 def mesh_analysis(
     policy: Path = typer.Argument(..., help="Policy .npz, lin_policy_plus.npz or run folder."),
-    env: str | None = typer.Option(None, help="Environment [the one saved with the policy]."),
+    env: str | None = typer.Option(None, help=env_help("the one saved with the policy")),
     box_size: float | None = typer.Option(
         None,
-        help="Box size d of the mesh, in policy-normalised units [HalfCheetah 4, Hopper 4, "
-        "Walker2d 4].",
+        help="Box size d of the mesh, in policy-normalised units "
+        f"[{_per_task('box_size', 'other tasks {}')}].",
     ),
     pushes: int = typer.Option(
         8, show_default=False, help="K: push angles, one per sector of the circle [8]."
     ),
     magnitude: float | None = typer.Option(
-        None, help="Push force on the torso in N [HalfCheetah 150, Hopper 200, Walker2d 700]."
+        None,
+        help="Push force on the torso in N "
+        f"[{_per_task('magnitude', 'required for other tasks')}].",
     ),
     section: str = typer.Option(
         "gait",
         show_default=False,
-        help="gait: the task's Poincare section (Hopper/Walker2d apex, HalfCheetah thigh phase); "
+        help=f"gait: the task's Poincare section ({_sections()}); "
         "time: every --section-steps control steps, for any policy (one that stands still "
         "too) [gait].",
     ),
@@ -71,7 +104,7 @@ def mesh_analysis(
         None,
         help="States kept and expanded per cell; a cell's transitions average them (Ulam's "
         "method), which shrinks a coarse mesh's bias at up to that many times the simulation "
-        "[HalfCheetah 32, Hopper 64, Walker2d 32; at most 1024].",
+        f"[{_per_task('samples_per_cell', 'other tasks {}')}; at most 1024].",
     ),
     refine_rounds: int | None = typer.Option(
         None,
@@ -103,10 +136,9 @@ def mesh_analysis(
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
     """Mesh-based metastability: MFPT of the reachable mesh vs Monte Carlo (Byl & Tedrake 2009)."""
-    from lowdim.analysis import ENV_DEFAULTS, MeshOptions
-    from lowdim.analysis.metastability import check_analysis_options
+    from lowdim.analysis import MeshOptions
+    from lowdim.analysis.metastability import check_analysis_options, mesh_defaults
     from lowdim.commands.learn import _load_for_eval
-    from lowdim.envs import env_spec
 
     # every option first, so a typo costs nothing; the policy file after (it names the env)
     counts = dict(
@@ -148,8 +180,7 @@ def mesh_analysis(
         )
     except ValueError as exc:
         fail(exc)
-    task = env_spec(name).task
-    d = ENV_DEFAULTS[task].box_size if box_size is None else box_size
+    d = mesh_defaults(name).box_size if box_size is None else box_size
     sizes = _plot_sizes(plot_sizes, d) if plot is not None else []
 
     from lowdim.analysis import analyze

@@ -15,7 +15,7 @@ from typing import Any
 import typer
 from typer.core import TyperCommand
 
-from lowdim.commands._common import app, emit, exit_on_signals, fail, stderr, stdout
+from lowdim.commands._common import app, emit, env_help, exit_on_signals, fail, stderr, stdout
 
 LIST_OPTIONS = ("--baseline", "--candidate")
 
@@ -67,7 +67,7 @@ def _fmt_interval(interval: Any) -> str:
 
 @app.command(cls=ListOptionsCommand)
 def robustness(
-    env: str = typer.Option(..., help="HalfCheetah, Hopper or Walker2d (-v5 accepted)."),
+    env: str = typer.Option(..., help=env_help()),
     baseline: list[Path] = typer.Option(
         None,
         help="Baseline policies (.npz or run folders), space-separated or repeated; the "

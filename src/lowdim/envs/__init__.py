@@ -5,6 +5,8 @@ v2-era models the paper's authors used), built on ``mujoco.batch``.
 
 - :mod:`~lowdim.envs.specs`: each task's constants per version, and its XML loaded from
   Gymnasium's package.
+- :mod:`~lowdim.envs.tasks`: the registry of tasks (:func:`register_task`): each task's specs
+  and the facts other modules read about it (baseline post, Poincare section, mesh defaults).
 - :class:`BatchEnv`: ``nsim`` simulations stepped together on a thread pool; terminated ones
   stop stepping (``active``); results are independent of the thread count.
 - :func:`rollout`: closed-loop rollouts of ``nsim`` linear policies at once (returns, lengths,
@@ -28,16 +30,34 @@ from lowdim.envs.specs import (
     canonical_env_name,
     env_spec,
 )
+from lowdim.envs.tasks import (
+    TASKS,
+    MeshDefaults,
+    SectionRule,
+    Task,
+    baseline_post,
+    get_task,
+    register_task,
+    task_names,
+)
 
 __all__ = [
     "ENV_NAMES",
+    "TASKS",
     "TASK_NAMES",
     "VERSIONS",
     "BatchEnv",
     "EnvSpec",
+    "MeshDefaults",
     "Push",
     "Rollout",
+    "SectionRule",
+    "Task",
+    "baseline_post",
     "canonical_env_name",
     "env_spec",
+    "get_task",
+    "register_task",
     "rollout",
+    "task_names",
 ]

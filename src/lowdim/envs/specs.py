@@ -74,7 +74,7 @@ from pathlib import Path
 ENV_NAMES: tuple[str, ...] = ("HalfCheetah", "Hopper", "Walker2d")  # the paper's three tasks
 TASK_NAMES: tuple[str, ...] = (*ENV_NAMES, "Swimmer", "Ant", "Humanoid")  # every task, v5
 VERSIONS: tuple[int, ...] = (5, 4)  # Gymnasium versions offered; the first is the default
-V4_TASKS: tuple[str, ...] = ENV_NAMES  # the tasks offered in v4 too (the others: v5 only)
+V4_TASKS: tuple[str, ...] = ENV_NAMES  # the built-in tasks offered in v4 too (others: v5 only)
 
 
 @dataclass(frozen=True)
@@ -301,37 +301,41 @@ _V4: dict[str, EnvSpec] = {
     )
     for task in V4_TASKS
 }
-_SPECS: dict[str, EnvSpec] = {spec.name: spec for spec in (*_V5.values(), *_V4.values())}
 
 
-def canonical_env_name(name: str, tasks: Sequence[str] = ENV_NAMES) -> str:
+def canonical_env_name(name: str, tasks: Sequence[str] | None = None) -> str:
     """``"hopper-v5"`` -> ``"Hopper"``, ``"hopper-v4"`` -> ``"Hopper-v4"``: case-insensitive.
 
-    ``tasks`` are the tasks the caller takes: by default the paper's three (:data:`ENV_NAMES`),
-    which every command takes; :data:`TASK_NAMES` for all six (what :func:`env_spec`,
-    :class:`~lowdim.envs.BatchEnv`, :func:`~lowdim.envs.rollout` and ``lowdim bench rollout``
-    take). No suffix or ``-v5`` is Gymnasium v5 (named by the task alone, so names saved before
-    v4 existed keep their meaning); ``-v4`` is v4, offered for :data:`V4_TASKS` only. Raises
-    ``ValueError`` listing the valid names for anything else, and saying so for the ``-v4`` of
-    a v5-only task.
+    ``tasks`` are the tasks the caller takes: by default every registered task
+    (:data:`lowdim.envs.tasks.TASKS`: the six built-in ones, :data:`TASK_NAMES`, and any a
+    plugin registered with :func:`~lowdim.envs.tasks.register_task`), which every command
+    takes. No suffix or ``-v5`` is Gymnasium v5 (named by the task alone, so names saved before
+    v4 existed keep their meaning); ``-v4`` is v4, offered for the tasks registered with a v4
+    spec only (:data:`V4_TASKS` of the built-in ones). Raises ``ValueError`` listing the valid
+    names for anything else, and saying so for the ``-v4`` of a v5-only task.
     """
+    from lowdim.envs.tasks import TASKS
+
+    registered = tuple(TASKS)
+    tasks = registered if tasks is None else tuple(tasks)
+    v4_tasks = [task for task in registered if TASKS[task].v4 is not None]
     text = str(name).strip()
     match = re.fullmatch(r"(?P<task>.+?)(?:-v(?P<version>\d+))?", text.lower())
     known = None
     if match is not None:
         version = int(match["version"] or VERSIONS[0])
-        known = next((task for task in TASK_NAMES if task.lower() == match["task"]), None)
-        if known is not None and version in VERSIONS[1:] and known not in V4_TASKS:
+        known = next((task for task in registered if task.lower() == match["task"]), None)
+        if known is not None and version in VERSIONS[1:] and known not in v4_tasks:
             raise ValueError(
                 f"{text!r}: lowdim offers {known} in Gymnasium v{VERSIONS[0]} only (name it "
                 f"{known!r} or '{known}-v{VERSIONS[0]}'); -v{version} exists for "
-                f"{', '.join(V4_TASKS)}"
+                f"{', '.join(v4_tasks)}"
             )
         if known in tasks and version in VERSIONS:
             return known if version == VERSIONS[0] else f"{known}-v{version}"
-    offered = [task for task in tasks if task in V4_TASKS]
+    offered = [task for task in tasks if task in v4_tasks]
     note = f", '-v4' selects Gymnasium v4 for {', '.join(offered)}" if offered else ""
-    hint = ""
+    hint = "; a task a module of yours registers needs lowdim --import MODULE"
     if known is not None and known not in tasks:
         hint = (
             f"; {known} is one of lowdim's batched tasks (BatchEnv, rollout, bench rollout) "
@@ -344,9 +348,13 @@ def canonical_env_name(name: str, tasks: Sequence[str] = ENV_NAMES) -> str:
 
 
 def env_spec(name: str) -> EnvSpec:
-    """The :class:`EnvSpec` of ``name``: any spelling ``canonical_env_name(name, TASK_NAMES)``
-    accepts (any of the six tasks)."""
-    return _SPECS[canonical_env_name(name, TASK_NAMES)]
+    """The :class:`EnvSpec` of ``name``: any spelling :func:`canonical_env_name` accepts (any
+    registered task)."""
+    from lowdim.envs.tasks import TASKS
+
+    canonical = canonical_env_name(name)
+    task = TASKS[canonical.split("-v")[0]]
+    return task.spec if canonical == task.name else task.v4  # type: ignore[return-value]
 
 
 def asset_path(spec: EnvSpec) -> Path:

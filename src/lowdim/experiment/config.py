@@ -15,7 +15,7 @@ the same values with the same message, each naming the value as its user gave it
 here and the paper preset (``presets/paper.toml``) are tested against the dataclasses
 (tests/test_params.py)::
 
-    envs = ["HalfCheetah", "Hopper", "Walker2d"]   # any of these (a -v5/-v4 suffix is accepted)
+    envs = ["HalfCheetah", "Hopper", "Walker2d"]   # any registered tasks (-v5/-v4 suffix ok)
     posts = ["identity", "madogram", "variogram", "lower-mesh", "upper-mesh"]
     seeds = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]          # distinct integers >= 0
 
@@ -101,11 +101,13 @@ from typing import Any
 
 from lowdim.ars import ARSConfig
 from lowdim.envs.disturbances import PUSH_MAGNITUDE, PUSH_RATE
+from lowdim.envs.specs import ENV_NAMES
+from lowdim.envs.tasks import task_names, v4_task_names
 from lowdim.evaluate import EPISODES, RETURN_STEPS, STEPS, TRANSIENT
 from lowdim.limits import CHECKPOINT_EVERY, EPOCHS, MAX_CONFIG_KEY_PARTS, SEED
 from lowdim.params import ParamError, Rule, check_field, ruled
 from lowdim.postprocess import continued_posts, postprocessor_names
-from lowdim.profile import MESH_INIT_POST, Profile
+from lowdim.profile import Profile
 from lowdim.robustness import DISTURBANCE, DISTURBANCES, PROBES, TARGET, TOLERANCE
 
 PRESET_NAMES: tuple[str, ...] = ("smoke", "demo", "study", "paper")
@@ -123,7 +125,8 @@ CONFIG_MAX_BYTES = 1 << 20
 ENV = Rule(
     "env",
     str,
-    meaning="a registered task: HalfCheetah, Hopper or Walker2d (a -v5/-v4 suffix is accepted)",
+    meaning=f"a registered task: {', '.join(task_names())} or one a module registers "
+    f"(lowdim.envs.register_task); a -v5 suffix is accepted, -v4 for {', '.join(v4_task_names())}",
 )
 POST = Rule("post", str, choices=postprocessor_names, meaning="a registered post-processor")
 SHIPPED_IDENTITY = Rule(
@@ -235,9 +238,7 @@ class ExperimentConfig:
     """One experiment (see the module docstring); build it with :func:`load_config`,
     :func:`parse_config` or :meth:`from_dict`, never by hand without :meth:`validate`."""
 
-    envs: tuple[str, ...] = setting(
-        ("HalfCheetah", "Hopper", "Walker2d"), ENV, many=True, min_items=1
-    )
+    envs: tuple[str, ...] = setting(ENV_NAMES, ENV, many=True, min_items=1)  # the paper's
     posts: tuple[str, ...] = setting(ALL_POSTS, POST, many=True, min_items=1)
     seeds: tuple[int, ...] = setting(tuple(range(10)), SEED, many=True, min_items=1)
     profile: Profile = field(default_factory=lambda: Profile(**DEFAULT_PROFILE))
@@ -297,11 +298,9 @@ class ExperimentConfig:
 
     def mesh_init_post(self, env: str) -> str:
         """The post whose policy ``env``'s mesh runs continue from (paper Table 1 footnote)."""
-        return MESH_INIT_POST[_task(env)]
+        from lowdim.envs import baseline_post
 
-
-def _task(env: str) -> str:
-    return env.split("-v")[0]
+        return baseline_post(env)
 
 
 def _toml_value(value: Any) -> str:
@@ -358,7 +357,7 @@ def _parse_section(cls: type, value: Any, where: str) -> Any:
 
 
 def _parse_envs(value: Any) -> tuple[str, ...]:
-    from lowdim.envs import ENV_NAMES, canonical_env_name
+    from lowdim.envs import canonical_env_name
 
     envs = []
     for i, item in enumerate(_checked(_field(ExperimentConfig, "envs"), value, "envs")):
@@ -366,7 +365,8 @@ def _parse_envs(value: Any) -> tuple[str, ...]:
             envs.append(canonical_env_name(item))
         except ValueError:
             raise ConfigError(
-                f"envs[{i}]: unknown environment {item[:40]!r}; choose from {', '.join(ENV_NAMES)}"
+                f"envs[{i}]: unknown environment {item[:40]!r}; choose from "
+                f"{', '.join(task_names())} (or a task that a module you import registers)"
             ) from None
     if len(set(envs)) < len(envs):
         raise ConfigError(f"envs names {next(e for e in envs if envs.count(e) > 1)} twice")
@@ -527,7 +527,8 @@ def validate(config: ExperimentConfig) -> ExperimentConfig:
 
 def mesh_analysis_posts(config: ExperimentConfig, env: str) -> list[str]:
     """The posts the mesh-analysis stage analyses on ``env``: its baseline
-    (``MESH_INIT_POST``: identity; Hopper: madogram) and lower-mesh, those in ``posts``."""
+    (its task's ``baseline_post``: identity; Hopper: madogram) and lower-mesh, those in
+    ``posts``."""
     wanted = [config.mesh_init_post(env), "lower-mesh"]
     return [p for p in wanted if p in config.posts_for(env)]
 

@@ -531,12 +531,12 @@ class MeshAnalysisTask:
         write the file. A ``ValueError`` of the analysis (a policy without an undisturbed gait)
         is recorded as the file's ``error``; a damaged policy file still fails the task."""
         from lowdim._io import atomic_write_json
-        from lowdim.analysis import ENV_DEFAULTS, MeshOptions, PolicyMeshStudy
-        from lowdim.envs import env_spec
+        from lowdim.analysis import MeshOptions, PolicyMeshStudy
+        from lowdim.analysis.metastability import mesh_defaults
 
         started = time.perf_counter()
         ma = store.config.mesh_analysis
-        defaults = ENV_DEFAULTS[env_spec(self.env).task]
+        defaults = mesh_defaults(self.env)
         m = defaults.samples_per_cell if ma.samples_per_cell is None else ma.samples_per_cell
         rounds = defaults.refine_rounds if ma.refine_rounds is None else ma.refine_rounds
         policy = _load_policy(store, self.env, self.post, self.seed)

@@ -19,6 +19,10 @@ all 10 seeds. lowdim does not drop seeds, so the report compares with the "all s
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
+from lowdim.profile import MESH_INIT_POST
+
 Cell = tuple[float, float | None]
 """(mean, std); std is None where the paper prints the mean alone."""
 
@@ -169,12 +173,9 @@ TABLE4: dict[str, dict[str, dict[str, float]]] = {
     },
 }
 
-BASELINE_POST: dict[str, str] = {
-    "HalfCheetah": "identity",
-    "Hopper": "madogram",
-    "Walker2d": "identity",
-}
-"""The post-processor each task's mesh post-processors continue from (paper Table 1)."""
+BASELINE_POST: Mapping[str, str] = MESH_INIT_POST
+"""The post-processor each task's mesh post-processors continue from (paper Table 1): the task
+registry's ``baseline_post`` (:mod:`lowdim.envs.tasks`), every registered task's."""
 
 
 def task_of(env: str) -> str:

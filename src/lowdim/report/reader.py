@@ -37,6 +37,7 @@ import numpy as np
 import pandas as pd
 
 from lowdim._io import check_inside, read_regular
+from lowdim.envs.tasks import store_env_names, task_names, v4_task_names
 from lowdim.experiment.store import (
     DISTURBANCES,
     EVALS_DIR,
@@ -67,8 +68,28 @@ config also keep (a larger one is damage)."""
 POSTS = REGISTERED_POSTS
 """Post-processors a store may hold, in the order the report lists them: every registered one
 (lowdim.postprocess's registry, read at each use)."""
-ENV_PATTERN = re.compile(r"^(HalfCheetah|Hopper|Walker2d)(-v[45])?$")
-"""Environment names a store may hold (lowdim.envs.specs accepts these)."""
+
+
+class _StoreEnvs:
+    """The environment names a store may hold, from the task registry at each use: every
+    registered task, with an optional ``-v5``, and ``-v4`` where the task offers it (exact
+    case, as lowdim writes them); anything else is damage."""
+
+    def fullmatch(self, name: object) -> bool:
+        return isinstance(name, str) and name in store_env_names()
+
+    def __contains__(self, name: object) -> bool:
+        return self.fullmatch(name)
+
+    def describe(self) -> str:
+        offered = v4_task_names()
+        v4 = f", -v4 for {', '.join(offered)}" if offered else ""
+        return f"a registered task ({', '.join(task_names())}; -v5 accepted{v4})"
+
+
+ENV_PATTERN = _StoreEnvs()
+"""Environment names a store may hold (``ENV_PATTERN.fullmatch(name)``: a registered task's,
+:func:`lowdim.envs.tasks.store_env_names`)."""
 
 _INT_COLUMNS = ("seed", "episode")
 _FLOAT_COLUMNS = ("level", "value")
@@ -243,8 +264,8 @@ def read_results(path: Path) -> pd.DataFrame:
     if table.empty:
         raise StoreError(f"{where!r} has no rows: the reproduce did not evaluate anything yet")
 
-    bad_env = ~table["env"].str.fullmatch(ENV_PATTERN)
-    _refuse_rows(where, table, bad_env, "env", "HalfCheetah, Hopper or Walker2d (-v5/-v4)")
+    bad_env = ~table["env"].isin(list(store_env_names()))
+    _refuse_rows(where, table, bad_env, "env", ENV_PATTERN.describe())
     for column, choices in _TEXT_CHOICES.items():
         _refuse_rows(where, table, ~table[column].isin(list(choices)), column, ", ".join(choices))
     for column in _INT_COLUMNS:
@@ -282,7 +303,10 @@ def _refuse_rows(where: str, table: pd.DataFrame, bad: pd.Series, column: str, w
     value = str(table[column].iloc[first])
     shown = value if len(value) <= 40 else value[:40] + "..."
     advice = "the store is damaged: run lowdim reproduce again with the same --out"
-    if column == "post" and re.fullmatch(r"[a-z0-9][a-z0-9-]{0,39}", value):
+    registrable = (column == "post" and re.fullmatch(r"[a-z0-9][a-z0-9-]{0,39}", value)) or (
+        column == "env" and re.fullmatch(r"[A-Za-z][A-Za-z0-9_]{0,39}(-v[45])?", value)
+    )
+    if registrable:
         advice = (
             "if a module of yours registers it, name that module: lowdim --import MODULE "
             f"report ...; else {advice}"

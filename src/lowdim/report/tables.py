@@ -100,7 +100,7 @@ class Table:
 def baseline_post(env: str, posts: Sequence[str]) -> str:
     """The post-processor ``env``'s mesh post-processors are compared with (paper Table 1):
     identity, Hopper madogram; the first present one when that one is missing."""
-    wanted = paper.BASELINE_POST.get(paper.task_of(env), "identity")
+    wanted = paper.BASELINE_POST.get(paper.task_of(env), "identity")  # the task registry's
     if wanted in posts:
         return wanted
     return "identity" if "identity" in posts else posts[0]
