@@ -47,21 +47,31 @@ from __future__ import annotations
 import math
 import os
 import statistics
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from lowdim.disturbance import (
+    DISTURBANCE_REGISTRY,
+    PAPER_PUSH_RATE,
+    REGISTERED_DISTURBANCES,
+    ByDisturbance,
+    PaperTable,
+    disturbance_names,
+)
 from lowdim.envs.disturbances import PUSH_RATE
 from lowdim.limits import MAX_PROBES
 from lowdim.params import ParamError, Rule, check, escape
 from lowdim.policy import LinearPolicy, Policy, load_policy
 from lowdim.profile import Profile, get_profile
 
-DISTURBANCES: tuple[str, ...] = ("action", "obs", "push")
-"""The three disturbances of Table 4: action noise std, observation noise std, push magnitude."""
+DISTURBANCES: Sequence[str] = REGISTERED_DISTURBANCES
+"""Every registered disturbance (a live view of :mod:`lowdim.disturbance`'s registry): the
+paper's three of Table 4, action noise std, observation noise std and push magnitude, and any a
+module registers (:func:`lowdim.disturbance.register_disturbance`)."""
 
 # The rules of the calibration's parameters (lowdim.params): lowdim robustness, calibrate and
 # failures, and the [robustness] table of a reproduce config check with these (the push rate's
@@ -69,8 +79,9 @@ DISTURBANCES: tuple[str, ...] = ("action", "obs", "push")
 DISTURBANCE = Rule(
     "disturbance",
     str,
-    choices=DISTURBANCES,
-    meaning="action (noise std), obs (noise std) or push (magnitude, N)",
+    choices=disturbance_names,
+    meaning="a registered disturbance: action (noise std), obs (noise std) or push "
+    "(magnitude, N), or one a module registers (lowdim.disturbance.register_disturbance)",
 )
 TARGET = Rule(
     "target",
@@ -99,47 +110,25 @@ LEVEL = Rule(
     meaning="disturbance level: action or observation noise std, or push magnitude (N)",
 )
 
-DISTURBANCE_NAMES: dict[str, str] = {
-    "action": "action noise std",
-    "obs": "observation noise std",
-    "push": "push magnitude (N)",
-}
-"""What ``level`` measures for each disturbance (for messages and tables)."""
+DISTURBANCE_NAMES: Mapping[str, str] = ByDisturbance("meaning")
+"""What ``level`` measures for each disturbance (for messages and tables; the registry's
+``meaning``)."""
 
-PAPER_LEVELS: dict[tuple[str, str], float] = {
-    ("HalfCheetah", "action"): 0.05,
-    ("Hopper", "action"): 0.05,
-    ("Walker2d", "action"): 0.15,
-    ("HalfCheetah", "obs"): 0.005,
-    ("Hopper", "obs"): 0.02,
-    ("Walker2d", "obs"): 0.03,
-    ("HalfCheetah", "push"): 3.0,
-    ("Hopper", "push"): 1.0,
-    ("Walker2d", "push"): 1.0,
-}
+PAPER_LEVELS: Mapping[tuple[str, str], float] = PaperTable("paper_levels")
 """Table 4's levels: (env, disturbance) -> action std, observation std, or push magnitude (N)
-at :data:`PAPER_PUSH_RATE`. They were found on the authors' v2-era models with their policies,
-so ours need not fail 20% of the time there."""
+at :data:`PAPER_PUSH_RATE` (the registry's ``paper_levels``). They were found on the authors'
+v2-era models with their policies, so ours need not fail 20% of the time there."""
 
-PAPER_PUSH_RATE = 0.2
-"""Table 4's push rate (probability of a push at each step)."""
-
-PAPER_FAILURE_RATES: dict[tuple[str, str], tuple[float, float]] = {
-    ("HalfCheetah", "action"): (0.24, 0.05),
-    ("Hopper", "action"): (0.19, 0.10),
-    ("Walker2d", "action"): (0.28, 0.03),
-    ("HalfCheetah", "obs"): (0.20, 0.02),
-    ("Hopper", "obs"): (0.20, 0.25),
-    ("Walker2d", "obs"): (0.18, 0.10),
-    ("HalfCheetah", "push"): (0.21, 0.03),
-    ("Hopper", "push"): (0.17, 0.10),
-    ("Walker2d", "push"): (0.20, 0.00),
-}
+PAPER_FAILURE_RATES: Mapping[tuple[str, str], tuple[float, float]] = PaperTable(
+    "paper_failure_rates"
+)
 """Table 4's failure rates at :data:`PAPER_LEVELS`: (env, disturbance) -> (identity, lower
-mesh dimension). Hopper's baseline is its madogram policies (Table 1 footnote)."""
+mesh dimension); the registry's ``paper_failure_rates``. Hopper's baseline is its madogram
+policies (Table 1 footnote)."""
 
-DEFAULT_LEVELS: dict[str, float] = {"action": 0.1, "obs": 0.02, "push": 2.0}
-"""A starting scale for environments without a paper level (a caller's own system)."""
+DEFAULT_LEVELS: Mapping[str, float] = ByDisturbance("start_level")
+"""A starting scale for environments without a paper level (a caller's own system; the
+registry's ``start_level``)."""
 
 BRACKET_GROWTH = 2.0
 """Factor by which the upper end of the bracket grows while the failure rate is below target."""
@@ -181,19 +170,13 @@ def disturbance_kwargs(
     profile: Profile | str | None = None,
 ) -> dict[str, Any]:
     """The :func:`lowdim.evaluate.evaluate_policy` keyword arguments of ``disturbance`` at
-    ``level``: ``{"action_std": level}``, ``{"obs_std": level}`` or ``{"push": Push(level,
-    push_rate)}`` (held until the next push when the profile says so, as the authors' code did).
+    ``level``: its registry entry's ``apply`` (:mod:`lowdim.disturbance`), e.g.
+    ``{"action_std": level}``, ``{"obs_std": level}`` or ``{"push": Push(level, push_rate)}``
+    (held until the next push when the profile says so, as the authors' code did).
     """
     check_disturbance(disturbance)
     level = check(LEVEL, level)
-    if disturbance == "action":
-        return {"action_std": level}
-    if disturbance == "obs":
-        return {"obs_std": level}
-    from lowdim.envs import Push
-
-    push_rate = check(PUSH_RATE, push_rate)
-    return {"push": Push(level, push_rate, hold=get_profile(profile).push_hold)}
+    return DISTURBANCE_REGISTRY[disturbance].apply(level, push_rate, get_profile(profile))
 
 
 def can_fail(env: str, profile: Profile | str | None = None) -> bool:
@@ -581,6 +564,6 @@ def calibrate(
         tolerance=float(tolerance),
         converged=close_enough(best_rate),
         failed=seen[best_level],
-        push_rate=float(push_rate) if disturbance == "push" else None,
+        push_rate=float(push_rate) if DISTURBANCE_REGISTRY[disturbance].needs_torso else None,
         unstable=blown[best_level],
     )

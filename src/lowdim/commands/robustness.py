@@ -61,6 +61,15 @@ def _load_group(paths: list[Path], env: str, option: str) -> list[Any]:
     return policies
 
 
+def disturbance_help() -> str:
+    """``--disturbance``'s help: the disturbance registry's names and what their level is
+    (:mod:`lowdim.disturbance`, at import time)."""
+    from lowdim.disturbance import DISTURBANCE_REGISTRY
+
+    known = ", ".join(f"{name} ({entry.meaning})" for name, entry in DISTURBANCE_REGISTRY.items())
+    return f"{known}, or a disturbance a module registers (lowdim --import MODULE) [all]."
+
+
 def _fmt_interval(interval: Any) -> str:
     return f"[{interval[0]:.2f}, {interval[1]:.2f}]"
 
@@ -78,9 +87,7 @@ def robustness(
         help="Candidate policies, space-separated or repeated, measured at the calibrated "
         "level (paper: lower-mesh).",
     ),
-    disturbance: str | None = typer.Option(
-        None, help="action (noise std), obs (noise std) or push (magnitude, N) [all three]."
-    ),
+    disturbance: str | None = typer.Option(None, help=disturbance_help()),
     target: float = typer.Option(0.2, help="Baseline failure rate to calibrate to."),
     tolerance: float = typer.Option(0.05, help="Stop when |rate - target| <= this."),
     episodes: int = typer.Option(10, help="Episodes per policy and level."),
@@ -104,6 +111,7 @@ def robustness(
     from lowdim.commands.learn import _env_name, _profile
     from lowdim.evaluate import check_evaluation_options
     from lowdim.robustness import (
+        DISTURBANCE_NAMES,
         DISTURBANCES,
         LEVEL,
         check_calibration_options,
@@ -124,8 +132,8 @@ def robustness(
         fail(exc)
     if level is not None and disturbance is None:
         fail(
-            "--level needs --disturbance: a level is an action noise std, an observation "
-            "noise std or a push magnitude"
+            "--level needs --disturbance: a level is "
+            + " or ".join(f"a {DISTURBANCE_NAMES[d]}" for d in DISTURBANCES)
         )
     if not baseline:
         fail("no --baseline policies; give at least one (e.g. --baseline A.npz B.npz)")
@@ -205,6 +213,7 @@ def _study(
     options: dict[str, Any],
     progress: bool,
 ) -> dict[str, Any]:
+    from lowdim.disturbance import DISTURBANCE_REGISTRY
     from lowdim.envs.batch_env import instability_note
     from lowdim.robustness import (
         DISTURBANCE_NAMES,
@@ -255,7 +264,7 @@ def _study(
         "probes": probes,
         "target": target,
         "tolerance": tolerance,
-        "push_rate": options["push_rate"] if dist == "push" else None,
+        "push_rate": options["push_rate"] if DISTURBANCE_REGISTRY[dist].needs_torso else None,
     }
     row.update(summarize_failures(base_failed).to_dict("baseline_"))
     # episodes whose simulation blew up (counted as failed), and how many episodes ran
@@ -333,7 +342,8 @@ def _print_table(out: dict[str, Any], results: dict[str, dict[str, Any]]) -> Non
         )
     stdout.print(table)
     units = "; ".join(f"{dist}: {DISTURBANCE_NAMES[dist]}" for dist in results)
-    push = f" at push rate {results['push']['push_rate']:g}" if "push" in results else ""
+    rates = {row["push_rate"] for row in results.values() if row["push_rate"] is not None}
+    push = f" at push rate {rates.pop():g}" if rates else ""
     stdout.print(
         f"level = {units}{push}. paper = Table 4's identity / lower-mesh failure rates at its "
         "level. Intervals: the envelope of a Wilson interval over episodes and a bootstrap "

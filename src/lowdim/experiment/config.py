@@ -100,6 +100,7 @@ from pathlib import Path
 from typing import Any
 
 from lowdim.ars import ARSConfig
+from lowdim.disturbance import PAPER_DISTURBANCES
 from lowdim.envs.disturbances import PUSH_MAGNITUDE, PUSH_RATE
 from lowdim.envs.specs import ENV_NAMES
 from lowdim.envs.tasks import task_names, v4_task_names
@@ -116,7 +117,9 @@ ALL_POSTS: tuple[str, ...] = postprocessor_names()
 (:func:`lowdim.postprocess.register`), and those trained from the seed's baseline policy are
 the ones whose registry entry says so (``continues_baseline``: the mesh posts, as in the paper's
 Table 1 footnote, and correlation and mle beyond the paper)."""
-ROBUSTNESS_DISTURBANCES: tuple[str, ...] = DISTURBANCES
+ROBUSTNESS_DISTURBANCES = DISTURBANCES
+"""Every registered disturbance (a live view of :mod:`lowdim.disturbance`'s registry); a
+config's ``robustness.disturbances`` may name any, and names the paper's three by default."""
 CONFIG_MAX_BYTES = 1 << 20
 """A config file larger than this is not a config (ours are well under 5 kB)."""
 
@@ -188,7 +191,7 @@ class EvaluationSettings:
 
 @dataclass(frozen=True)
 class RobustnessSettings:
-    disturbances: tuple[str, ...] = setting(DISTURBANCES, DISTURBANCE, many=True)
+    disturbances: tuple[str, ...] = setting(PAPER_DISTURBANCES, DISTURBANCE, many=True)
     target: float = setting(0.2, TARGET)
     tolerance: float = setting(0.05, TOLERANCE)
     episodes: int = setting(10, EPISODES)

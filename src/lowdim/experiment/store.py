@@ -60,7 +60,8 @@ through a link the store did not make (a store is a folder people download and s
 tarball keeps links).
 
 ``disturbance`` is ``none``, ``action`` (action noise std = level), ``obs`` (observation noise
-std = level), ``push`` (push magnitude = level, at the config's push rate) or ``table2`` (the
+std = level), ``push`` (push magnitude = level, at the config's push rate), any disturbance a
+module registers (:func:`lowdim.disturbance.register_disturbance`) or ``table2`` (the
 paper's Table 2 noise: action std 0.01 and observation std 0.001 on 1000-step rollouts; level =
 the action std). ``metric`` is ``return``, ``lower``, ``upper``, ``madogram``, ``variogram``,
 ``correlation``, ``mle`` (the correlation and maximum-likelihood dimensions, beyond the paper;
@@ -76,8 +77,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from lowdim.disturbance import RESULT_DISTURBANCES
+
 RESULT_COLUMNS = ("env", "post", "seed", "episode", "disturbance", "level", "metric", "value")
-DISTURBANCES = ("none", "action", "obs", "push", "table2")
+DISTURBANCES = RESULT_DISTURBANCES
+"""The ``disturbance`` column's values: ``none``, every registered disturbance
+(:mod:`lowdim.disturbance`), ``table2`` (a live view)."""
 METRICS = ("return", "lower", "upper", "madogram", "variogram", "correlation", "mle", "failed")
 MANIFEST_NAME = "manifest.json"
 RESULTS_NAME = "results.csv"

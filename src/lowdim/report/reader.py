@@ -303,8 +303,10 @@ def _refuse_rows(where: str, table: pd.DataFrame, bad: pd.Series, column: str, w
     value = str(table[column].iloc[first])
     shown = value if len(value) <= 40 else value[:40] + "..."
     advice = "the store is damaged: run lowdim reproduce again with the same --out"
-    registrable = (column == "post" and re.fullmatch(r"[a-z0-9][a-z0-9-]{0,39}", value)) or (
-        column == "env" and re.fullmatch(r"[A-Za-z][A-Za-z0-9_]{0,39}(-v[45])?", value)
+    registrable = (
+        (column == "post" and re.fullmatch(r"[a-z0-9][a-z0-9-]{0,39}", value))
+        or (column == "env" and re.fullmatch(r"[A-Za-z][A-Za-z0-9_]{0,39}(-v[45])?", value))
+        or (column == "disturbance" and re.fullmatch(r"[a-z][a-z0-9-]{0,31}", value))
     )
     if registrable:
         advice = (

@@ -34,6 +34,14 @@ import numpy as np
 import pandas as pd
 
 from lowdim._text import markdown_safe
+from lowdim.disturbance import (
+    DISTURBANCE_REGISTRY,
+    PAPER_PUSH_RATE,
+    REGISTERED_DISTURBANCES,
+    ByDisturbance,
+    paper_failure_rates,
+    paper_level,
+)
 from lowdim.postprocess import posts_in_table
 from lowdim.report import paper_numbers as paper
 from lowdim.report.reader import POSTS, MeshAnalysisRow, Store, read_mesh_analyses
@@ -49,12 +57,10 @@ METRIC_LABELS = {
     "mle": "MLE dim.",
     "failed": "Failure rate",
 }
-DISTURBANCE_LABELS = {
-    "action": "action noise std",
-    "obs": "observation noise std",
-    "push": "push magnitude",
-}
-ROBUSTNESS_DISTURBANCES = ("action", "obs", "push")
+DISTURBANCE_LABELS = ByDisturbance("label")
+"""Table 4's label of each registered disturbance's level (:mod:`lowdim.disturbance`)."""
+ROBUSTNESS_DISTURBANCES = REGISTERED_DISTURBANCES
+"""Table 4's disturbances, in its order: every registered one (a live view)."""
 
 CSV_COLUMNS = [
     "table",
@@ -463,10 +469,22 @@ def _levels(store: Store, env: str, disturbance: str) -> list[tuple[str, float]]
     return unique
 
 
+def _paper_failure_rate(env: str, disturbance: str, post: str, baseline: str) -> float | None:
+    """The paper's Table 4 failure rate of ``post`` (the registry's, :mod:`lowdim.disturbance`):
+    its identity column for the ``baseline`` (Hopper's is madogram), its lower-mesh one for
+    lower-mesh, else None."""
+    rates = paper_failure_rates(paper.task_of(env), disturbance)
+    if rates is None:
+        return None
+    if post == baseline:
+        return float(rates[0])
+    return float(rates[1]) if post == "lower-mesh" else None
+
+
 def table4(store: Store) -> Table:
     key, title = "table4", "Table 4: failure rates under noise and pushes"
     rows = store.results[
-        store.results["disturbance"].isin(ROBUSTNESS_DISTURBANCES)
+        store.results["disturbance"].isin(list(ROBUSTNESS_DISTURBANCES))
         & (store.results["metric"] == "failed")
     ]
     records: list[dict[str, object]] = []
@@ -489,7 +507,7 @@ def table4(store: Store) -> Table:
                 for post in [base] + [p for p in present if p != base]:
                     cell = cells[(env, post, "failed")]
                     test = None if post == base else compare(cells[(env, base, "failed")], cell)
-                    rate = paper.paper_failure_rate(env, disturbance, post, base)
+                    rate = _paper_failure_rate(env, disturbance, post, base)
                     records.append(
                         _row(
                             key,
@@ -503,7 +521,7 @@ def table4(store: Store) -> Table:
                             cell,
                             test,
                             None if rate is None else (rate, None),
-                            paper.paper_level(env, disturbance),
+                            paper_level(paper.task_of(env), disturbance),
                         )
                     )
     frame = pd.DataFrame.from_records(records, columns=CSV_COLUMNS)
@@ -513,7 +531,8 @@ def table4(store: Store) -> Table:
 def _robust_markdown(title: str, frame: pd.DataFrame, store: Store) -> str:
     lines = [f"### {title}", ""]
     if frame.empty:
-        return "\n".join(lines) + "No robustness rows (action/obs/push) in results.csv.\n"
+        names = "/".join(ROBUSTNESS_DISTURBANCES)
+        return "\n".join(lines) + f"No robustness rows ({names}) in results.csv.\n"
     lines.append(
         "Failure rate ± std over seeds x rollouts; *IQM*: the interquartile mean of the "
         "per-seed rates; the 95% CI is over per-seed rates; *vs baseline*: the difference of "
@@ -542,8 +561,8 @@ def _robust_markdown(title: str, frame: pd.DataFrame, store: Store) -> str:
         paper_text = "-"
         if not _missing(r.paper_mean):
             paper_text = f"{r.paper_mean:.2f} at {r.paper_level:g}"
-            if r.disturbance == "push":
-                paper_text += " (rate 0.2)"
+            if DISTURBANCE_REGISTRY[r.disturbance].needs_torso:
+                paper_text += f" (rate {PAPER_PUSH_RATE:g})"
         post = f"{r.post} (baseline)" if r.post == r.baseline else r.post
         lines.append(
             f"| {r.env} | {DISTURBANCE_LABELS[r.disturbance]} | {level} | {post} | "
