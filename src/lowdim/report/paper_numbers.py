@@ -148,30 +148,8 @@ TABLE3: PaperTable = {
     },
 }
 
-# Table 4 (tab:robust): failure rates (early termination) at the level where the baseline
-# failed about 20% of the time. The paper's column says "Identity" for all three tasks; for
-# Hopper the baseline policies were the madogram ones (Table 1 footnote), so the report puts the
-# paper's "Identity" rate beside whichever post the manifest names as the baseline.
-# Levels: action and observation noise std; pushes: magnitude (rate 0.2 throughout).
-TABLE4_BASELINE_LABEL = "identity"
-TABLE4: dict[str, dict[str, dict[str, float]]] = {
-    # env -> disturbance -> {"level": ..., "baseline": rate, "lower-mesh": rate}
-    "HalfCheetah": {
-        "action": {"level": 0.05, "baseline": 0.24, "lower-mesh": 0.05},
-        "obs": {"level": 0.005, "baseline": 0.20, "lower-mesh": 0.02},
-        "push": {"level": 3.0, "rate": 0.2, "baseline": 0.21, "lower-mesh": 0.03},
-    },
-    "Hopper": {
-        "action": {"level": 0.05, "baseline": 0.19, "lower-mesh": 0.10},
-        "obs": {"level": 0.02, "baseline": 0.20, "lower-mesh": 0.25},
-        "push": {"level": 1.0, "rate": 0.2, "baseline": 0.17, "lower-mesh": 0.10},
-    },
-    "Walker2d": {
-        "action": {"level": 0.15, "baseline": 0.28, "lower-mesh": 0.03},
-        "obs": {"level": 0.03, "baseline": 0.18, "lower-mesh": 0.10},
-        "push": {"level": 1.0, "rate": 0.2, "baseline": 0.20, "lower-mesh": 0.00},
-    },
-}
+# Table 4 (tab:robust), its levels and failure rates, lives in the disturbance registry
+# (lowdim.disturbance: each entry's paper_levels and paper_failure_rates).
 
 BASELINE_POST: Mapping[str, str] = MESH_INIT_POST
 """The post-processor each task's mesh post-processors continue from (paper Table 1): the task
@@ -186,20 +164,3 @@ def task_of(env: str) -> str:
 def paper_cell(table: PaperTable, env: str, post: str, metric: str) -> Cell | None:
     """The paper's (mean, std) for one cell, or None where the paper has no such cell."""
     return table.get(task_of(env), {}).get(post, {}).get(metric)
-
-
-def paper_failure_rate(env: str, disturbance: str, post: str, baseline: str) -> float | None:
-    """The paper's Table 4 failure rate of ``post`` (``baseline``: the post the manifest
-    calibrated on), or None."""
-    row = TABLE4.get(task_of(env), {}).get(disturbance)
-    if row is None:
-        return None
-    key = "baseline" if post == baseline else post
-    value = row.get(key)
-    return None if value is None else float(value)
-
-
-def paper_level(env: str, disturbance: str) -> float | None:
-    """The paper's Table 4 level (noise std, or push magnitude) for one task and disturbance."""
-    row = TABLE4.get(task_of(env), {}).get(disturbance)
-    return None if row is None else float(row["level"])

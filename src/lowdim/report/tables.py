@@ -42,6 +42,7 @@ from lowdim.disturbance import (
     paper_failure_rates,
     paper_level,
 )
+from lowdim.disturbance import paper_level as registered_paper_level
 from lowdim.postprocess import posts_in_table
 from lowdim.report import paper_numbers as paper
 from lowdim.report.reader import POSTS, MeshAnalysisRow, Store, read_mesh_analyses
@@ -451,7 +452,7 @@ def _levels(store: Store, env: str, disturbance: str) -> list[tuple[str, float]]
     if cal is not None and isinstance(cal.get("paper_level"), int | float):
         paper_level = float(cal["paper_level"])
     if paper_level is None:
-        paper_level = paper.paper_level(env, disturbance)
+        paper_level = registered_paper_level(paper.task_of(env), disturbance)
     if paper_level is not None:
         wanted.append(("paper", paper_level))
     found = [
