@@ -132,9 +132,10 @@ def test_linear_policies_equal_gymnasium(name):
     assert res.steps_taken == n * steps
 
 
-@pytest.mark.parametrize("name", ["Hopper", "Walker2d"])
+@pytest.mark.parametrize("name", ["Hopper", "Walker2d", "Ant", "Humanoid"])
 def test_terminated_sims_stop_and_threads_do_not_matter(name):
-    """Active mask: terminated simulations freeze (NaN states after), equal at 1 or 2 threads."""
+    """Active mask: terminated simulations freeze (NaN states after; Ant's and Humanoid's
+    cfrc_ext loop skips them), equal at 1 or 2 threads."""
     spec, n = env_spec(name), 8
     rng = np.random.default_rng(3)
     W = 0.5 * rng.standard_normal((n, spec.act_dim, spec.obs_dim))

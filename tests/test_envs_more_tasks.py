@@ -183,34 +183,6 @@ def test_linear_policies_equal_gymnasium(name, nthread):
         assert res.final_x[i] == env.data.qpos[0]
 
 
-@pytest.mark.parametrize("name", ["Ant", "Humanoid"])
-def test_terminated_sims_stop_and_threads_do_not_matter(name):
-    """Terminated simulations freeze (no more cfrc_ext loop for them); 1 and 2 threads agree."""
-    spec, n = env_spec(name), 6
-    W = 0.5 * np.random.default_rng(3).standard_normal((n, spec.act_dim, spec.obs_dim))
-    runs = []
-    for nthread in (1, 2):
-        env = BatchEnv(name, n, nthread)
-        runs.append(
-            rollout(
-                env,
-                W,
-                np.zeros(spec.act_dim),
-                np.zeros(spec.obs_dim),
-                np.ones(spec.obs_dim),
-                steps=100,
-                rng=np.random.default_rng(4),
-                record_states=True,
-            )
-        )
-        assert np.array_equal(env.active, ~runs[-1].terminated)
-    one, two = runs
-    for field in ("returns", "lengths", "terminated", "final_x"):
-        assert np.array_equal(getattr(one, field), getattr(two, field)), field
-    assert np.array_equal(one.states, two.states, equal_nan=True)
-    assert one.steps_taken == one.lengths.sum()
-
-
 # One edit of Gymnasium's reset height (qpos[2]) per case, and whether Gymnasium's is_healthy
 # fails after one zero-action step.
 HEALTH_CASES = {
