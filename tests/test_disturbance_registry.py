@@ -12,7 +12,6 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import pytest
 
 import lowdim.robustness as rb
@@ -29,7 +28,7 @@ from lowdim.experiment.config import ConfigError, parse_config
 from lowdim.plugins import import_modules
 from lowdim.policy import load_policy
 from test_registries import TOY_CONFIG as POST_TOY_CONFIG
-from test_registries import _lowdim
+from test_registries import _lowdim, reproduce_through_import
 
 PLUGIN = "lowdim_toy_disturbance_plugin"
 PLUGIN_SOURCE = '''
@@ -154,26 +153,11 @@ def test_a_registered_disturbance_is_validated_applied_and_bit_for_bit(plugin_di
 
 
 def test_a_registered_disturbance_reproduces_and_reports(tmp_path, plugin_dir):
-    config = tmp_path / "toy.toml"
-    config.write_text(TOY_CONFIG)
-    out = tmp_path / "out"
-    common = ["reproduce", "--config", str(config), "--out", str(out), "--json", "--no-progress"]
-
-    refused = _lowdim([*common, "--no-report"], plugin_dir, tmp_path)
-    assert refused.returncode == 2 and "action2" in refused.stderr, refused.stderr
-    assert refused.stderr.count("\n") == 1 and not out.exists()
-
-    done = _lowdim(["--import", PLUGIN, *common, "--no-report"], plugin_dir, tmp_path)
-    assert done.returncode == 0, done.stderr
-    results = pd.read_csv(out / "results.csv")
+    out, results = reproduce_through_import(tmp_path, plugin_dir, PLUGIN, TOY_CONFIG, "action2")
     robust = results[results["disturbance"] == "action2"]
     assert set(robust["post"]) == {"identity", "lower-mesh"} and set(robust["metric"]) == {"failed"}
     manifest = json.loads((out / "manifest.json").read_text())
     assert "action2" in manifest["robustness"]["HalfCheetah"]
-
-    unknown = _lowdim(["report", str(out), "--no-render"], plugin_dir, tmp_path)
-    assert unknown.returncode == 2 and "lowdim --import MODULE" in unknown.stderr
-    assert unknown.stderr.count("\n") == 1
 
     report = _lowdim(
         ["--import", PLUGIN, "report", str(out), "--no-render", "--json"], plugin_dir, tmp_path

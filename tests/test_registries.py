@@ -144,25 +144,32 @@ def test_bad_imports_are_one_line_errors(tmp_path, plugin_dir):
     assert not (tmp_path / "r").exists()
 
 
-def test_a_registered_post_trains_reproduces_and_reports(tmp_path, plugin_dir):
+def reproduce_through_import(
+    tmp_path: Path, plugin_dir: Path, plugin: str, config_text: str, name: str
+) -> tuple[Path, pd.DataFrame]:
+    """A config that names what ``plugin`` registers (``name``): refused without ``--import``
+    (one line, exit 2, nothing written), reproduced with it; the report of that store is then
+    refused without it, saying which option it needs. Returns the store and its results."""
     config = tmp_path / "toy.toml"
-    config.write_text(TOY_CONFIG)
+    config.write_text(config_text)
     out = tmp_path / "out"
     common = ["reproduce", "--config", str(config), "--out", str(out), "--json", "--no-progress"]
-
     refused = _lowdim([*common, "--no-report"], plugin_dir, tmp_path)
-    assert refused.returncode == 2 and "toy-path" in refused.stderr, refused.stderr
+    assert refused.returncode == 2 and name in refused.stderr, refused.stderr
     assert refused.stderr.count("\n") == 1 and not out.exists()
-
-    done = _lowdim(["--import", PLUGIN, *common, "--no-report"], plugin_dir, tmp_path)
+    done = _lowdim(["--import", plugin, *common, "--no-report"], plugin_dir, tmp_path)
     assert done.returncode == 0, done.stderr
-    metrics = pd.read_csv(out / "runs" / "HalfCheetah" / "toy-path" / "seed0" / "metrics.csv")
-    assert len(metrics) == 2 and (metrics["dim_mean"] > 1).all()  # trained by its D
-    results = pd.read_csv(out / "results.csv")
-    assert {"none", "action"} <= set(results.loc[results["post"] == "toy-path", "disturbance"])
-
     unknown = _lowdim(["report", str(out), "--no-render"], plugin_dir, tmp_path)
     assert unknown.returncode == 2 and "lowdim --import MODULE" in unknown.stderr
+    assert unknown.stderr.count("\n") == 1
+    return out, pd.read_csv(out / "results.csv")
+
+
+def test_a_registered_post_trains_reproduces_and_reports(tmp_path, plugin_dir):
+    out, results = reproduce_through_import(tmp_path, plugin_dir, PLUGIN, TOY_CONFIG, "toy-path")
+    metrics = pd.read_csv(out / "runs" / "HalfCheetah" / "toy-path" / "seed0" / "metrics.csv")
+    assert len(metrics) == 2 and (metrics["dim_mean"] > 1).all()  # trained by its D
+    assert {"none", "action"} <= set(results.loc[results["post"] == "toy-path", "disturbance"])
 
     report = _lowdim(
         ["--import", PLUGIN, "report", str(out), "--no-render", "--json"], plugin_dir, tmp_path

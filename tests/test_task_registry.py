@@ -28,7 +28,7 @@ from lowdim.envs import (
 )
 from lowdim.plugins import import_modules
 from test_registries import TOY_CONFIG as POST_TOY_CONFIG
-from test_registries import _lowdim
+from test_registries import _lowdim, reproduce_through_import
 
 PLUGIN = "lowdim_toy_task_plugin"
 PLUGIN_SOURCE = '''
@@ -156,23 +156,9 @@ def test_a_registered_task_trains_evaluates_reproduces_and_reports(tmp_path, plu
     summary = json.loads(evaluated.stdout)
     assert summary["episodes"] == 2 and np.isfinite(summary["return_mean"])
 
-    config = tmp_path / "toy.toml"
-    config.write_text(TOY_CONFIG)
-    out = tmp_path / "out"
-    common = ["reproduce", "--config", str(config), "--out", str(out), "--json", "--no-progress"]
-    refused = _lowdim([*common, "--no-report"], plugin_dir, tmp_path)
-    assert refused.returncode == 2 and "ToyHopper" in refused.stderr, refused.stderr
-    assert refused.stderr.count("\n") == 1 and not out.exists()
-
-    done = _lowdim(["--import", PLUGIN, *common, "--no-report"], plugin_dir, tmp_path)
-    assert done.returncode == 0, done.stderr
-    results = pd.read_csv(out / "results.csv")
+    out, results = reproduce_through_import(tmp_path, plugin_dir, PLUGIN, TOY_CONFIG, "ToyHopper")
     assert set(results["env"]) == {"ToyHopper"}
     assert {"none", "action"} <= set(results["disturbance"])
-
-    unknown = _lowdim(["report", str(out), "--no-render"], plugin_dir, tmp_path)
-    assert unknown.returncode == 2 and "lowdim --import MODULE" in unknown.stderr
-    assert unknown.stderr.count("\n") == 1
 
     report = _lowdim(
         ["--import", PLUGIN, "report", str(out), "--no-render", "--json"], plugin_dir, tmp_path
