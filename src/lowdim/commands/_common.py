@@ -66,7 +66,7 @@ def _main(
         metavar="MODULE",
         show_default=False,
         help="Import this Python module first (repeatable), so that what it registers (a "
-        "post-processor, a Gymnasium environment) is available to the command, its child "
+        "task, a post-processor, a disturbance) is available to the command, its child "
         "processes and Ray workers: lowdim --import mypkg train --post my-post ...",
     ),
 ) -> None:
