@@ -42,8 +42,7 @@ def test_the_study_runs_each_envs_own_posts_from_its_shipped_baseline():
         for task in mine:
             if task.post == base:  # a baseline run is installed wherever its policy ships
                 assert task.shipped == shipped_policy(env, task.seed, base)
-                # every baseline ships but Hopper's last seeds (still being trained)
-                assert task.shipped is not None or (env == "Hopper" and task.seed == 9)
+                assert task.shipped is not None  # every study baseline ships
             else:  # the dimension posts continue the same seed's baseline
                 assert task.shipped is None and task.init_post == base
         [robustness] = {(t.baseline_post, tuple(t.posts)) for t in grid.robustness if t.env == env}
