@@ -26,6 +26,7 @@ study: $(STAMP)
 	  rm -rf docs/results/$$env.new; mkdir -p docs/results/$$env.new; \
 	  cp study-output/$$env/report/* study-output/$$env/results.csv study-output/$$env/manifest.json \
 	    docs/results/$$env.new/; \
+	  if [ -d docs/results/$$env/policies ]; then mv docs/results/$$env/policies docs/results/$$env.new/; fi; \
 	  rm -rf docs/results/$$env; mv docs/results/$$env.new docs/results/$$env; \
 	done
 
