@@ -28,6 +28,7 @@ JITTER_SITE = TESTS / "fp_jitter"
 PURE_MODULES = frozenset(
     {
         "test_analysis_markov",  # Markov chains of given matrices, no simulator
+        "test_mesh_failures",  # meshes of a noisy linear map, no simulator
         "test_ars_fakes",
         "test_cli_dim",
         "test_cli_help",

@@ -17,6 +17,7 @@ import pytest
 from lowdim.analysis import mesh_mfpt
 from lowdim.experiment import store
 from lowdim.policy import load_policy
+from lowdim.report.tables import _fmt_steps
 from lowdim.report.writer import build_report
 
 # Shipped identity policies (seeds 0, 1) keep a gait; a 1-epoch lower-mesh continuation may or
@@ -172,17 +173,19 @@ def test_resume_skips_finished_analyses(tiny):
             assert path.stat().st_mtime_ns == before[key][0], key  # not redone
 
 
-def test_a_file_from_before_the_refined_mesh_is_redone(tiny):
-    """A mesh-analysis file without refine_rounds was made by the first-arrival method; a
-    continued store redoes it rather than mix the two methods in one Table 5."""
+@pytest.mark.parametrize("key", ["refine_rounds", "min_failures"])
+def test_a_file_from_before_the_refined_mesh_is_redone(tiny, key):
+    """A mesh-analysis file without refine_rounds was made by the first-arrival method, one
+    without min_failures without the rounds it adds; a continued store redoes it rather than
+    mix methods in one Table 5."""
     config, out, _ = tiny
     path = store.mesh_analysis_path(out, "HalfCheetah", POSTS[0], SEEDS[0])
     content = json.loads(path.read_text())
-    old = {k: v for k, v in content.items() if k != "refine_rounds"}
+    old = {k: v for k, v in content.items() if k != key}
     path.write_text(json.dumps(old))
     _reproduce(config, out)
     redone = json.loads(path.read_text())
-    assert "refine_rounds" in redone and _numbers(redone) == _numbers(content)
+    assert key in redone and _numbers(redone) == _numbers(content)
 
 
 def _numbers(value):
@@ -211,6 +214,47 @@ def test_table5_names_samples_per_cell_and_refuses_a_bad_one(tiny, tmp_path):
     assert "averaged over 4 of its states, drawn by how often the chain itself visits" in index
     assert any("seed1.json left out: samples_per_cell" in n for n in result.notes), result.notes
     assert "HalfCheetah: the files mix push magnitudes (N) (70, 150)" in index
+
+
+def test_stored_meshes_say_what_their_mfpt_rests_on(tiny):
+    _, out, _ = tiny
+    for post in POSTS:
+        for seed in SEEDS:
+            content = _file(out, post, seed)
+            assert content["min_failures"] == 50 and content["max_transitions"] == 400_000
+            for mesh in content["meshes"]:
+                assert mesh["rounds"] >= content["refine_rounds"]
+                assert mesh["resolved"] is (mesh["counted_failures"] >= 50)
+                assert mesh["transitions"] >= mesh["samples"] * 2  # every sample, both pushes
+
+
+def test_table5_marks_an_unresolved_mesh_and_refuses_a_bad_flag(tiny, tmp_path):
+    _, out, _ = tiny
+    copy = tmp_path / "store"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("report"))
+    analysed = [
+        (p, s) for p in POSTS for s in SEEDS if _file(out, p, s)["meshes"]
+    ]  # the shipped identity policies at least
+    flags = {analysed[0]: False, analysed[1]: "no"}
+    for (post, seed), flag in flags.items():
+        path = store.mesh_analysis_path(copy, "HalfCheetah", post, seed)
+        content = json.loads(path.read_text())
+        content["meshes"][0]["resolved"] = flag
+        path.write_text(json.dumps(content))
+    result = build_report(copy, render=False)
+    (post, seed), (bad_post, bad_seed) = analysed[:2]
+    frame = pd.read_csv(copy / "report" / "table5.csv", keep_default_na=False)
+    row = frame[frame["post"] == post].iloc[0]
+    assert row["unresolved_seeds"] == str(seed)
+    index = (copy / "report" / "index.md").read_text()
+    (mesh,) = json.loads(store.mesh_analysis_path(copy, "HalfCheetah", post, seed).read_text())[
+        "meshes"
+    ]
+    value = math.inf if mesh["mfpt_mesh"] is None else mesh["mfpt_mesh"]
+    shown = f"{'≥' if mesh['capped'] else ''}{_fmt_steps(value)}?"
+    assert f"s{seed}: {shown}" in index and "?: unresolved" in index
+    where = f"{bad_post}/seed{bad_seed}.json left out: resolved is not true or false"
+    assert any(where in n for n in result.notes), result.notes
 
 
 def test_a_refused_policy_keeps_its_samples_per_cell():

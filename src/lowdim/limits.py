@@ -66,6 +66,12 @@ MAX_REFINE_ROUNDS = 1_000
 """Occupation-weighted refinement rounds of one mesh [10]: each round re-expands up to
 ``samples_per_cell`` states of every cell."""
 
+MAX_MIN_FAILURES = 1_000_000
+"""Failed outcomes a mesh's rows must hold before its refinement stops [50]."""
+
+MAX_MESH_TRANSITIONS = 1_000_000_000
+"""Step-map evaluations of one mesh [400,000 while it seeks failures]."""
+
 MAX_MC_EPISODES = 1_000_000
 """Monte Carlo episodes of a mesh analysis [200]."""
 

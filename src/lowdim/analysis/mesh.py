@@ -39,6 +39,18 @@ counts 0). What remains is sampling error, which shrinks with the samples per ce
 the box size only trades cells against samples per cell. The same draws are seeded (``seed``),
 so a mesh is repeatable.
 
+Long-lived policies: seeing enough failures. The MFPT is about one over the failure probability
+the rows average, and a row estimates it from the failed outcomes among its samples: a policy
+that survives ``T`` section steps fails about once in ``T`` transitions, so a mesh of ``n``
+counted samples under ``K`` pushes sees about ``n K / T`` failures, and with almost none it
+says almost nothing (a HalfCheetah policy surviving 4,460 steps under Monte Carlo gave 3.2
+million from 742 samples). So after its ``refine_rounds`` the refinement keeps adding rounds,
+each pooled, until the counted samples hold ``min_failures`` failed outcomes (relative error
+about ``1 / sqrt(min_failures)``) or the mesh has made ``max_transitions`` step-map
+evaluations; a mesh stopped by the budget is *unresolved* (:attr:`Mesh.resolved`): its MFPT
+rests on :attr:`Mesh.counted_failures` failures, and reports say so. Short-lived policies see
+thousands of failures in the first rounds and add none.
+
 Cells are boxes of the box mesh of :mod:`lowdim.dims` (paper Section 2.1): a state's cell is
 its key ``round(feature / d)`` (element-wise, NumPy's ``rint``, exactly as
 :class:`lowdim.dims.BoxMesh` keys it), on the *features* the step map reports (for a policy:
@@ -78,6 +90,8 @@ from lowdim.analysis.markov import (
 )
 from lowdim.limits import (
     MAX_CELLS,
+    MAX_MESH_TRANSITIONS,
+    MAX_MIN_FAILURES,
     MAX_REFINE_ROUNDS,  # re-exported: the bounds live in lowdim.limits
     MAX_SAMPLES_PER_CELL,
     MIN_BOX_SIZE,
@@ -115,6 +129,24 @@ REFINE_ROUNDS = Rule(
     limit=MAX_REFINE_ROUNDS,
     meaning="occupation-weighted redraws of each cell's samples (0: the first to arrive) [10]",
 )
+
+MIN_FAILURES = Rule(
+    "min_failures",
+    int,
+    low=0,
+    limit=MAX_MIN_FAILURES,
+    meaning="failed outcomes the refined rows must hold: rounds are added until they do "
+    "(0: none added) [50]",
+)
+TRANSITION_BUDGET = Rule(
+    "max_transitions",
+    int,
+    low=1,
+    limit=MAX_MESH_TRANSITIONS,
+    meaning="step-map evaluations after which no round is added for min_failures [400000]",
+)
+DEFAULT_MIN_FAILURES = 50
+DEFAULT_MAX_TRANSITIONS = 400_000
 
 OUTSIDE = -2
 """Destination index of an outcome that left a capped mesh (counted as failure)."""
@@ -179,7 +211,8 @@ class Mesh:
     # occupation-weighted refinement (module docstring) sets it: a sample drawn twice counts
     # twice, one no longer drawn (an early, first-to-arrive one) counts 0.
     sample_weight: np.ndarray | None = None
-    refine_rounds: int = 0
+    refine_rounds: int = 0  # rounds made, the ones added for min_failures included
+    min_failures: int = 0
     summary: ChainSummary = field(init=False)
 
     def __post_init__(self) -> None:
@@ -228,6 +261,18 @@ class Mesh:
         """Outcomes that failed (sample, disturbance pairs)."""
         return int((self.dst == FAIL).sum())
 
+    @property
+    def counted_failures(self) -> int:
+        """Failed (or outside) outcomes of the samples the rows count, each sample once: what
+        the rows' failure probabilities rest on (module docstring)."""
+        return _counted_failures(self.dst, self.weights)
+
+    @property
+    def resolved(self) -> bool:
+        """Whether the rows hold at least :attr:`min_failures` failed outcomes (module
+        docstring); False: the budget stopped the refinement first."""
+        return self.counted_failures >= self.min_failures
+
     def transition_block(self) -> sp.csr_matrix:
         """``Q``: cell-to-cell probabilities; outside counts as failure.
 
@@ -237,6 +282,12 @@ class Mesh:
         counts (possible only with refinement, where every cell reached keeps one) fails.
         """
         return _transition_block(self.cells, self.sample_cell, self.dst, self.weights)
+
+
+def _counted_failures(dst: np.ndarray, weights: np.ndarray) -> int:
+    counted = np.zeros(len(dst), dtype=bool)
+    counted[: len(weights)] = np.asarray(weights)[: len(dst)] > 0
+    return int(np.isin(dst[counted], (FAIL, OUTSIDE)).sum())
 
 
 def _transition_block(
@@ -364,6 +415,8 @@ def grow_mesh(
     refine_rounds: int = 0,
     burn_in: int | None = None,
     seed: int = 0,
+    min_failures: int = 0,
+    max_transitions: int = DEFAULT_MAX_TRANSITIONS,
     on_sweep: Callable[[int, int, int], None] | None = None,
 ) -> Mesh:
     """The reachable mesh of ``step`` from the seeds (module docstring), at box size ``d``.
@@ -373,7 +426,10 @@ def grow_mesh(
     under every disturbance. ``refine_rounds`` > 0 then redraws every cell's samples that many
     times from the chain's own occupation measure (module docstring), ``burn_in`` of them
     (default: a third, rounded down) left out of the final rows;
-    ``seed`` seeds those draws. ``on_sweep(sweep, cells, frontier)`` is called before each batch
+    ``seed`` seeds those draws. With refinement, rounds are then added (pooled) until the
+    counted samples hold ``min_failures`` failed outcomes or ``max_transitions`` step-map
+    evaluations are made (module docstring; :attr:`Mesh.resolved`).
+    ``on_sweep(sweep, cells, frontier)`` is called before each batch
     of expansions (progress; ``frontier``: samples about to be expanded).
     """
     started = time.perf_counter()
@@ -387,6 +443,8 @@ def grow_mesh(
     if burn_in is None:
         burn_in = rounds // 3
     burn_in = check_count(burn_in, "burn_in", 0, max(rounds - 1, 0))
+    min_failures = check(MIN_FAILURES, min_failures)
+    max_transitions = check(TRANSITION_BUDGET, max_transitions)
     if int(step.n_disturbances) < 1:
         raise ValueError(f"the step map needs at least one disturbance, got {step.n_disturbances}")
     box_size = check(BOX_SIZE, box_size)
@@ -399,13 +457,20 @@ def grow_mesh(
     weights = np.ones(len(g.s_cell))
     rng = np.random.default_rng([int(seed), 0x3E5])
     kept = np.zeros(len(g.s_cell))  # picks of the rounds after the burn-in, summed
-    for r in range(rounds):
+    r = 0
+    while r < rounds or (
+        0 < rounds
+        and r < MAX_REFINE_ROUNDS
+        and g.transitions < max_transitions
+        and _counted_failures(_dst(g), weights) < min_failures
+    ):
         picks = _occupation_draw(g, weights, seeds, seed_cells, rng)
         weights = np.bincount(picks, minlength=len(g.s_cell)).astype(np.float64)
         weights = _close(g, weights, on_sweep)
         if r >= burn_in:
             kept = np.concatenate([kept, np.zeros(len(weights) - len(kept))]) + weights
             weights = kept.copy()
+        r += 1
     cells = len(g.keys)
     start = np.bincount(seed_cells[seed_cells >= 0], minlength=cells).astype(np.float64)
     return Mesh(
@@ -416,7 +481,7 @@ def grow_mesh(
         sample_features=np.asarray([g.a_feat[a] for a in g.s_arrival]),
         sample_cell=np.asarray(g.s_cell, dtype=np.int64),
         keys=np.asarray(g.keys).reshape(cells, seed_features.shape[1]),
-        dst=np.asarray(g.s_dst, dtype=np.int64).reshape(len(g.s_cell), g.k),
+        dst=_dst(g),
         start_weights=start,
         sweeps=g.sweeps,
         transitions=g.transitions,
@@ -424,8 +489,13 @@ def grow_mesh(
         complete=g.complete,
         unstable=g.unstable,
         sample_weight=None if rounds == 0 else weights,
-        refine_rounds=rounds,
+        refine_rounds=r,
+        min_failures=min_failures if rounds else 0,
     )
+
+
+def _dst(g: _Grower) -> np.ndarray:
+    return np.asarray(g.s_dst, dtype=np.int64).reshape(len(g.s_cell), g.k)
 
 
 def _occupation(g: _Grower, weights: np.ndarray, seed_cells: np.ndarray) -> np.ndarray:
@@ -433,7 +503,7 @@ def _occupation(g: _Grower, weights: np.ndarray, seed_cells: np.ndarray) -> np.n
     ``G = mu0 + G Q`` (module docstring)."""
     cells = len(g.keys)
     cell_of = np.asarray(g.s_cell, dtype=np.int64)
-    dst = np.asarray(g.s_dst, dtype=np.int64).reshape(len(cell_of), g.k)
+    dst = _dst(g)
     w = np.concatenate([weights, np.zeros(len(cell_of) - len(weights))])
     Q = _transition_block(cells, cell_of, dst, w)
     mu = np.bincount(seed_cells[seed_cells >= 0], minlength=cells) / len(seed_cells)

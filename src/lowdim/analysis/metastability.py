@@ -58,8 +58,12 @@ import numpy as np
 from lowdim.analysis.mesh import (
     BOX_SIZE,
     CELL_CAP,
+    DEFAULT_MAX_TRANSITIONS,
+    DEFAULT_MIN_FAILURES,
+    MIN_FAILURES,
     REFINE_ROUNDS,
     SAMPLES_PER_CELL,
+    TRANSITION_BUDGET,
     Mesh,
     grow_mesh,
 )
@@ -238,9 +242,16 @@ class MeshOptions:
 
 
 def _check_mesh_settings(
-    box_size: Any, max_cells: Any, samples_per_cell: Any, refine_rounds: Any = None
+    box_size: Any,
+    max_cells: Any,
+    samples_per_cell: Any,
+    refine_rounds: Any = None,
+    min_failures: Any = DEFAULT_MIN_FAILURES,
+    max_transitions: Any = DEFAULT_MAX_TRANSITIONS,
 ) -> float:
     check(CELL_CAP, max_cells)
+    check(MIN_FAILURES, min_failures)
+    check(TRANSITION_BUDGET, max_transitions)
     if samples_per_cell is not None:
         check(SAMPLES_PER_CELL, samples_per_cell)
     if refine_rounds is not None:
@@ -260,9 +271,11 @@ def analysis_bytes(
     samples_per_cell: int | None = None,
     mc_episodes: int = DEFAULT_MC_EPISODES,
     refine_rounds: int | None = None,
+    max_transitions: int = DEFAULT_MAX_TRANSITIONS,
 ) -> float:
     """Memory a mesh analysis may take at most (``options`` validated): the mesh at its cap
-    (every sample's state, features and ``K`` outcomes, and a sweep expanding them all), the
+    (every sample's state, features and ``K`` outcomes, the rounds added for failures within
+    ``max_transitions``, and a sweep expanding them all), the
     Monte Carlo episodes' states, and the simulations (:mod:`lowdim.envs.memory`)."""
     from lowdim.envs.memory import simulation_bytes
 
@@ -271,7 +284,8 @@ def analysis_bytes(
     m = defaults.samples_per_cell if samples_per_cell is None else samples_per_cell
     rounds = defaults.refine_rounds if refine_rounds is None else refine_rounds
     row = 8 * (2 * spec.obs_dim + 1)  # a full state (x, then the observation's q, v) + features
-    samples, k = float(max_cells) * m * (1 + rounds), options.pushes
+    k = options.pushes
+    samples = float(max_cells) * m * (2 + rounds) + max_transitions / k
     # every sample's K arrivals are kept (state, features, cell, origin: lists of rows), and
     # its outcomes; a sweep's batch
     mesh = samples * (row + 200 + k * (row + 400))
@@ -290,6 +304,8 @@ def check_analysis_options(
     mc_max_steps: Any = DEFAULT_MC_MAX_STEPS,
     memory: bool = True,
     refine_rounds: Any = None,
+    min_failures: Any = DEFAULT_MIN_FAILURES,
+    max_transitions: Any = DEFAULT_MAX_TRANSITIONS,
 ) -> tuple[MeshOptions, float]:
     """``(options validated, box size)`` of a mesh analysis, or a ``ValueError`` naming the
     first option out of range (:mod:`lowdim.limits`) or, with ``memory``, that it cannot fit
@@ -303,6 +319,8 @@ def check_analysis_options(
         max_cells,
         samples_per_cell,
         refine_rounds,
+        min_failures,
+        max_transitions,
     )
     check(MC_EPISODES, mc_episodes)
     check(MC_MAX_STEPS, mc_max_steps)
@@ -314,11 +332,20 @@ def check_analysis_options(
                 samples_per_cell=samples_per_cell,
                 mc_episodes=mc_episodes,
                 refine_rounds=refine_rounds,
+                max_transitions=max_transitions,
             ),
             f"a mesh of up to {max_cells} cells under {options.pushes} pushes with "
             f"{mc_episodes} Monte Carlo episodes",
-            "lower {max_cells}, {samples_per_cell}, {refine_rounds}, {pushes} or {mc_episodes}",
-            ("max_cells", "samples_per_cell", "refine_rounds", "pushes", "mc_episodes"),
+            "lower {max_cells}, {samples_per_cell}, {refine_rounds}, {max_transitions}, "
+            "{pushes} or {mc_episodes}",
+            (
+                "max_cells",
+                "samples_per_cell",
+                "refine_rounds",
+                "max_transitions",
+                "pushes",
+                "mc_episodes",
+            ),
         )
     return options, d
 
@@ -385,10 +412,14 @@ class PolicyMeshStudy:
         max_cells: int = DEFAULT_MAX_CELLS,
         samples_per_cell: int | None = None,
         refine_rounds: int | None = None,
+        min_failures: int = DEFAULT_MIN_FAILURES,
+        max_transitions: int = DEFAULT_MAX_TRANSITIONS,
         on_sweep: Callable[[int, int, int], None] | None = None,
     ) -> Mesh:
         """The reachable mesh at ``box_size``; ``samples_per_cell`` and ``refine_rounds``
-        ``None``: the task's defaults (:data:`ENV_DEFAULTS`)."""
+        ``None``: the task's defaults (:data:`ENV_DEFAULTS`); rounds are added until the rows
+        hold ``min_failures`` failures, within ``max_transitions``
+        (:func:`~lowdim.analysis.mesh.grow_mesh`)."""
         return grow_mesh(
             self.map,
             self.nominal.states,
@@ -400,6 +431,8 @@ class PolicyMeshStudy:
             else samples_per_cell,
             refine_rounds=self.defaults.refine_rounds if refine_rounds is None else refine_rounds,
             seed=self.options.seed,
+            min_failures=min_failures,
+            max_transitions=max_transitions,
             on_sweep=on_sweep,
         )
 
@@ -434,6 +467,8 @@ def mesh_mfpt(
     section: str = "gait",
     section_steps: int = DEFAULT_SECTION_STEPS,
     refine_rounds: int | None = None,
+    min_failures: int = DEFAULT_MIN_FAILURES,
+    max_transitions: int = DEFAULT_MAX_TRANSITIONS,
 ) -> tuple[int, float]:
     """``(cells, mfpt_mesh)`` of ``policy`` on ``env`` at ``box_size`` (no Monte Carlo).
 
@@ -460,6 +495,8 @@ def mesh_mfpt(
         samples_per_cell=samples_per_cell,
         mc_episodes=0,
         refine_rounds=refine_rounds,
+        min_failures=min_failures,
+        max_transitions=max_transitions,
     )
     study = PolicyMeshStudy(policy, options)
     mesh = study.mesh(
@@ -467,6 +504,8 @@ def mesh_mfpt(
         max_cells=max_cells,
         samples_per_cell=samples_per_cell,
         refine_rounds=refine_rounds,
+        min_failures=min_failures,
+        max_transitions=max_transitions,
     )
     return mesh.cells, mesh.summary.mfpt_linear
 
@@ -531,6 +570,9 @@ class MeshAnalysis:
             "samples_per_cell": mesh.samples_per_cell,
             "samples": mesh.samples,
             "refine_rounds": mesh.refine_rounds,
+            "min_failures": mesh.min_failures,
+            "mesh_counted_failures": mesh.counted_failures,
+            "mesh_resolved": mesh.resolved,
             "mfpt_mesh": s.mfpt_linear,
             "mfpt_linear": s.mfpt_linear,
             "mfpt_eigen": s.mfpt_eigen,
@@ -584,6 +626,8 @@ def analyze(
     on_stage: Callable[[str], None] | None = None,
     on_sweep: Callable[[int, int, int], None] | None = None,
     refine_rounds: int | None = None,
+    min_failures: int = DEFAULT_MIN_FAILURES,
+    max_transitions: int = DEFAULT_MAX_TRANSITIONS,
 ) -> MeshAnalysis:
     """The whole analysis: mesh at ``box_size`` (``None``, like ``samples_per_cell``: the task's
     default), Monte Carlo (``mc_episodes`` 0: skipped), and meshes at ``curve_box_sizes`` for a
@@ -597,6 +641,8 @@ def analyze(
         mc_episodes=mc_episodes,
         mc_max_steps=mc_max_steps,
         refine_rounds=refine_rounds,
+        min_failures=min_failures,
+        max_transitions=max_transitions,
     )
     sizes = list(check_items(BOX_SIZE, list(curve_box_sizes), "curve_box_sizes", unique=False))
     say = on_stage or (lambda _: None)
@@ -607,6 +653,8 @@ def analyze(
         "max_cells": max_cells,
         "samples_per_cell": samples_per_cell,
         "refine_rounds": refine_rounds,
+        "min_failures": min_failures,
+        "max_transitions": max_transitions,
         "on_sweep": on_sweep,
     }
     mesh = study.mesh(d, **grow)

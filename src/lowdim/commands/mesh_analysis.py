@@ -112,6 +112,19 @@ def mesh_analysis(
         "so that a cell's row averages the states the walker actually visits there (0: the "
         "first states to arrive, biased towards the undisturbed gait) [10].",
     ),
+    min_failures: int = typer.Option(
+        50,
+        show_default=False,
+        help="Failed outcomes the refined rows must hold: rounds are added until they do, so "
+        "that a long-lived policy's failure probabilities rest on enough failures (relative "
+        "error about 1/sqrt of it); 0 adds none [50].",
+    ),
+    max_transitions: int = typer.Option(
+        400_000,
+        show_default=False,
+        help="Step-map evaluations after which no round is added for --min-failures; a mesh "
+        "stopped by it is reported unresolved [400000].",
+    ),
     mc_episodes: int = typer.Option(
         200, show_default=False, help="Monte Carlo episodes, one batch; 0 skips Monte Carlo [200]."
     ),
@@ -147,6 +160,8 @@ def mesh_analysis(
         mc_episodes=mc_episodes,
         mc_max_steps=mc_max_steps,
         refine_rounds=refine_rounds,
+        min_failures=min_failures,
+        max_transitions=max_transitions,
     )
     try:
         options, _ = check_analysis_options(
@@ -204,6 +219,8 @@ def mesh_analysis(
                 mc_episodes=mc_episodes,
                 mc_max_steps=mc_max_steps,
                 refine_rounds=refine_rounds,
+                min_failures=min_failures,
+                max_transitions=max_transitions,
                 curve_box_sizes=sizes,
                 on_stage=stage,
                 on_sweep=sweep,
@@ -226,10 +243,23 @@ def mesh_analysis(
             "a lower bound (raise --max-cells or --box-size)",
             soft_wrap=True,
         )
+    if not result.mesh.resolved:
+        stderr.print(
+            f"lowdim: note: the mesh's rows hold {result.mesh.counted_failures} failed outcomes, "
+            f"fewer than --min-failures {min_failures}, after --max-transitions "
+            f"{max_transitions}: mfpt_mesh is unresolved, resting on too few failures (raise "
+            "--max-transitions; a policy this long-lived needs that many section steps)",
+            soft_wrap=True,
+        )
     note = result.instability_note()
     if note is not None:  # one line, instead of MuJoCo's line per blown-up simulation
         stderr.print(note, soft_wrap=True, markup=False, highlight=False)
-    if result.agreement() is False and result.mesh.complete and not result.beyond_model:
+    if (
+        result.agreement() is False
+        and result.mesh.complete
+        and result.mesh.resolved
+        and not result.beyond_model
+    ):
         low, high = result.monte_carlo.interval  # type: ignore[union-attr]
         mesh_mfpt = result.mesh.summary.mfpt_linear
         side = "above" if mesh_mfpt > high else "below"

@@ -70,6 +70,8 @@ here and the paper preset (``presets/paper.toml``) are tested against the datacl
                                    # left out: the task's default (lowdim mesh-analysis's)
     refine_rounds = 10             # occupation-weighted redraws of each cell's samples (0: the
                                    # first states to arrive); left out: the task's default
+    min_failures = 50              # rounds are added until the rows hold this many failures ...
+    max_transitions = 400000       # ... or the mesh made this many step-map evaluations
     section = "gait"               # the task's Poincare section; "time": every section_steps
     section_steps = 20             # control steps (any policy, one that stands still too)
     monte_carlo = true             # also the Monte Carlo MFPT (and its interval) of each policy
@@ -215,6 +217,8 @@ class MeshAnalysisSettings:
     max_cells: int = setting(5_000, f"{_MESH}:CELL_CAP")
     samples_per_cell: int | None = setting(None, f"{_MESH}:SAMPLES_PER_CELL")  # None: as magnitude
     refine_rounds: int | None = setting(None, f"{_MESH}:REFINE_ROUNDS")  # None: as magnitude
+    min_failures: int = setting(50, f"{_MESH}:MIN_FAILURES")
+    max_transitions: int = setting(400_000, f"{_MESH}:TRANSITION_BUDGET")
     section: str = setting("gait", f"{_METASTABILITY}:SECTION")
     section_steps: int = setting(20, f"{_METASTABILITY}:SECTION_STEPS")
     monte_carlo: bool = setting(True, MONTE_CARLO)
@@ -225,12 +229,18 @@ class MeshAnalysisSettings:
     def to_dict(self) -> dict[str, Any]:
         """Plain data; ``magnitude``, ``samples_per_cell`` and ``refine_rounds`` are left out
         when they are the task's defaults (TOML has no null), ``section`` and
-        ``section_steps`` at theirs (so stores made before they existed still match)."""
+        ``section_steps``, ``min_failures`` and ``max_transitions`` at theirs (so stores made
+        before they existed still match)."""
         out = {**asdict(self), "box_sizes": list(self.box_sizes)}
         for key in ("magnitude", "samples_per_cell", "refine_rounds"):
             if out[key] is None:
                 del out[key]
-        for key, default in (("section", "gait"), ("section_steps", 20)):
+        for key, default in (
+            ("section", "gait"),
+            ("section_steps", 20),
+            ("min_failures", 50),
+            ("max_transitions", 400_000),
+        ):
             if out[key] == default:  # stores made before the key existed still match
                 del out[key]
         return out

@@ -516,10 +516,13 @@ class MeshAnalysisTask:
 
     def done(self, store: Store) -> bool:
         # A file from before the occupation-weighted mesh (no refine_rounds) was made by the
-        # first-arrival method; a store continued today redoes it, so that one store never
-        # mixes the two (its config reads the same, since the old defaults were left out).
+        # first-arrival method, one from before min_failures without its added rounds; a
+        # store continued today redoes them, so that one store never mixes methods (its
+        # config reads the same, since the old defaults were left out).
         content = layout.read_mesh_analysis(self.path(store))
-        return content is not None and "refine_rounds" in content
+        return content is not None and all(
+            key in content for key in ("refine_rounds", "min_failures")
+        )
 
     def env_steps(self, store: Store) -> int:
         return _file_env_steps(layout.read_mesh_analysis(self.path(store)))
@@ -559,6 +562,8 @@ class MeshAnalysisTask:
             "max_cells": ma.max_cells,
             "samples_per_cell": int(m),
             "refine_rounds": int(rounds),
+            "min_failures": int(ma.min_failures),
+            "max_transitions": int(ma.max_transitions),
             "section": ma.section if ma.section == "gait" else f"time {ma.section_steps}",
             "meshes": [],
             "monte_carlo": None,
@@ -574,7 +579,12 @@ class MeshAnalysisTask:
             result["magnitude"] = float(study.options.magnitude)  # type: ignore[arg-type]
             for d in ma.box_sizes:
                 mesh = study.mesh(
-                    d, max_cells=ma.max_cells, samples_per_cell=m, refine_rounds=rounds
+                    d,
+                    max_cells=ma.max_cells,
+                    samples_per_cell=m,
+                    refine_rounds=rounds,
+                    min_failures=ma.min_failures,
+                    max_transitions=ma.max_transitions,
                 )
                 result["meshes"].append(
                     {
@@ -585,6 +595,12 @@ class MeshAnalysisTask:
                         "mfpt_mesh": finite(mesh.summary.mfpt_linear),
                         "mfpt_eigen": finite(mesh.summary.mfpt_eigen),
                         "capped": not mesh.complete,
+                        # rounds made (those added for min_failures included), the failed
+                        # outcomes the rows rest on, and whether they reach min_failures
+                        "rounds": int(mesh.refine_rounds),
+                        "counted_failures": int(mesh.counted_failures),
+                        "resolved": bool(mesh.resolved),
+                        "transitions": int(mesh.transitions),
                         "wall_s": float(mesh.wall_s),
                     }
                 )

@@ -438,6 +438,9 @@ class MeshAnalysisRow:
     error: str | None
     samples_per_cell: int = 1  # absent from files written before it existed
     section: str = "gait"  # or "time K" (every K control steps); absent before it existed
+    # False: the mesh's rows hold fewer than min_failures failures (its MFPT is unresolved);
+    # absent from files written before it existed
+    resolved: bool = True
 
 
 def read_mesh_analyses(store: Store) -> list[MeshAnalysisRow] | None:
@@ -518,10 +521,13 @@ def _mesh_analysis_rows(content: dict, env: str, post: str, seed: int) -> list[M
         if not isinstance(capped, bool):
             raise ValueError("capped is not true or false")
         mfpt = number(entry.get("mfpt_mesh"), "mfpt_mesh")
+        resolved = entry.get("resolved", True)
+        if not isinstance(resolved, bool):
+            raise ValueError("resolved is not true or false")
         out.append(
             MeshAnalysisRow(
                 env, post, seed, box, cells, mfpt, capped, mc_mean, mc_low, mc_high, pushes,
-                magnitude, None, samples, section,
+                magnitude, None, samples, section, resolved,
             )
         )  # fmt: skip
     return out

@@ -612,6 +612,7 @@ TABLE5_COLUMNS = [
     "cells_mean",
     "cells_per_seed",
     "capped_seeds",
+    "unresolved_seeds",
     "mfpt_mesh_mean",
     "mfpt_mesh_per_seed",
     "mfpt_mc_mean",
@@ -744,6 +745,7 @@ def table5(store: Store) -> Table | None:
                         "cells_mean": float(np.mean(cells)) if cells else None,
                         "cells_per_seed": " ".join(str(r.cells) for r in group),
                         "capped_seeds": " ".join(str(r.seed) for r in group if r.capped),
+                        "unresolved_seeds": " ".join(str(r.seed) for r in group if not r.resolved),
                         "mfpt_mesh_mean": float(np.mean(mfpt)) if mfpt else None,
                         "mfpt_mesh_per_seed": " ".join(repr(v) for v in mfpt),
                         "mfpt_mc_mean": float(np.mean(mc)) if mc else None,
@@ -800,7 +802,10 @@ def _table5_markdown(title: str, frame: pd.DataFrame, notes: list[str]) -> str:
         f"{unit} to failure from the undisturbed run's cells (what Monte Carlo measures); "
         "*Monte Carlo*: the same pushed map run without the mesh, with its exact 95% "
         "interval. ≥: the mesh hit max_cells (its MFPT is a lower bound and its cells the "
-        "cap). Fewer cells at the same box size is the low-dimensional policy's promise; a mesh "
+        "cap). ?: unresolved, the mesh's rows hold fewer failed outcomes than min_failures "
+        "within max_transitions (a policy that long-lived needs that many section steps), so "
+        "its MFPT rests on too few failures to trust. Fewer cells at the same box size is the "
+        "low-dimensional policy's promise; a mesh "
         "MFPT far above Monte Carlo says the boxes are still too coarse."
     )
     lines.append("")
@@ -821,7 +826,9 @@ def _table5_markdown(title: str, frame: pd.DataFrame, notes: list[str]) -> str:
         mark = "≥" if capped else ""
         cells = ", ".join(f"s{g.seed}: {'≥' if g.capped else ''}{g.cells}" for g in group)
         mfpts = ", ".join(
-            f"s{g.seed}: {'≥' if g.capped else ''}{_fmt_steps(g.mfpt_mesh)}" for g in group
+            f"s{g.seed}: {'≥' if g.capped else ''}{_fmt_steps(g.mfpt_mesh)}"
+            f"{'' if g.resolved else '?'}"
+            for g in group
         )
         mc = ", ".join(
             f"s{g.seed}: {_fmt_steps(g.mc_mean)} [{_fmt_steps(g.mc_low)}, {_fmt_steps(g.mc_high)}]"
