@@ -334,7 +334,7 @@ def test_short_real_run_on_the_shipped_cheetah(tmp_path):
     # 300 N fells it in a few steps: the default rounds already hold the failures sought
     assert out["refine_rounds"] == analysis.ENV_DEFAULTS["HalfCheetah"].refine_rounds
     assert out["mesh_resolved"] is True and out["min_failures"] == 50
-    assert out["mesh_counted_failures"] >= 50
+    assert out["mesh_coverage"] >= 50 and out["mesh_counted_failures"] > 0
     assert 0 < out["mfpt_monte_carlo_se"] < out["mfpt_monte_carlo"]
     assert out["mesh_over_monte_carlo"] == pytest.approx(out["mfpt_mesh"] / out["mfpt_monte_carlo"])
     assert out["mfpt_mesh"] == out["mfpt_linear"] and out["mfpt_eigen"] > 0
@@ -386,7 +386,8 @@ def test_shipped_walker_keeps_its_gait_and_the_defaults_fail_it_in_tens_of_steps
     # the bounds are wide: 2.5x around the interval, the cap over twice the longest run.
     r = run(
         WALKER, "--box-size", 8, "--samples-per-cell", 4, "--refine-rounds", 2,
-        "--min-failures", 0, "--mc-episodes", 40, "--mc-max-steps", 400, "--threads", 2, "--json", "--no-progress",
+        "--min-failures", 0, "--mc-episodes", 40, "--mc-max-steps", 400, "--threads", 2,
+        "--json", "--no-progress",
     )  # fmt: skip
     assert r.exit_code == 0, r.output
     out = json.loads(r.stdout)

@@ -224,7 +224,11 @@ def test_stored_meshes_say_what_their_mfpt_rests_on(tiny):
             assert content["min_failures"] == 50 and content["max_transitions"] == 400_000
             for mesh in content["meshes"]:
                 assert mesh["rounds"] >= content["refine_rounds"]
-                assert mesh["resolved"] is (mesh["counted_failures"] >= 50)
+                assert mesh["resolved"] is (mesh["coverage"] >= 50)
+                # covered: at most every transition made over the MFPT; none if it is infinite
+                mfpt = mesh["mfpt_mesh"]
+                most = 0.0 if mfpt is None else mesh["transitions"] / mfpt
+                assert 0 <= mesh["coverage"] <= most * (1 + 1e-12)
                 assert mesh["transitions"] >= mesh["samples"] * 2  # every sample, both pushes
 
 

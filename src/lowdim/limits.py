@@ -67,7 +67,8 @@ MAX_REFINE_ROUNDS = 1_000
 ``samples_per_cell`` states of every cell."""
 
 MAX_MIN_FAILURES = 1_000_000
-"""Failed outcomes a mesh's rows must hold before its refinement stops [50]."""
+"""Failures a mesh's rows must cover (counted transitions / MFPT) before its refinement
+stops [50]."""
 
 MAX_MESH_TRANSITIONS = 1_000_000_000
 """Step-map evaluations of one mesh [400,000 while it seeks failures]."""

@@ -39,17 +39,20 @@ counts 0). What remains is sampling error, which shrinks with the samples per ce
 the box size only trades cells against samples per cell. The same draws are seeded (``seed``),
 so a mesh is repeatable.
 
-Long-lived policies: seeing enough failures. The MFPT is about one over the failure probability
-the rows average, and a row estimates it from the failed outcomes among its samples: a policy
-that survives ``T`` section steps fails about once in ``T`` transitions, so a mesh of ``n``
-counted samples under ``K`` pushes sees about ``n K / T`` failures, and with almost none it
-says almost nothing (a HalfCheetah policy surviving 4,460 steps under Monte Carlo gave 3.2
-million from 742 samples). So after its ``refine_rounds`` the refinement keeps adding rounds,
-each pooled, until the counted samples hold ``min_failures`` failed outcomes (relative error
-about ``1 / sqrt(min_failures)``) or the mesh has made ``max_transitions`` step-map
-evaluations; a mesh stopped by the budget is *unresolved* (:attr:`Mesh.resolved`): its MFPT
-rests on :attr:`Mesh.counted_failures` failures, and reports say so. Short-lived policies see
-thousands of failures in the first rounds and add none.
+Long-lived policies: covering enough failures. The MFPT ``T`` is one over the failure
+probability per step under the occupation measure, and the rows estimate it from their samples'
+outcomes: ``n`` counted samples under ``K`` pushes, drawn from that measure, hold about
+``n K / T`` failures, the *coverage* (:attr:`Mesh.coverage`), and with a handful the chain's
+rare transitions (into the cells that fail) are guessed, not measured. Guessed low, the MFPT
+comes out far too long (a HalfCheetah policy surviving 4,460 steps under Monte Carlo gave 3.2
+million from 742 samples, 26,000 from 2,794: a coverage of one). Failures counted in the rows
+do not measure this: the fringe cells, each given its first samples, fail often and weigh
+little. So after its ``refine_rounds`` the refinement keeps adding pooled rounds, each drawing
+twice the samples per cell of the one before, until the coverage reaches ``min_failures`` (a
+relative error of about ``1 / sqrt(min_failures)``) or the mesh has made ``max_transitions``
+step-map evaluations; a mesh stopped by the budget is *unresolved* (:attr:`Mesh.resolved`), and
+reports say so. Short-lived policies cover thousands of failures in the first rounds and add
+none; a policy of MFPT ``T`` needs about ``min_failures T`` transitions, as Monte Carlo does.
 
 Cells are boxes of the box mesh of :mod:`lowdim.dims` (paper Section 2.1): a state's cell is
 its key ``round(feature / d)`` (element-wise, NumPy's ``rint``, exactly as
@@ -135,8 +138,8 @@ MIN_FAILURES = Rule(
     int,
     low=0,
     limit=MAX_MIN_FAILURES,
-    meaning="failed outcomes the refined rows must hold: rounds are added until they do "
-    "(0: none added) [50]",
+    meaning="failures the refined rows must cover (counted transitions / MFPT): rounds are "
+    "added until they do (0: none added) [50]",
 )
 TRANSITION_BUDGET = Rule(
     "max_transitions",
@@ -262,6 +265,18 @@ class Mesh:
         return int((self.dst == FAIL).sum())
 
     @property
+    def counted_transitions(self) -> int:
+        """Outcomes of the samples the rows count, each sample once (``K`` per sample)."""
+        return int((self.weights[: len(self.dst)] > 0).sum()) * self.n_disturbances
+
+    @property
+    def coverage(self) -> float:
+        """Failures the rows cover: :attr:`counted_transitions` over the mesh MFPT, the failures
+        that many transitions drawn from the occupation measure hold (module docstring); 0
+        for a mesh that never fails."""
+        return _coverage(self.counted_transitions, self.summary.mfpt_linear)
+
+    @property
     def counted_failures(self) -> int:
         """Failed (or outside) outcomes of the samples the rows count, each sample once: what
         the rows' failure probabilities rest on (module docstring)."""
@@ -269,9 +284,9 @@ class Mesh:
 
     @property
     def resolved(self) -> bool:
-        """Whether the rows hold at least :attr:`min_failures` failed outcomes (module
-        docstring); False: the budget stopped the refinement first."""
-        return self.counted_failures >= self.min_failures
+        """Whether the rows cover at least :attr:`min_failures` failures (:attr:`coverage`;
+        module docstring); False: the budget stopped the refinement first."""
+        return self.coverage >= self.min_failures
 
     def transition_block(self) -> sp.csr_matrix:
         """``Q``: cell-to-cell probabilities; outside counts as failure.
@@ -282,6 +297,10 @@ class Mesh:
         counts (possible only with refinement, where every cell reached keeps one) fails.
         """
         return _transition_block(self.cells, self.sample_cell, self.dst, self.weights)
+
+
+def _coverage(counted_transitions: int, mfpt: float) -> float:
+    return counted_transitions / mfpt if math.isfinite(mfpt) and mfpt > 0 else 0.0
 
 
 def _counted_failures(dst: np.ndarray, weights: np.ndarray) -> int:
@@ -427,7 +446,7 @@ def grow_mesh(
     times from the chain's own occupation measure (module docstring), ``burn_in`` of them
     (default: a third, rounded down) left out of the final rows;
     ``seed`` seeds those draws. With refinement, rounds are then added (pooled) until the
-    counted samples hold ``min_failures`` failed outcomes or ``max_transitions`` step-map
+    rows cover ``min_failures`` failures (:attr:`Mesh.coverage`) or ``max_transitions`` step-map
     evaluations are made (module docstring; :attr:`Mesh.resolved`).
     ``on_sweep(sweep, cells, frontier)`` is called before each batch
     of expansions (progress; ``frontier``: samples about to be expanded).
@@ -456,21 +475,26 @@ def grow_mesh(
     g.grow(seeds, np.zeros(len(g.keys), dtype=np.int64), on_sweep)
     weights = np.ones(len(g.s_cell))
     rng = np.random.default_rng([int(seed), 0x3E5])
-    kept = np.zeros(len(g.s_cell))  # picks of the rounds after the burn-in, summed
+    history: list[tuple[np.ndarray, np.ndarray]] = []  # each round's weights (sparse)
     r = 0
     while r < rounds or (
         0 < rounds
         and r < MAX_REFINE_ROUNDS
         and g.transitions < max_transitions
-        and _counted_failures(_dst(g), weights) < min_failures
+        and _round_coverage(g, weights, seed_cells) < min_failures
     ):
+        if r >= rounds:  # an added round: twice the draws, within the budget left
+            room = (max_transitions - g.transitions) // (g.k * len(g.keys))
+            g.m = int(min(2 * g.m, MAX_SAMPLES_PER_CELL, max(m, room)))
         picks = _occupation_draw(g, weights, seeds, seed_cells, rng)
-        weights = np.bincount(picks, minlength=len(g.s_cell)).astype(np.float64)
-        weights = _close(g, weights, on_sweep)
-        if r >= burn_in:
-            kept = np.concatenate([kept, np.zeros(len(weights) - len(kept))]) + weights
-            weights = kept.copy()
+        drawn = _close(g, np.bincount(picks, minlength=len(g.s_cell)).astype(np.float64), on_sweep)
+        history.append((np.flatnonzero(drawn), drawn[drawn > 0]))
         r += 1
+        # the rows pool the rounds after the burn-in; once rounds are added, only the latest
+        # two thirds, so that rounds drawn from a chain still far from its fixed point (a
+        # long-lived policy's first rounds) fade out
+        burn = burn_in if r <= rounds else max(burn_in, r // 3)
+        weights = _pooled(history[burn:] if r > burn else history[-1:], len(g.s_cell))
     cells = len(g.keys)
     start = np.bincount(seed_cells[seed_cells >= 0], minlength=cells).astype(np.float64)
     return Mesh(
@@ -492,6 +516,20 @@ def grow_mesh(
         refine_rounds=r,
         min_failures=min_failures if rounds else 0,
     )
+
+
+def _pooled(rounds: list[tuple[np.ndarray, np.ndarray]], n: int) -> np.ndarray:
+    """The rounds' weights summed, one per sample (``n`` samples; rounds are sparse)."""
+    total = np.zeros(n)
+    for index, value in rounds:
+        total[index] += value  # one round draws a sample once in its weights: no repeats
+    return total
+
+
+def _round_coverage(g: _Grower, weights: np.ndarray, seed_cells: np.ndarray) -> float:
+    """:attr:`Mesh.coverage` of the mesh so far (its MFPT: the occupation measure's total)."""
+    counted = int((weights > 0).sum()) * g.k
+    return _coverage(counted, float(_occupation(g, weights, seed_cells).sum()))
 
 
 def _dst(g: _Grower) -> np.ndarray:

@@ -571,6 +571,7 @@ class MeshAnalysis:
             "samples": mesh.samples,
             "refine_rounds": mesh.refine_rounds,
             "min_failures": mesh.min_failures,
+            "mesh_coverage": mesh.coverage,
             "mesh_counted_failures": mesh.counted_failures,
             "mesh_resolved": mesh.resolved,
             "mfpt_mesh": s.mfpt_linear,

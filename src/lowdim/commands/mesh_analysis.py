@@ -115,9 +115,10 @@ def mesh_analysis(
     min_failures: int = typer.Option(
         50,
         show_default=False,
-        help="Failed outcomes the refined rows must hold: rounds are added until they do, so "
-        "that a long-lived policy's failure probabilities rest on enough failures (relative "
-        "error about 1/sqrt of it); 0 adds none [50].",
+        help="Failures the refined rows must cover (their transitions over the mesh MFPT): "
+        "rounds, each with twice the samples, are added until they do, so that a long-lived "
+        "policy's rare transitions are measured, not guessed (relative error about 1/sqrt of "
+        "it); 0 adds none [50].",
     ),
     max_transitions: int = typer.Option(
         400_000,
@@ -245,10 +246,10 @@ def mesh_analysis(
         )
     if not result.mesh.resolved:
         stderr.print(
-            f"lowdim: note: the mesh's rows hold {result.mesh.counted_failures} failed outcomes, "
-            f"fewer than --min-failures {min_failures}, after --max-transitions "
-            f"{max_transitions}: mfpt_mesh is unresolved, resting on too few failures (raise "
-            "--max-transitions; a policy this long-lived needs that many section steps)",
+            f"lowdim: note: the mesh's rows cover {result.mesh.coverage:.3g} failures, fewer "
+            f"than --min-failures {min_failures}, after --max-transitions {max_transitions}: "
+            "mfpt_mesh is unresolved, a guess and mostly too long (raise --max-transitions: a "
+            "policy of MFPT T needs about min_failures x T transitions)",
             soft_wrap=True,
         )
     note = result.instability_note()

@@ -70,7 +70,8 @@ here and the paper preset (``presets/paper.toml``) are tested against the datacl
                                    # left out: the task's default (lowdim mesh-analysis's)
     refine_rounds = 10             # occupation-weighted redraws of each cell's samples (0: the
                                    # first states to arrive); left out: the task's default
-    min_failures = 50              # rounds are added until the rows hold this many failures ...
+    min_failures = 50              # rounds are added until the rows cover this many failures
+                                   # (their transitions / the MFPT) ...
     max_transitions = 400000       # ... or the mesh made this many step-map evaluations
     section = "gait"               # the task's Poincare section; "time": every section_steps
     section_steps = 20             # control steps (any policy, one that stands still too)

@@ -595,9 +595,10 @@ class MeshAnalysisTask:
                         "mfpt_mesh": finite(mesh.summary.mfpt_linear),
                         "mfpt_eigen": finite(mesh.summary.mfpt_eigen),
                         "capped": not mesh.complete,
-                        # rounds made (those added for min_failures included), the failed
-                        # outcomes the rows rest on, and whether they reach min_failures
+                        # rounds made (those added for min_failures included), the failures
+                        # the rows cover and hold, and whether they cover min_failures
                         "rounds": int(mesh.refine_rounds),
+                        "coverage": float(mesh.coverage),
                         "counted_failures": int(mesh.counted_failures),
                         "resolved": bool(mesh.resolved),
                         "transitions": int(mesh.transitions),

@@ -802,10 +802,10 @@ def _table5_markdown(title: str, frame: pd.DataFrame, notes: list[str]) -> str:
         f"{unit} to failure from the undisturbed run's cells (what Monte Carlo measures); "
         "*Monte Carlo*: the same pushed map run without the mesh, with its exact 95% "
         "interval. ≥: the mesh hit max_cells (its MFPT is a lower bound and its cells the "
-        "cap). ?: unresolved, the mesh's rows hold fewer failed outcomes than min_failures "
-        "within max_transitions (a policy that long-lived needs that many section steps), so "
-        "its MFPT rests on too few failures to trust. Fewer cells at the same box size is the "
-        "low-dimensional policy's promise; a mesh "
+        "cap). ?: unresolved, the mesh's rows cover fewer failures than min_failures (their "
+        "transitions over the MFPT) within max_transitions (a policy that long-lived needs "
+        "about min_failures x MFPT section steps), so its MFPT is a guess, mostly too long. "
+        "Fewer cells at the same box size is the low-dimensional policy's promise; a mesh "
         "MFPT far above Monte Carlo says the boxes are still too coarse."
     )
     lines.append("")
