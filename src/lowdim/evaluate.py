@@ -29,6 +29,11 @@ callable has no running statistics of its own, so its states are normalised for 
 with ``state_mean``/``state_std`` when given (e.g. a ``VecNormalize``'s), else each episode's
 states with their own per-coordinate mean and std (floored at 1e-8): a result of that episode
 alone, like the linear path's. ``state_mean``/``state_std`` also replace a linear policy's own.
+
+Any environment (issue 21 item 3): ``env`` may be ``gym:<id>``, any Gymnasium environment with
+1-D Box spaces (:mod:`lowdim.envs.gym_env`), measured the same way on its observations. Pushes
+and initial states need a lowdim task and are refused for it; outside MuJoCo there is no final
+x, so the authors' failure rule is not computed (``failure_rate_authors`` is None).
 """
 
 from __future__ import annotations
@@ -215,6 +220,19 @@ def check_evaluation_options(
             "{push_magnitude} and {push_rate} go together; give both (a push) or neither",
             ("push_magnitude", "push_rate"),
         )
+    if env is not None and push_magnitude is not None:
+        from lowdim.envs.gym_env import is_gym_name
+
+        if is_gym_name(env):
+            raise ParamError(
+                escape(
+                    f"pushes need a lowdim task's torso; {env} is on the general path "
+                    "(--push-body for any MujocoEnv is not there yet)"
+                )
+                + ": leave out {push_magnitude} and {push_rate}, or use {action_std} or "
+                "{obs_std}",
+                ("push_magnitude", "push_rate", "action_std", "obs_std"),
+            )
     if n_obs is not None or env is not None:
         nbytes = 0.0
         if n_obs is not None:  # recorded states, their normalised copy, the reference run's
@@ -307,12 +325,20 @@ def evaluate_policy(
     ``ValueError`` for a policy whose shapes do not fit ``env`` or a callable that fails or
     returns wrong, non-finite actions (:func:`~lowdim.envs.rollout.rollout_callable`).
     """
-    from lowdim.envs import BatchEnv, Push, env_spec
+    from lowdim.envs import Push, env_spec
     from lowdim.envs.batch_env import available_cores
+    from lowdim.envs.gym_env import is_gym_name, make_env
 
     linear = _check_policy(policy)
     profile = get_profile(profile)
     name = profile.env_id(env)
+    if is_gym_name(name) and push is not None:
+        raise ValueError(
+            f"pushes need a lowdim task's torso; {name} is on the general path (--push-body "
+            "for any MujocoEnv is not there yet): use --action-std or --obs-std"
+        )
+    if is_gym_name(name) and (init_qpos is not None or init_qvel is not None):
+        raise ValueError(f"{name} starts from its own reset; initial states are for lowdim's tasks")
     d0 = profile.mesh_d0 if d0 is None else d0
     if push is not None and profile.push_hold and not push.hold:
         push = Push(push.magnitude, push.rate, hold=True)
@@ -333,7 +359,7 @@ def evaluate_policy(
         env=name,
         d0=d0,
     )
-    batch = BatchEnv(name, episodes, nthread=threads)
+    batch = make_env(name, episodes, threads)  # BatchEnv; GymEnv for gym:<id>
     if linear and (batch.act_dim, batch.obs_dim) != policy.W.shape:
         raise ValueError(
             f"the policy's W has shape {policy.W.shape} but {name} needs "
@@ -387,7 +413,9 @@ def evaluate_policy(
             )
         )
     failed_authors = reference_x = None
-    if disturbed:
+    # the authors' rule reads the torso's final x, which only a MuJoCo environment has
+    has_x = not is_gym_name(name) or bool(env_spec(name).mujoco)
+    if disturbed and has_x:
         with simulation_warnings_counted() as reference_warned:
             reference = _rollout(batch, policy, rng=np.random.default_rng(seed), **common)
         _check_finite_returns(reference.returns, reference_warned, "undisturbed ")
@@ -507,9 +535,9 @@ def mean_return(
 ) -> float:
     """Mean Gymnasium return of ``episodes`` noiseless ``steps``-step rollouts (no dimensions)
     of a :class:`LinearPolicy` or a callable ``act(obs) -> actions``."""
-    from lowdim.envs import BatchEnv
+    from lowdim.envs.gym_env import make_env
 
     _check_policy(policy)
-    batch = BatchEnv(env, episodes)
+    batch = make_env(env, episodes)
     res = _rollout(batch, policy, steps=steps, rng=np.random.default_rng(seed))
     return float(np.mean(res.returns))

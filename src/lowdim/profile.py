@@ -176,7 +176,15 @@ class Profile:
             if self.env_version == "v5":  # a caller's own environment (tests' toy systems)
                 return env
             raise
-        if name.endswith("-v4") or self.env_version == "v5":
+        from lowdim.envs.gym_env import is_gym_name
+
+        if is_gym_name(name) and self.env_version != "v5":
+            raise ValueError(
+                f"{name} runs as Gymnasium registers it: the {self.name} profile's "
+                f"env_version {self.env_version} selects the v2-era models of lowdim's tasks, "
+                "which a gym: id has not; use --profile paper (or env_version v5)"
+            )
+        if name.endswith("-v4") or self.env_version == "v5" or is_gym_name(name):
             return name
         return f"{name}-{self.env_version}"
 

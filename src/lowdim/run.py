@@ -458,9 +458,9 @@ EnvFactory = Callable[[str, int, int | None], Any]
 
 
 def _default_env_factory(name: str, nsim: int, nthread: int | None) -> Any:
-    from lowdim.envs import BatchEnv
+    from lowdim.envs.gym_env import make_env
 
-    return BatchEnv(name, nsim, nthread=nthread)
+    return make_env(name, nsim, nthread)  # BatchEnv, or GymEnv for gym:<id>
 
 
 def env_dims(env: Any) -> tuple[int, int]:

@@ -75,6 +75,6 @@ def install(gymnasium: bool = True) -> None:
 
 
 if os.environ.get(ENV_VAR) == "1":
-    # A child process: lowdim's commands never step Gymnasium's envs, and importing it would
-    # slow every child down.
+    # A child process: lowdim's commands step Gymnasium's envs only for a gym:<id> (the
+    # general path, not perturbed in a child), and importing it would slow every child down.
     install(gymnasium=False)

@@ -102,16 +102,23 @@ def one_of(names: Sequence[str]) -> str:
     return names[0] if len(names) == 1 else f"{', '.join(names[:-1])} or {names[-1]}"
 
 
-def env_help(default: str | None = None) -> str:
+def env_help(default: str | None = None, *, gym: bool = False) -> str:
     """``--env``'s help: the task registry's names (:mod:`lowdim.envs.tasks`, at import time),
+    then, for a command that takes the general path (``gym``: train, evaluate), ``gym:ID``,
     then ``[default]`` when given."""
     from lowdim.envs.tasks import task_names, v4_task_names
 
     v4 = v4_task_names()
     v4_text = f"; -v4 for {', '.join(v4)}" if v4 else ""
+    gym_text = (
+        "; or gym:ID, any Gymnasium environment with 1-D Box spaces (gym:Pendulum-v1; "
+        "an id a package registers after lowdim --import PKG)"
+        if gym
+        else ""
+    )
     return (
         f"{one_of(task_names())}, or a task a module registers (lowdim --import MODULE); "
-        f"-v5 accepted{v4_text}" + (f" [{default}]." if default else ".")
+        f"-v5 accepted{v4_text}{gym_text}" + (f" [{default}]." if default else ".")
     )
 
 

@@ -107,7 +107,7 @@ class _EpochProgress:
 
 @app.command()
 def train(
-    env: str | None = typer.Option(None, help=env_help()),
+    env: str | None = typer.Option(None, help=env_help(gym=True)),
     post: str | None = typer.Option(
         None,
         help=f"{one_of(postprocessor_names())} [identity].",
@@ -187,7 +187,7 @@ def train(
         if env is None:
             from lowdim.envs import task_names
 
-            fail(f"--env is required ({one_of(task_names())})")
+            fail(f"--env is required ({one_of(task_names())}, or gym:ID)")
         if folder.exists():
             fail(
                 f"{str(out)!r} already holds a run; pass --resume to continue it "
@@ -300,7 +300,7 @@ def _load_for_eval(policy_path: Path, env: str | None):
 @app.command()
 def evaluate(
     policy: Path = typer.Argument(..., help="Policy .npz, lin_policy_plus.npz or run folder."),
-    env: str | None = typer.Option(None, help=env_help("the one saved with the policy")),
+    env: str | None = typer.Option(None, help=env_help("the one saved with the policy", gym=True)),
     episodes: int = typer.Option(5, help="Episodes, simulated as one batch."),
     steps: int = typer.Option(10_000, help="Steps per episode (dimensions use all of them)."),
     return_steps: int = typer.Option(1000, help="Returns sum rewards over the first K steps."),
@@ -411,7 +411,7 @@ def bench_learn(
     """Learning quality (final returns, paper hyper-parameters) and lower-mesh epoch cost."""
     from lowdim._io import check_writable_folder
     from lowdim.ars import ARSConfig, TrainingDiverged, ars_epoch, epoch_rng, prepare_postprocessor
-    from lowdim.envs import BatchEnv
+    from lowdim.envs import make_env
     from lowdim.envs.batch_env import available_cores
     from lowdim.evaluate import mean_return
     from lowdim.postprocess import make_postprocessor, start_workers
@@ -442,7 +442,7 @@ def bench_learn(
         fail(f"bench learn also times lower-mesh epochs: {exc}")
     # Fork the dimension workers before MuJoCo's threads; no more than rollouts per epoch.
     start_workers(min(threads or available_cores(), 2 * directions))
-    batch = BatchEnv(name, 2 * directions, nthread=threads)
+    batch = make_env(name, 2 * directions, threads)  # BatchEnv; GymEnv for gym:<id>
     started = time.perf_counter()
     finals, policies = [], []
     for seed in range(seeds):

@@ -9,6 +9,8 @@ v2-era models the paper's authors used), built on ``mujoco.batch``.
   and the facts other modules read about it (baseline post, Poincare section, mesh defaults).
 - :class:`BatchEnv`: ``nsim`` simulations stepped together on a thread pool; terminated ones
   stop stepping (``active``); results are independent of the thread count.
+- :class:`GymEnv` (:mod:`~lowdim.envs.gym_env`): the general path, ``gym:<id>``: any Gymnasium
+  environment with 1-D Box spaces behind the same interface; :func:`make_env` picks the path.
 - :func:`rollout`: closed-loop rollouts of ``nsim`` linear policies at once (returns, lengths,
   optional recorded states), with optional action/observation noise and pushes (:class:`Push`).
 
@@ -21,6 +23,7 @@ Typical use (ARS evaluates 2N perturbed policies per epoch)::
 
 from lowdim.envs.batch_env import BatchEnv
 from lowdim.envs.disturbances import Push
+from lowdim.envs.gym_env import GymEnv, GymSpec, make_env
 from lowdim.envs.rollout import Rollout, rollout
 from lowdim.envs.specs import (
     ENV_NAMES,
@@ -48,6 +51,8 @@ __all__ = [
     "VERSIONS",
     "BatchEnv",
     "EnvSpec",
+    "GymEnv",
+    "GymSpec",
     "MeshDefaults",
     "Push",
     "Rollout",
@@ -57,6 +62,7 @@ __all__ = [
     "canonical_env_name",
     "env_spec",
     "get_task",
+    "make_env",
     "register_task",
     "rollout",
     "task_names",

@@ -32,7 +32,10 @@ def _sizes(name: str) -> tuple[int, int]:
 def simulation_bytes(name: str, nsim: int, nthread: int | None = None) -> float:
     """Memory of ``BatchEnv(name, nsim, nthread)`` (``nthread`` None: every core)."""
     from lowdim.envs.batch_env import available_cores
+    from lowdim.envs.gym_env import SIM_BYTES, is_gym_name
 
+    if is_gym_name(name):  # the general path: one Python env per simulation, no threads
+        return float(nsim) * SIM_BYTES
     per_sim, per_thread = _sizes(name)
     threads = available_cores() if nthread is None else nthread
     return float(nsim) * per_sim + min(int(threads), int(nsim)) * per_thread

@@ -337,6 +337,10 @@ def action_bounds(env: BatchEnv) -> tuple[float | np.ndarray, float | np.ndarray
     ``(-1.0, 1.0)`` for every task but Humanoid (``[-0.4, 0.4]``); a model with other ranges
     gets per-actuator arrays, in float64 as the model has them (Gymnasium's float32 action
     space would clip to 0.4000000059604645, which MuJoCo clamps but the control cost charges)."""
+    from lowdim.envs.gym_env import GymEnv
+
+    if isinstance(env, GymEnv):  # the general path: the Box action space's bounds
+        return env.action_low, env.action_high
     ranges = np.asarray(env.model.actuator_ctrlrange, dtype=np.float64)
     if not len(ranges) or bool((ranges == (-1.0, 1.0)).all()):
         return -1.0, 1.0

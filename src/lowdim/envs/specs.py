@@ -314,8 +314,11 @@ def canonical_env_name(name: str, tasks: Sequence[str] | None = None) -> str:
     spec only (:data:`V4_TASKS` of the built-in ones). Raises ``ValueError`` listing the valid
     names for anything else, and saying so for the ``-v4`` of a v5-only task.
     """
+    from lowdim.envs.gym_env import canonical_gym_name, is_gym_name
     from lowdim.envs.tasks import TASKS
 
+    if is_gym_name(name):  # the general path: any Gymnasium id with Box spaces (gym_env)
+        return canonical_gym_name(name)
     registered = tuple(TASKS)
     tasks = registered if tasks is None else tuple(tasks)
     v4_tasks = [task for task in registered if TASKS[task].v4 is not None]
@@ -335,7 +338,10 @@ def canonical_env_name(name: str, tasks: Sequence[str] | None = None) -> str:
             return known if version == VERSIONS[0] else f"{known}-v{version}"
     offered = [task for task in tasks if task in v4_tasks]
     note = f", '-v4' selects Gymnasium v4 for {', '.join(offered)}" if offered else ""
-    hint = "; a task a module of yours registers needs lowdim --import MODULE"
+    hint = (
+        "; a task a module of yours registers needs lowdim --import MODULE; any Gymnasium "
+        "environment with Box spaces is gym:<id>, e.g. gym:Pendulum-v1"
+    )
     if known is not None and known not in tasks:
         hint = (
             f"; {known} is one of lowdim's batched tasks (BatchEnv, rollout, bench rollout) "
@@ -349,8 +355,13 @@ def canonical_env_name(name: str, tasks: Sequence[str] | None = None) -> str:
 
 def env_spec(name: str) -> EnvSpec:
     """The :class:`EnvSpec` of ``name``: any spelling :func:`canonical_env_name` accepts (any
-    registered task)."""
+    registered task); for ``gym:<id>``, its :class:`~lowdim.envs.gym_env.GymSpec` (name, task,
+    obs_dim, act_dim), which is all a caller on the general path reads."""
+    from lowdim.envs.gym_env import gym_spec, is_gym_name
     from lowdim.envs.tasks import TASKS
+
+    if is_gym_name(name):
+        return gym_spec(name)  # type: ignore[return-value]
 
     canonical = canonical_env_name(name)
     task = TASKS[canonical.split("-v")[0]]

@@ -372,9 +372,16 @@ def _parse_section(cls: type, value: Any, where: str) -> Any:
 
 def _parse_envs(value: Any) -> tuple[str, ...]:
     from lowdim.envs import canonical_env_name
+    from lowdim.envs.gym_env import is_gym_name
 
     envs = []
     for i, item in enumerate(_checked(_field(ExperimentConfig, "envs"), value, "envs")):
+        if is_gym_name(item):
+            raise ConfigError(
+                f"envs[{i}]: {item[:60]!r}: a reproduce grid runs lowdim's tasks; a gym:<id> "
+                "environment works with lowdim train and evaluate (reproduce and report on it "
+                "are not there yet)"
+            )
         try:
             envs.append(canonical_env_name(item))
         except ValueError:

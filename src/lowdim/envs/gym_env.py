@@ -1,0 +1,315 @@
+"""Any Gymnasium environment with Box spaces, behind the interface the closed loop drives.
+
+``--env gym:<id>`` (``gym:Pendulum-v1``, or ``gym:mypkg/MyEnv-v0`` after ``lowdim --import
+mypkg``, whose import registers the id) names the environment ``gymnasium.make(id)`` builds, on
+the *general path*: :class:`GymEnv` holds ``nsim`` such environments in this process (a
+same-process vector env, as ``gymnasium.vector.SyncVectorEnv`` is) and steps them one after the
+other. It does not use ``SyncVectorEnv`` itself because that steps every sub-environment at every
+step and resets those that end (or, with autoreset disabled, refuses to step them), while
+lowdim's closed loop (:mod:`lowdim.envs.rollout`) freezes a terminated simulation, or keeps
+stepping it for the long rollouts of an evaluation. The registered MuJoCo tasks (``Hopper``, ...)
+stay on the fast path (:class:`~lowdim.envs.BatchEnv` on ``mujoco.batch``), which is the default;
+``gym:Hopper-v5`` steps Gymnasium's own ``Hopper-v5`` and gives the same returns.
+
+Semantics, as :class:`~lowdim.envs.BatchEnv` has them where they apply:
+
+- The observation and action dimensions are those of the spaces, which must be 1-D ``Box``
+  spaces (anything else is refused with a ``ValueError`` naming the space); observations are
+  read as float64 (they are also the states the dimension estimators measure); actions are
+  clipped to the action space's bounds by the closed loop (:func:`lowdim.envs.rollout.
+  action_bounds`) and handed over as float64 rows.
+- Seeds: :meth:`GymEnv.reset` seeds simulation ``i`` with ``seeds[i]`` (Gymnasium's
+  ``reset(seed=...)``); given a generator instead, it draws the seeds from it, one 64-bit draw
+  per simulation in order (:func:`episode_seeds`). A simulation's trajectory therefore depends on
+  its seed and its actions only, never on how many simulations are stepped together, and the
+  first ``k`` episodes of ``lowdim evaluate --episodes n`` are those of ``--episodes k``.
+- A simulation that terminates leaves :attr:`GymEnv.active` (reward 0, state frozen) unless the
+  caller keeps stepping it. Truncation (Gymnasium's ``TimeLimit``) is ignored: the caller's
+  ``steps`` (and ``return_steps``) decide how long a rollout lasts, as they do for the tasks.
+- A simulation whose observation or reward is NaN or infinite, or (a ``MujocoEnv``) whose MuJoCo
+  instability counters rose, is :attr:`GymEnv.unstable`, as on the fast path.
+- ``x_position`` is ``data.qpos[0]`` of a ``MujocoEnv`` and NaN otherwise (the authors' final-x
+  failure rule then never fires). Pushes need a lowdim task's torso and are refused (``--push-body``
+  for any ``MujocoEnv`` is not there yet), as are initial states (``set_state``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+
+GYM_PREFIX = "gym:"
+"""The prefix of an environment name on the general path: ``gym:<Gymnasium id>``."""
+SEED_HIGH = 2**63
+"""Seeds drawn from a generator are uniform in ``[0, SEED_HIGH)`` (one 64-bit draw each)."""
+SIM_BYTES = 1 << 18
+"""Memory assumed per simulation of a ``gym:`` id (a Python env object and its buffers; a
+MuJoCo one holds an ``MjData``): :func:`lowdim.envs.memory.simulation_bytes`."""
+
+
+@dataclass(frozen=True)
+class GymSpec:
+    """What lowdim reads about a ``gym:`` environment (the role :class:`~lowdim.envs.EnvSpec`
+    plays for a task): ``name`` (``"gym:Pendulum-v1"``, also its ``task``: a policy trained on
+    it is for it alone), the Gymnasium id and the dimensions of its Box spaces."""
+
+    name: str
+    gymnasium_id: str
+    obs_dim: int
+    act_dim: int
+    mujoco: bool  # a gymnasium MujocoEnv (qpos, instability counters)
+
+    @property
+    def task(self) -> str:
+        return self.name
+
+
+def is_gym_name(name: object) -> bool:
+    """Whether ``name`` names the general path (``gym:<id>``, prefix in any case)."""
+    return isinstance(name, str) and name.strip()[: len(GYM_PREFIX)].lower() == GYM_PREFIX
+
+
+def gym_id(name: str) -> str:
+    """The Gymnasium id of ``gym:<id>`` (case kept: Gymnasium's ids are case-sensitive)."""
+    return name.strip()[len(GYM_PREFIX) :].strip()
+
+
+def canonical_gym_name(name: str) -> str:
+    """``"gym:Pendulum-v1"`` for any accepted spelling, once :func:`gym_spec` accepts it."""
+    return gym_spec(name).name
+
+
+def gym_spec(name: str) -> GymSpec:
+    """The :class:`GymSpec` of ``gym:<id>``, built once per id (by making one environment).
+
+    Raises ``ValueError`` for an id Gymnasium does not know (saying that a package's id needs
+    ``lowdim --import PKG``), an environment that cannot be made, and spaces that are not 1-D
+    ``Box`` spaces (naming them)."""
+    return _spec(gym_id(name))
+
+
+@lru_cache(maxsize=64)  # a failure is not cached: an --import may register the id later
+def _spec(env_id: str) -> GymSpec:
+    env = make_gym_env(env_id)
+    try:
+        obs_dim = _box_dim(env.observation_space, env_id, "observation")
+        act_dim = _box_dim(env.action_space, env_id, "action")
+        if not np.issubdtype(env.action_space.dtype, np.floating):
+            raise ValueError(
+                f"gym:{env_id}: its action space {env.action_space} holds integers; a linear "
+                "policy's actions are real numbers (a Box of floats)"
+            )
+        mujoco = hasattr(env.unwrapped, "data") and hasattr(env.unwrapped, "model")
+    finally:
+        env.close()
+    return GymSpec(f"{GYM_PREFIX}{env_id}", env_id, obs_dim, act_dim, mujoco)
+
+
+def make_gym_env(env_id: str) -> Any:
+    """``gymnasium.make(env_id)``, its failures as one ``ValueError`` that says what to do."""
+    import gymnasium
+    from gymnasium.error import Error as GymnasiumError
+
+    if not env_id:
+        raise ValueError("gym: needs a Gymnasium id after it, e.g. gym:Pendulum-v1")
+    try:
+        gymnasium.spec(env_id)
+    except GymnasiumError as exc:
+        namespace = env_id.split("/")[0] if "/" in env_id else None
+        hint = (
+            f"an id of namespace {namespace} exists once its package is imported: lowdim "
+            f"--import {namespace} (or the module that registers it)"
+            if namespace
+            else "an id that a package of yours registers (gym:mypkg/MyEnv-v0) needs lowdim "
+            "--import mypkg"
+        )
+        raise ValueError(
+            f"unknown Gymnasium environment {env_id!r} (gym:{env_id}): "
+            f"{str(exc).rstrip('.')}; {hint}"
+        ) from None
+    try:
+        return gymnasium.make(env_id)
+    except Exception as exc:  # the environment's own code, or a missing dependency of it
+        raise ValueError(
+            f"gym:{env_id}: gymnasium.make failed ({type(exc).__name__}: {exc})"
+        ) from None
+
+
+def _box_dim(space: Any, env_id: str, what: str) -> int:
+    from gymnasium.spaces import Box
+
+    need = "lowdim's linear policies need 1-D Box observation and action spaces"
+    if not isinstance(space, Box):
+        kind = type(space).__name__
+        raise ValueError(f"gym:{env_id}: its {what} space is {space} ({kind}); {need}")
+    if len(space.shape) != 1 or space.shape[0] < 1:
+        raise ValueError(f"gym:{env_id}: its {what} space is a Box of shape {space.shape}; {need}")
+    return int(space.shape[0])
+
+
+def episode_seeds(rng: np.random.Generator, n: int) -> np.ndarray:
+    """The seeds :meth:`GymEnv.reset` draws from ``rng`` for ``n`` simulations: ``(n,)`` int64,
+    one 64-bit draw each, so the first ``k`` of ``n`` are the seeds of ``k``."""
+    return rng.integers(0, SEED_HIGH, size=n, dtype=np.int64)
+
+
+class GymEnv:
+    """``nsim`` copies of ``gymnasium.make(id)`` behind :class:`~lowdim.envs.BatchEnv`'s
+    interface (module docstring); ``name`` is ``"gym:<id>"``. ``nthread`` is accepted for the
+    same signature and ignored: the simulations are stepped one after the other in this
+    thread, so results do not depend on it either."""
+
+    def __init__(self, name: str, nsim: int, nthread: int | None = None) -> None:
+        from lowdim.envs.batch_env import _positive_int
+
+        spec = gym_spec(name)
+        nsim = _positive_int(nsim, "nsim")
+        self.spec = spec
+        self.nsim, self.nthread = nsim, 1
+        self.obs_dim, self.act_dim = spec.obs_dim, spec.act_dim
+        self.envs = [make_gym_env(spec.gymnasium_id) for _ in range(nsim)]
+        space = self.envs[0].action_space
+        self.action_low = np.asarray(space.low, dtype=np.float64).copy()
+        self.action_high = np.asarray(space.high, dtype=np.float64).copy()
+        self.seeds = np.zeros(nsim, dtype=np.int64)  # of the last reset
+        self._obs = np.zeros((nsim, spec.obs_dim))
+        self._reward = np.zeros(nsim)
+        self._terminated = np.zeros(nsim, dtype=bool)
+        self._unstable = np.zeros(nsim, dtype=bool)
+        self._n_unstable = 0
+        self._active = np.ones(nsim, dtype=bool)
+        self._n_active = nsim
+        self._bad_warnings: tuple[int, ...] = ()
+        if spec.mujoco:
+            from mujoco import mjtWarning
+
+            first, last = int(mjtWarning.mjWARN_BADQPOS), int(mjtWarning.mjWARN_BADQACC)
+            self._bad_warnings = tuple(range(first, last + 1))
+
+    # ----------------------------------------------------------------- state in and out
+    def reset(self, rng: np.random.Generator | None = None, *, seeds: Any = None) -> np.ndarray:
+        """Reset simulation ``i`` with ``seeds[i]`` (``(nsim,)`` non-negative integers), or with
+        seeds drawn from ``rng`` (:func:`episode_seeds`); returns the observations."""
+        if seeds is None:
+            from lowdim.envs.batch_env import _generator
+
+            seeds = episode_seeds(_generator(rng), self.nsim)
+        seeds = np.asarray(seeds)
+        if seeds.shape != (self.nsim,) or seeds.dtype.kind not in "iu" or (seeds < 0).any():
+            raise ValueError(f"seeds must be {self.nsim} non-negative integers, got {seeds!r}")
+        self.seeds = seeds.astype(np.int64)
+        for i, env in enumerate(self.envs):
+            obs, _ = env.reset(seed=int(seeds[i]))
+            self._obs[i] = np.asarray(obs, dtype=np.float64).reshape(self.obs_dim)
+        self._reward.fill(0.0)
+        self._terminated.fill(False)
+        self._unstable[...] = ~np.isfinite(self._obs).all(axis=1)
+        self._n_unstable = int(self._unstable.sum())
+        self.set_active(np.ones(self.nsim, dtype=bool))
+        return self._obs.copy()
+
+    def set_state(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
+        raise ValueError(
+            f"{self.spec.name} starts from its own reset; initial states (init_qpos/init_qvel) "
+            "are for lowdim's tasks"
+        )
+
+    @property
+    def xfrc_applied(self) -> np.ndarray:
+        raise ValueError(
+            f"pushes need a lowdim task's torso; {self.spec.name} is on the general path "
+            "(--push-body for any MujocoEnv is not there yet): use action or observation noise"
+        )
+
+    @property
+    def obs(self) -> np.ndarray:
+        return self._obs.copy()
+
+    @property
+    def x_position(self) -> np.ndarray:
+        """``data.qpos[0]`` of each simulation of a ``MujocoEnv``, else NaN (a copy)."""
+        if not self.spec.mujoco:
+            return np.full(self.nsim, np.nan)
+        return np.array([float(env.unwrapped.data.qpos[0]) for env in self.envs])
+
+    @property
+    def active(self) -> np.ndarray:
+        view = self._active.view()
+        view.flags.writeable = False
+        return view
+
+    @property
+    def unstable(self) -> np.ndarray:
+        view = self._unstable.view()
+        view.flags.writeable = False
+        return view
+
+    def set_active(self, mask: np.ndarray) -> None:
+        mask = np.asarray(mask)
+        if mask.shape != (self.nsim,) or mask.dtype != bool:
+            raise ValueError(f"active mask must be a bool array of shape ({self.nsim},)")
+        self._active[...] = mask
+        self._n_active = int(self._active.sum())
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+    # ----------------------------------------------------------------------------- step
+    def step(
+        self, actions: np.ndarray, *, stop_terminated: bool = True
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Advance the active simulations one step with ``actions`` ``(nsim, act_dim)`` (not
+        clipped here); returns copies of ``(obs, reward, terminated)``."""
+        array = np.asarray(actions, dtype=np.float64)
+        if array.shape != (self.nsim, self.act_dim) or not np.isfinite(array).all():
+            raise ValueError(
+                f"actions must be finite, shape {(self.nsim, self.act_dim)}, got {array.shape}"
+            )
+        self._advance(array, stop_terminated)
+        return self._obs.copy(), self._reward.copy(), self._terminated.copy()
+
+    def _advance(
+        self, actions: np.ndarray, stop_terminated: bool = True, stop_unstable: bool | None = None
+    ) -> None:
+        """One step of every active simulation into the buffers (``BatchEnv._advance``)."""
+        stop_unstable = stop_terminated if stop_unstable is None else stop_unstable
+        self._reward.fill(0.0)
+        for i in np.flatnonzero(self._active).tolist():
+            env = self.envs[i]
+            obs, reward, terminated, _truncated, _ = env.step(actions[i].copy())
+            row = self._obs[i]
+            row[...] = np.asarray(obs, dtype=np.float64).reshape(self.obs_dim)
+            reward = float(reward)
+            self._terminated[i] = bool(terminated)
+            if not (np.isfinite(reward) and np.isfinite(row).all()) or self._blew_up(env):
+                self._unstable[i] = True
+                reward = 0.0  # as on the fast path: a simulation that blew up earns nothing
+            self._reward[i] = reward
+        self._n_unstable = int(self._unstable.sum())
+        leaving = self._terminated if stop_terminated else np.zeros(self.nsim, dtype=bool)
+        if stop_unstable:
+            leaving = leaving | self._unstable
+        if (self._active & leaving).any():
+            self.set_active(self._active & ~leaving)
+
+    def _blew_up(self, env: Any) -> bool:
+        """A ``MujocoEnv`` whose MuJoCo instability warnings (bad qpos, qvel, qacc: MuJoCo then
+        resets the simulation) were counted since its reset."""
+        if not self._bad_warnings:
+            return False
+        warning = env.unwrapped.data.warning
+        return any(warning[k].number for k in self._bad_warnings)
+
+
+def make_env(name: str, nsim: int, nthread: int | None = None) -> Any:
+    """The batch of ``nsim`` simulations of ``name``: a :class:`GymEnv` for ``gym:<id>``, else
+    the fast path's :class:`~lowdim.envs.BatchEnv` (every registered task)."""
+    if is_gym_name(name):
+        return GymEnv(name, nsim, nthread)
+    from lowdim.envs import BatchEnv  # the package's name, which tests replace to catch runs
+
+    return BatchEnv(name, nsim, nthread=nthread)
