@@ -47,8 +47,10 @@ rare transitions (into the cells that fail) are guessed, not measured. Guessed l
 comes out far too long (a HalfCheetah policy surviving 4,460 steps under Monte Carlo gave 3.2
 million from 742 samples, 26,000 from 2,794: a coverage of one). Failures counted in the rows
 do not measure this: the fringe cells, each given its first samples, fail often and weigh
-little. So after its ``refine_rounds`` the refinement keeps adding pooled rounds, each drawing
-twice the samples per cell of the one before, until the coverage reaches ``min_failures`` (a
+little. So after its ``refine_rounds`` the refinement keeps adding rounds, each drawing twice
+the samples per cell of the one before, the rows pooling the latest two thirds of all rounds
+(the first, drawn from a chain far from its fixed point, fade out), until the coverage reaches
+``min_failures`` (a
 relative error of about ``1 / sqrt(min_failures)``) or the mesh has made ``max_transitions``
 step-map evaluations; a mesh stopped by the budget is *unresolved* (:attr:`Mesh.resolved`), and
 reports say so. Short-lived policies cover thousands of failures in the first rounds and add
