@@ -18,7 +18,6 @@ from lowdim.envs import BatchEnv, GymEnv, canonical_env_name, env_spec, make_env
 from lowdim.envs.gym_env import episode_seeds
 from lowdim.envs.rollout import action_bounds, rollout
 from lowdim.evaluate import evaluate_policy
-from lowdim.experiment.config import ConfigError, parse_config
 from lowdim.policy import LinearPolicy, load_policy
 from lowdim.run import TIMING_FIELDS
 from test_registries import _lowdim
@@ -170,9 +169,6 @@ def test_spaces_and_names():
 
     result = evaluate_policy(act, PENDULUM, episodes=2, steps=250, return_steps=200)
     assert seen[0] == (2, 3) and np.isfinite(result.returns).all()
-    # reproduce and report on gym: ids are not there yet: a config naming one is refused
-    with pytest.raises(ConfigError, match="not there yet"):
-        parse_config('envs = ["gym:Pendulum-v1"]')
 
 
 @pytest.mark.parametrize(

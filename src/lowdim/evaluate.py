@@ -32,8 +32,9 @@ alone, like the linear path's. ``state_mean``/``state_std`` also replace a linea
 
 Any environment (issue 21 item 3): ``env`` may be ``gym:<id>``, any Gymnasium environment with
 1-D Box spaces (:mod:`lowdim.envs.gym_env`), measured the same way on its observations. Pushes
-and initial states need a lowdim task and are refused for it; outside MuJoCo there is no final
-x, so the authors' failure rule is not computed (``failure_rate_authors`` is None).
+on it need ``push_body`` (``--push-body``), a body of a ``MujocoEnv``'s model, pushed as a task's
+torso is; initial states are for lowdim's tasks; outside MuJoCo there is no final x, so the
+authors' failure rule is not computed (``failure_rate_authors`` is None).
 """
 
 from __future__ import annotations
@@ -191,12 +192,14 @@ def check_evaluation_options(
     n_obs: int | None = None,
     env: str | None = None,
     d0: float | None = None,
+    push_body: str | None = None,
 ) -> None:
     """Raise :class:`~lowdim.params.ParamError` naming the first argument that cannot work,
     before any simulation: counts within their rules (:data:`EPISODES`, ...), noise and push
     by :mod:`lowdim.envs.disturbances`' rules (a push rate in (0, 1]; no push is None for both
     ``push_magnitude`` and ``push_rate``), and the recorded states (``episodes x steps x
-    n_obs``) with, given ``env``, the simulations themselves must fit in memory."""
+    n_obs``) with, given ``env``, the simulations themselves must fit in memory. Pushes on a
+    ``gym:<id>`` need ``push_body``, a body of its MuJoCo model; a task pushes its torso."""
     from lowdim.envs.disturbances import NOISE_STD, PUSH_MAGNITUDE, PUSH_RATE
     from lowdim.limits import D0, SEED, THREADS
 
@@ -220,19 +223,29 @@ def check_evaluation_options(
             "{push_magnitude} and {push_rate} go together; give both (a push) or neither",
             ("push_magnitude", "push_rate"),
         )
+    if push_body is not None and push_magnitude is None:
+        raise ParamError(
+            "{push_body} names the body pushes act on; give {push_magnitude} and {push_rate} "
+            "too, or leave it out",
+            ("push_body", "push_magnitude", "push_rate"),
+        )
     if env is not None and push_magnitude is not None:
-        from lowdim.envs.gym_env import is_gym_name
+        from lowdim.envs.gym_env import check_task_push_body, is_gym_name, push_body_id
 
-        if is_gym_name(env):
+        if is_gym_name(env) and push_body is None:
             raise ParamError(
-                escape(
-                    f"pushes need a lowdim task's torso; {env} is on the general path "
-                    "(--push-body for any MujocoEnv is not there yet)"
-                )
-                + ": leave out {push_magnitude} and {push_rate}, or use {action_std} or "
-                "{obs_std}",
-                ("push_magnitude", "push_rate", "action_std", "obs_std"),
+                escape(f"pushes on {env} (the general path) need the body to push: ")
+                + "give {push_body} (a body of its MuJoCo model, e.g. torso), or leave out "
+                "{push_magnitude} and {push_rate}",
+                ("push_body", "push_magnitude", "push_rate"),
             )
+        try:
+            if is_gym_name(env):
+                push_body_id(env, push_body)  # type: ignore[arg-type]
+            elif push_body is not None:
+                check_task_push_body(env, push_body)
+        except ValueError as exc:
+            raise ParamError(escape(str(exc)), ("push_body",)) from None
     if n_obs is not None or env is not None:
         nbytes = 0.0
         if n_obs is not None:  # recorded states, their normalised copy, the reference run's
@@ -307,6 +320,7 @@ def evaluate_policy(
     set_dimensions: bool = False,
     state_mean: np.ndarray | None = None,
     state_std: np.ndarray | None = None,
+    push_body: str | None = None,
 ) -> Evaluation:
     """Run ``episodes`` rollouts of ``steps`` steps in one batch and measure them (paper
     Section 3.4, robustness Section 4; see the module docstring).
@@ -324,6 +338,8 @@ def evaluate_policy(
     callable each episode's own mean and std. Raises ``TypeError`` for a policy that is neither,
     ``ValueError`` for a policy whose shapes do not fit ``env`` or a callable that fails or
     returns wrong, non-finite actions (:func:`~lowdim.envs.rollout.rollout_callable`).
+    ``push_body``: the body a ``gym:<id>`` MujocoEnv is pushed on (pushes there need it; a task
+    is pushed on its torso, which is the only body it accepts).
     """
     from lowdim.envs import Push, env_spec
     from lowdim.envs.batch_env import available_cores
@@ -332,11 +348,6 @@ def evaluate_policy(
     linear = _check_policy(policy)
     profile = get_profile(profile)
     name = profile.env_id(env)
-    if is_gym_name(name) and push is not None:
-        raise ValueError(
-            f"pushes need a lowdim task's torso; {name} is on the general path (--push-body "
-            "for any MujocoEnv is not there yet): use --action-std or --obs-std"
-        )
     if is_gym_name(name) and (init_qpos is not None or init_qvel is not None):
         raise ValueError(f"{name} starts from its own reset; initial states are for lowdim's tasks")
     d0 = profile.mesh_d0 if d0 is None else d0
@@ -358,8 +369,10 @@ def evaluate_policy(
         n_obs=n_obs,
         env=name,
         d0=d0,
+        push_body=push_body,
     )
-    batch = make_env(name, episodes, threads)  # BatchEnv; GymEnv for gym:<id>
+    # BatchEnv; GymEnv for gym:<id> (pushed on push_body, only when there are pushes)
+    batch = make_env(name, episodes, threads, push_body=push_body if push else None)
     if linear and (batch.act_dim, batch.obs_dim) != policy.W.shape:
         raise ValueError(
             f"the policy's W has shape {policy.W.shape} but {name} needs "

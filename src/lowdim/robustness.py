@@ -181,10 +181,15 @@ def disturbance_kwargs(
 
 def can_fail(env: str, profile: Profile | str | None = None) -> bool:
     """Whether the profile's failure rule can ever fail an episode of ``env``: always under
-    ``final-x``; under ``termination`` only if the environment terminates (not HalfCheetah)."""
+    ``final-x``; under ``termination`` only if the environment terminates (not HalfCheetah).
+    A ``gym:<id>``: under ``final-x`` only a ``MujocoEnv`` (the rule reads ``qpos[0]``), under
+    ``termination`` always (Gymnasium does not say whether an environment terminates)."""
     from lowdim.envs import env_spec
+    from lowdim.envs.gym_env import gym_spec, is_gym_name
 
     profile = get_profile(profile)
+    if is_gym_name(env):  # final x is qpos[0] of a MujocoEnv; whether it terminates is unknown
+        return profile.failure != "final-x" or gym_spec(env).mujoco
     if profile.failure == "final-x":
         return True
     try:
@@ -195,7 +200,18 @@ def can_fail(env: str, profile: Profile | str | None = None) -> bool:
 
 def check_can_fail(env: str, profile: Profile | str | None = None) -> None:
     """Raise ``ValueError`` (saying what to use instead) when nothing can fail ``env``."""
+    from lowdim.envs.gym_env import is_gym_name
+
     profile = get_profile(profile)
+    if is_gym_name(env) and not can_fail(env, profile):
+        raise ParamError(
+            escape(
+                f"{env} is not a MuJoCo environment: it has no final x, so under the failure "
+                f"rule 'final-x' of profile {profile.name!r} nothing can fail it; "
+            )
+            + "use a profile with failure='termination' (an episode that ends early fails)",
+            ("profile",),
+        )
     if not can_fail(env, profile):
         raise ParamError(
             escape(
@@ -254,6 +270,7 @@ def failures(
     push_rate: float = PAPER_PUSH_RATE,
     threads: int | None = None,
     unstable_out: list[np.ndarray] | None = None,
+    push_body: str | None = None,
 ) -> np.ndarray:
     """Which episodes fail: a ``(n_policies, episodes)`` bool array, by the profile's rule.
 
@@ -268,11 +285,14 @@ def failures(
     failed under either rule. ``unstable_out``, a list, gets the ``(n_policies, episodes)``
     bool array of the episodes that blew up appended (MuJoCo found them unstable and reset
     them; a list, so that this stays the one function that simulates failures).
+    ``push_body``: the body pushes act on for a ``gym:<id>`` MujocoEnv (``evaluate_policy``'s).
     """
     from lowdim.evaluate import evaluate_policy
 
     profile = get_profile(profile)
     kwargs = disturbance_kwargs(disturbance, level, push_rate=push_rate, profile=profile)
+    if push_body is not None and kwargs.get("push") is not None:
+        kwargs["push_body"] = push_body
     rows, unstable = [], []
     for i, policy in enumerate(_as_policies(policies, env)):
         result = evaluate_policy(
@@ -466,9 +486,10 @@ def calibrate(
     max_probes: int = 12,
     threads: int | None = None,
     on_probe: Callable[[int, float, np.ndarray], None] | None = None,
+    push_body: str | None = None,
 ) -> Calibration:
     """Find the level of ``disturbance`` at which ``policies`` fail at rate ``target`` (paper
-    Section 4). ``policies`` as in :func:`failures` (callables included).
+    Section 4). ``policies`` as in :func:`failures` (callables included), ``push_body`` too.
 
     The pooled failure rate of the group (:func:`failures`, common random numbers) is searched
     for ``|rate - target| <= tolerance`` by bracketing, deterministically:
@@ -524,6 +545,7 @@ def calibrate(
                     push_rate=push_rate,
                     threads=threads,
                     unstable_out=blown_up,
+                    push_body=push_body,
                 )
                 blown[level] = blown_up[0] if blown_up else np.zeros_like(seen[level])
             except ValueError as exc:

@@ -308,6 +308,11 @@ def evaluate(
     obs_std: float = typer.Option(0.0, help="Std of Gaussian noise added to observations."),
     push_magnitude: float | None = typer.Option(None, help="Push force on the torso (N)."),
     push_rate: float | None = typer.Option(None, help="Probability of a push at each step."),
+    push_body: str | None = typer.Option(
+        None,
+        help="Body the pushes act on, for a gym:ID MuJoCo environment (e.g. torso) [a task: "
+        "its torso].",
+    ),
     seed: int = typer.Option(0, help="Seed of initial states and disturbances."),
     push_hold: bool | None = typer.Option(
         None,
@@ -344,6 +349,7 @@ def evaluate(
         push_rate=push_rate,
         threads=threads,
         d0=d0,
+        push_body=push_body,
     )
     try:
         check_evaluation_options(**options)
@@ -376,6 +382,7 @@ def evaluate(
                 d0=d0,
                 threads=threads,
                 set_dimensions=True,
+                push_body=push_body,
             )
     except ValueError as exc:
         fail(exc)

@@ -76,7 +76,7 @@ def _fmt_interval(interval: Any) -> str:
 
 @app.command(cls=ListOptionsCommand)
 def robustness(
-    env: str = typer.Option(..., help=env_help()),
+    env: str = typer.Option(..., help=env_help(gym=True)),
     baseline: list[Path] = typer.Option(
         None,
         help="Baseline policies (.npz or run folders), space-separated or repeated; the "
@@ -93,6 +93,9 @@ def robustness(
     episodes: int = typer.Option(10, help="Episodes per policy and level."),
     steps: int = typer.Option(10_000, help="Steps per episode."),
     push_rate: float = typer.Option(0.2, help="Probability of a push at each step."),
+    push_body: str | None = typer.Option(
+        None, help="Body pushes act on, for a gym:ID MuJoCo environment (e.g. torso)."
+    ),
     profile: str = typer.Option(
         "paper",
         help="paper (failure = early termination) or authors (final x < 0.85 x undisturbed "
@@ -163,6 +166,21 @@ def robustness(
         )
     except ValueError as exc:
         fail(exc)
+    if "push" in chosen:  # the body pushes act on (a gym: id's --push-body), before simulating
+        try:
+            check_evaluation_options(
+                episodes=episodes,
+                steps=steps,
+                return_steps=min(1000, steps),
+                push_magnitude=1.0,
+                push_rate=push_rate,
+                env=chosen_profile.env_id(name),
+                push_body=push_body,
+            )
+        except ValueError as exc:
+            fail(exc, options={"push_magnitude": "the push disturbance (--disturbance)"})
+    elif push_body is not None:
+        fail("--push-body names the body pushes act on; it needs the push disturbance")
 
     options = dict(
         profile=chosen_profile,
@@ -171,6 +189,7 @@ def robustness(
         seed=seed,
         push_rate=push_rate,
         threads=threads,
+        push_body=push_body,
     )
     results: dict[str, dict[str, Any]] = {}
     try:

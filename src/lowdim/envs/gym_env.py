@@ -29,8 +29,14 @@ Semantics, as :class:`~lowdim.envs.BatchEnv` has them where they apply:
 - A simulation whose observation or reward is NaN or infinite, or (a ``MujocoEnv``) whose MuJoCo
   instability counters rose, is :attr:`GymEnv.unstable`, as on the fast path.
 - ``x_position`` is ``data.qpos[0]`` of a ``MujocoEnv`` and NaN otherwise (the authors' final-x
-  failure rule then never fires). Pushes need a lowdim task's torso and are refused (``--push-body``
-  for any ``MujocoEnv`` is not there yet), as are initial states (``set_state``).
+  failure rule then never fires). Initial states (``set_state``) are for lowdim's tasks.
+- Pushes (``push_body``: ``lowdim evaluate --push-body NAME``): on a ``MujocoEnv`` only, on the
+  body of that name. :attr:`GymEnv.xfrc_applied` is then a ``(nsim, nbody, 6)`` buffer that the
+  closed loop's :class:`~lowdim.envs.disturbances.Pusher` writes as on the fast path (force in the
+  x-z plane at the body's centre of mass, world frame), copied into each simulation's
+  ``data.xfrc_applied`` before its step; so ``gym:Hopper-v5`` pushed on ``torso`` equals the fast
+  path's pushed Hopper from the same initial states and draws. A body the model does not have is
+  refused naming a few it has; pushes on an environment that is not a ``MujocoEnv`` are refused.
 """
 
 from __future__ import annotations
@@ -61,6 +67,7 @@ class GymSpec:
     obs_dim: int
     act_dim: int
     mujoco: bool  # a gymnasium MujocoEnv (qpos, instability counters)
+    bodies: tuple[str, ...] = ()  # a MujocoEnv's body names, body id order (0: world)
 
     @property
     def task(self) -> str:
@@ -103,9 +110,39 @@ def _spec(env_id: str) -> GymSpec:
                 "policy's actions are real numbers (a Box of floats)"
             )
         mujoco = hasattr(env.unwrapped, "data") and hasattr(env.unwrapped, "model")
+        bodies: tuple[str, ...] = ()
+        if mujoco:
+            model = env.unwrapped.model
+            bodies = tuple(model.body(i).name for i in range(model.nbody))
     finally:
         env.close()
-    return GymSpec(f"{GYM_PREFIX}{env_id}", env_id, obs_dim, act_dim, mujoco)
+    return GymSpec(f"{GYM_PREFIX}{env_id}", env_id, obs_dim, act_dim, mujoco, bodies)
+
+
+def push_body_id(name: str, body: str) -> int:
+    """The id of body ``body`` of the ``MujocoEnv`` ``gym:<id>`` ``name``, the body pushes act
+    on. Raises ``ValueError`` in one line for an environment that is not a ``MujocoEnv``
+    (pushes need MuJoCo's ``xfrc_applied``) and for a body its model does not have (naming a
+    few it has)."""
+    spec = gym_spec(name)
+    if not spec.mujoco:
+        raise ValueError(
+            f"pushes need a MuJoCo environment; {spec.name} is not a gymnasium MujocoEnv "
+            "(no bodies to push): use action or observation noise"
+        )
+    if not isinstance(body, str) or not body.strip() or body == spec.bodies[0]:
+        raise ValueError(f"--push-body needs a body of {spec.name}: {_some_bodies(spec)}")
+    if body not in spec.bodies:
+        raise ValueError(
+            f"{spec.name} has no body {body[:40]!r}; its bodies are {_some_bodies(spec)}"
+        )
+    return spec.bodies.index(body)
+
+
+def _some_bodies(spec: GymSpec, shown: int = 8) -> str:
+    names = [b for b in spec.bodies[1:] if b]  # body 0 is the world
+    more = f" and {len(names) - shown} more" if len(names) > shown else ""
+    return ", ".join(names[:shown]) + more
 
 
 def make_gym_env(env_id: str) -> Any:
@@ -162,10 +199,14 @@ class GymEnv:
     same signature and ignored: the simulations are stepped one after the other in this
     thread, so results do not depend on it either."""
 
-    def __init__(self, name: str, nsim: int, nthread: int | None = None) -> None:
+    def __init__(
+        self, name: str, nsim: int, nthread: int | None = None, *, push_body: str | None = None
+    ) -> None:
         from lowdim.envs.batch_env import _positive_int
 
         spec = gym_spec(name)
+        self.push_body = push_body
+        self.torso_id = -1 if push_body is None else push_body_id(name, push_body)
         nsim = _positive_int(nsim, "nsim")
         self.spec = spec
         self.nsim, self.nthread = nsim, 1
@@ -183,6 +224,8 @@ class GymEnv:
         self._active = np.ones(nsim, dtype=bool)
         self._n_active = nsim
         self._bad_warnings: tuple[int, ...] = ()
+        # pushes: the loop's Pusher writes here, _advance copies each row into its MjData
+        self._xfrc = None if push_body is None else np.zeros((nsim, len(spec.bodies), 6))
         if spec.mujoco:
             from mujoco import mjtWarning
 
@@ -201,6 +244,8 @@ class GymEnv:
         if seeds.shape != (self.nsim,) or seeds.dtype.kind not in "iu" or (seeds < 0).any():
             raise ValueError(f"seeds must be {self.nsim} non-negative integers, got {seeds!r}")
         self.seeds = seeds.astype(np.int64)
+        if self._xfrc is not None:
+            self._xfrc.fill(0.0)  # as MuJoCo's reset clears xfrc_applied
         for i, env in enumerate(self.envs):
             obs, _ = env.reset(seed=int(seeds[i]))
             self._obs[i] = np.asarray(obs, dtype=np.float64).reshape(self.obs_dim)
@@ -219,10 +264,13 @@ class GymEnv:
 
     @property
     def xfrc_applied(self) -> np.ndarray:
-        raise ValueError(
-            f"pushes need a lowdim task's torso; {self.spec.name} is on the general path "
-            "(--push-body for any MujocoEnv is not there yet): use action or observation noise"
-        )
+        """The ``(nsim, nbody, 6)`` forces applied at the next step (``push_body`` given)."""
+        if self._xfrc is None:
+            raise ValueError(
+                f"pushes on {self.spec.name} (the general path) need the body to push: "
+                "--push-body NAME (push_body=...), on a MuJoCo environment"
+            )
+        return self._xfrc
 
     @property
     def obs(self) -> np.ndarray:
@@ -280,6 +328,8 @@ class GymEnv:
         self._reward.fill(0.0)
         for i in np.flatnonzero(self._active).tolist():
             env = self.envs[i]
+            if self._xfrc is not None:
+                env.unwrapped.data.xfrc_applied[...] = self._xfrc[i]
             obs, reward, terminated, _truncated, _ = env.step(actions[i].copy())
             row = self._obs[i]
             row[...] = np.asarray(obs, dtype=np.float64).reshape(self.obs_dim)
@@ -305,11 +355,28 @@ class GymEnv:
         return any(warning[k].number for k in self._bad_warnings)
 
 
-def make_env(name: str, nsim: int, nthread: int | None = None) -> Any:
-    """The batch of ``nsim`` simulations of ``name``: a :class:`GymEnv` for ``gym:<id>``, else
-    the fast path's :class:`~lowdim.envs.BatchEnv` (every registered task)."""
+def make_env(
+    name: str, nsim: int, nthread: int | None = None, *, push_body: str | None = None
+) -> Any:
+    """The batch of ``nsim`` simulations of ``name``: a :class:`GymEnv` for ``gym:<id>`` (its
+    ``push_body``: the body pushes act on), else the fast path's :class:`~lowdim.envs.BatchEnv`
+    (every registered task; pushes act on its torso, ``push_body`` must be that or None)."""
     if is_gym_name(name):
-        return GymEnv(name, nsim, nthread)
+        return GymEnv(name, nsim, nthread, push_body=push_body)
+    if push_body is not None:
+        check_task_push_body(name, push_body)
     from lowdim.envs import BatchEnv  # the package's name, which tests replace to catch runs
 
     return BatchEnv(name, nsim, nthread=nthread)
+
+
+def check_task_push_body(name: str, body: str) -> None:
+    """A registered task pushes its torso: ``--push-body`` may only name that body."""
+    from lowdim.envs.specs import env_spec
+
+    torso = env_spec(name).torso_body
+    if body != torso:
+        raise ValueError(
+            f"{name} is pushed on its {torso!r} (lowdim's task); --push-body {body[:40]!r} is "
+            f"for gym:<id> environments (leave it out, or give {torso!r})"
+        )

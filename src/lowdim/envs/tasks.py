@@ -184,7 +184,12 @@ def get_task(env: str) -> Task:
 
 
 def baseline_post(env: str) -> str:
-    """The post whose policies ``env``'s mesh runs continue from (:attr:`Task.baseline_post`)."""
+    """The post whose policies ``env``'s mesh runs continue from (:attr:`Task.baseline_post`);
+    ``identity`` for a ``gym:<id>`` environment (the general path has no task entry)."""
+    from lowdim.envs.gym_env import is_gym_name
+
+    if is_gym_name(env):
+        return "identity"
     return get_task(env).baseline_post
 
 

@@ -84,6 +84,18 @@ The mesh-analysis stage is off unless ``mesh_analysis.enabled``; a config that d
 table has the same :meth:`ExperimentConfig.to_dict` (and so the same store marker) as before
 the table existed.
 
+An env may be ``gym:<id>`` (issue 21 item 3: any Gymnasium environment with 1-D Box spaces, on
+the general path, :mod:`lowdim.envs.gym_env`). Its baseline post is ``identity``, no policy
+ships for it (``train.shipped_identity`` trains it from scratch), the paper has no numbers for
+it, and its store folder is ``gym.<escaped id>`` (:func:`lowdim.experiment.store.env_folder`).
+What needs a lowdim task is refused naming the key, before anything runs: ``push`` in
+``robustness.disturbances`` (a task names its push body; ``lowdim evaluate --push-body`` pushes
+a MujocoEnv's named body), ``mesh_analysis.enabled`` (a task's Poincare section, push body and
+initial states), a profile whose ``env_version`` is not v5, and, for an environment that is not
+a MujocoEnv (no x), ``profile.failure = "final-x"`` with disturbances: use ``"termination"``.
+So a Pendulum config names ``profile.failure = "termination"`` and
+``robustness.disturbances = ["action", "obs"]`` (or ``[]``).
+
 The robustness stage needs a failure rule that can fail every env: HalfCheetah never terminates,
 so with it use ``profile.failure = "final-x"`` (the authors' rule, which Table 4 used).
 
@@ -132,7 +144,8 @@ ENV = Rule(
     "env",
     str,
     meaning=f"a registered task: {', '.join(task_names())} or one a module registers "
-    f"(lowdim.envs.register_task); a -v5 suffix is accepted, -v4 for {', '.join(v4_task_names())}",
+    f"(lowdim.envs.register_task); a -v5 suffix is accepted, -v4 for {', '.join(v4_task_names())}"
+    "; or gym:<id>, a Gymnasium environment with 1-D Box spaces",
 )
 POST = Rule("post", str, choices=postprocessor_names, meaning="a registered post-processor")
 SHIPPED_IDENTITY = Rule(
@@ -373,15 +386,18 @@ def _parse_section(cls: type, value: Any, where: str) -> Any:
 def _parse_envs(value: Any) -> tuple[str, ...]:
     from lowdim.envs import canonical_env_name
     from lowdim.envs.gym_env import is_gym_name
+    from lowdim.experiment.store import env_folder
 
     envs = []
     for i, item in enumerate(_checked(_field(ExperimentConfig, "envs"), value, "envs")):
-        if is_gym_name(item):
-            raise ConfigError(
-                f"envs[{i}]: {item[:60]!r}: a reproduce grid runs lowdim's tasks; a gym:<id> "
-                "environment works with lowdim train and evaluate (reproduce and report on it "
-                "are not there yet)"
-            )
+        if is_gym_name(item):  # the general path (gym_env); its id's own message
+            try:
+                name = canonical_env_name(item)
+                env_folder(name)  # a store folder for it (one safe path component)
+            except ValueError as exc:
+                raise ConfigError(f"envs[{i}]: {exc}") from None
+            envs.append(name)
+            continue
         try:
             envs.append(canonical_env_name(item))
         except ValueError:
@@ -510,6 +526,7 @@ def validate(config: ExperimentConfig) -> ExperimentConfig:
             f"evaluation.transient ({ev.transient}) leaves nothing of Table 2's 1000-step "
             "rollouts; use a smaller transient or table2 = false"
         )
+    _check_gym_envs(config)
     rb = config.robustness
     if rb.disturbances:
         from lowdim.robustness import can_fail
@@ -544,6 +561,49 @@ def validate(config: ExperimentConfig) -> ExperimentConfig:
             "= false for none, or give at least 1 episode"
         )
     return config
+
+
+GYM_REFUSED_DISTURBANCES = ("push",)
+"""Disturbances a reproduce refuses on a ``gym:<id>`` env: pushes need a push body, which only
+a registered task names (``lowdim evaluate --push-body`` pushes a MujocoEnv's named body)."""
+
+
+def _check_gym_envs(config: ExperimentConfig) -> None:
+    """What a ``gym:<id>`` env (the general path) cannot run in a reproduce, refused naming the
+    key: pushes (no task names its push body), the mesh-analysis stage (it needs a task's
+    Poincare section, push body and initial states), a profile other than the paper's
+    Gymnasium v5 (checked by the profile itself), and the final-x failure rule on an
+    environment that has no x (not a MujocoEnv)."""
+    from lowdim.envs.gym_env import gym_spec, is_gym_name
+
+    for env in config.envs:
+        if not is_gym_name(env):
+            continue
+        try:
+            config.profile.env_id(env)
+        except ValueError as exc:
+            raise ConfigError(f"profile: {exc}") from None
+        refused = [d for d in config.robustness.disturbances if d in GYM_REFUSED_DISTURBANCES]
+        if refused:
+            raise ConfigError(
+                f"robustness.disturbances: {refused[0]} needs a lowdim task's push body; {env} "
+                "is a Gymnasium environment on the general path (lowdim evaluate --push-body "
+                'pushes one of its bodies): use ["action", "obs"] for it'
+            )
+        if config.mesh_analysis.enabled:
+            raise ConfigError(
+                f"mesh_analysis.enabled: the mesh analysis needs a lowdim task's Poincare "
+                f"section, push body and initial states, which {env} (a Gymnasium environment "
+                "on the general path) has not; set mesh_analysis.enabled = false"
+            )
+        if config.robustness.disturbances and config.profile.failure == "final-x":
+            if not gym_spec(env).mujoco:
+                raise ConfigError(
+                    f"robustness.disturbances: {env} is not a MuJoCo environment, so it has no "
+                    "final x and the failure rule 'final-x' (the config's default) can never "
+                    'fail it; set profile.failure = "termination" or robustness.disturbances '
+                    "= []"
+                )
 
 
 def mesh_analysis_posts(config: ExperimentConfig, env: str) -> list[str]:

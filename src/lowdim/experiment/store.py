@@ -22,6 +22,9 @@ anything. The layout (the names below are the contract between reproduce and rep
                                             the optional mesh-analysis stage (issue 11): cells
                                             and MFPT of one policy's reachable mesh per box size,
                                             and its Monte Carlo MFPT (see MESH_ANALYSIS_KEYS)
+    <env> above is the environment's folder (:func:`env_folder`): a registered task's name
+    itself, ``gym.<escaped id>`` for ``gym:<id>`` (``gym.Pendulum-v1``); the ``env`` column of
+    the rows keeps the name (``gym:Pendulum-v1``)
     DIR/.lowdim-reproduce.json              the marker: this folder is reproduce's own store
     DIR/report/                             written by ``lowdim report`` only
     DIR/logs/  DIR/.locks/  DIR/.lowdim-reproduce.lock
@@ -151,16 +154,83 @@ def result_rows(
     return rows
 
 
-def run_dir(out, env: str, post: str, seed: int):
-    """``DIR/runs/<env>/<post>/seed<k>``."""
+GYM_FOLDER_PREFIX = "gym."
+"""A ``gym:<id>`` folder: this prefix and the id, escaped (:func:`env_folder`)."""
+GYM_FOLDER_MAX = 200
+"""The longest folder name a ``gym:`` id may have (file systems allow 255 bytes)."""
+_FOLDER_SAFE = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789_.-")
 
-    return Path(out) / RUNS_DIR / env / post / f"seed{seed}"
+
+def env_folder(env: str) -> str:
+    """The one path component that stands for ``env`` in the store (``<env>`` in the layout).
+
+    A registered task's name (letters, digits, ``_`` and ``-v4``/``-v5``) is its own folder, as
+    it always was. A ``gym:<id>`` name holds ``:`` and maybe ``/`` (``gym:mypkg/MyEnv-v0``),
+    and a Gymnasium id may be ``..``: its folder is ``gym.`` and the id with every character but
+    ASCII letters, digits, ``_``, ``.`` and ``-`` written as ``+XX`` per UTF-8 byte
+    (``gym:Pendulum-v1`` -> ``gym.Pendulum-v1``, ``gym:mypkg/MyEnv-v0`` ->
+    ``gym.mypkg+2FMyEnv-v0``, ``gym:../x`` -> ``gym...+2Fx``). That is one component (never
+    ``.`` or ``..``, no separator), distinct for distinct ids (``+`` is always escaped), and
+    distinct from every task's folder (no task name holds a ``.``). Raises ``ValueError`` for
+    any other name, and for an id whose folder would be longer than :data:`GYM_FOLDER_MAX`."""
+    from lowdim.envs.gym_env import GYM_PREFIX, is_gym_name
+
+    if not isinstance(env, str):
+        raise ValueError(f"an environment name is a string, got {env!r}")
+    if not is_gym_name(env):
+        if not env or "/" in env or "\\" in env or env in (".", "..") or "\0" in env:
+            raise ValueError(f"{env[:60]!r} is not an environment name a store can hold")
+        return env
+    env_id = env[len(GYM_PREFIX) :]
+    if not env.startswith(GYM_PREFIX) or not env_id:
+        raise ValueError(f"{env[:60]!r}: the store holds gym:<id> as lowdim spells it")
+    escaped = "".join(
+        c if c in _FOLDER_SAFE else "".join(f"+{b:02X}" for b in c.encode("utf-8", "replace"))
+        for c in env_id
+    )
+    folder = GYM_FOLDER_PREFIX + escaped
+    if len(folder) > GYM_FOLDER_MAX:
+        raise ValueError(
+            f"{env[:60]!r}...: the id is too long for the store (its folder would be "
+            f"{len(folder)} characters, at most {GYM_FOLDER_MAX})"
+        )
+    return folder
+
+
+def folder_env(folder: str) -> str | None:
+    """The environment whose :func:`env_folder` is ``folder``, or None when no name maps to it
+    (the name a ``gym.`` folder decodes to; any other folder's name is its own)."""
+    if not folder.startswith(GYM_FOLDER_PREFIX):
+        return folder
+    raw, text = bytearray(), folder[len(GYM_FOLDER_PREFIX) :]
+    i = 0
+    while i < len(text):
+        if text[i] == "+":
+            try:
+                raw.append(int(text[i + 1 : i + 3], 16))
+            except ValueError:
+                return None
+            i += 3
+        else:
+            raw += text[i].encode("ascii", "replace")
+            i += 1
+    try:
+        env = "gym:" + raw.decode("utf-8")
+        return env if env_folder(env) == folder else None
+    except ValueError:
+        return None
+
+
+def run_dir(out, env: str, post: str, seed: int):
+    """``DIR/runs/<env>/<post>/seed<k>`` (``<env>``: :func:`env_folder`)."""
+
+    return Path(out) / RUNS_DIR / env_folder(env) / post / f"seed{seed}"
 
 
 def eval_dir(out, env: str, post: str, seed: int):
-    """``DIR/evals/<env>/<post>/seed<k>``."""
+    """``DIR/evals/<env>/<post>/seed<k>`` (``<env>``: :func:`env_folder`)."""
 
-    return Path(out) / EVALS_DIR / env / post / f"seed{seed}"
+    return Path(out) / EVALS_DIR / env_folder(env) / post / f"seed{seed}"
 
 
 def evaluation_path(out, env: str, post: str, seed: int, kind: str) -> Path:
@@ -228,13 +298,13 @@ def check_store_paths(out, dirs=OWN_DIRS, files=OWN_FILES) -> None:
 def robustness_path(out, env: str, disturbance: str):
     """``DIR/robustness/<env>/<disturbance>.json``."""
 
-    return Path(out) / ROBUSTNESS_DIR / env / f"{disturbance}.json"
+    return Path(out) / ROBUSTNESS_DIR / env_folder(env) / f"{disturbance}.json"
 
 
 def mesh_analysis_path(out, env: str, post: str, seed: int):
     """``DIR/mesh_analysis/<env>/<post>/seed<k>.json``."""
 
-    return Path(out) / MESH_ANALYSIS_DIR / env / post / f"seed{seed}.json"
+    return Path(out) / MESH_ANALYSIS_DIR / env_folder(env) / post / f"seed{seed}.json"
 
 
 def _read_json_object(path) -> dict | None:
@@ -425,9 +495,10 @@ def _expected_by_path(path) -> dict[str, object]:
     parts = path.parts
     if len(parts) >= 5 and parts[-5] == EVALS_DIR and parts[-2].startswith("seed"):
         seed = parts[-2][4:]
-        return {"env": parts[-4], "post": parts[-3], "seed": int(seed) if seed.isdigit() else -1}
+        env = folder_env(parts[-4])
+        return {"env": env, "post": parts[-3], "seed": int(seed) if seed.isdigit() else -1}
     if len(parts) >= 3 and parts[-3] == ROBUSTNESS_DIR:
-        return {"env": parts[-2], "disturbance": path.stem}
+        return {"env": folder_env(parts[-2]), "disturbance": path.stem}
     return {}
 
 

@@ -74,7 +74,12 @@ class Task(Protocol):
 
 
 def shipped_policy(env: str, seed: int, post: str = "identity") -> Path | None:
-    """The ``post`` policy of ``env`` and ``seed`` shipped as package data, or None."""
+    """The ``post`` policy of ``env`` and ``seed`` shipped as package data, or None (always
+    for a ``gym:<id>``: none ships, its runs train from scratch)."""
+    from lowdim.envs.gym_env import is_gym_name
+
+    if is_gym_name(env):
+        return None
     path = Path(str(files("lowdim") / "data" / f"{env.lower()}-{post}-seed{seed}.npz"))
     return path if path.is_file() else None
 
@@ -93,7 +98,7 @@ def trains_like_paper(profile: Profile) -> bool:
 
 def run_name(task: TrainTask) -> str:
     """The run's name in ``DIR/.locks`` and ``DIR/logs``."""
-    return f"{task.env}-{task.post}-seed{task.seed}"
+    return f"{layout.env_folder(task.env)}-{task.post}-seed{task.seed}"
 
 
 @dataclass(frozen=True)

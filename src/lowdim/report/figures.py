@@ -28,13 +28,13 @@ import pandas as pd
 
 from lowdim._io import atomic_write_bytes
 from lowdim.report.reader import (
-    ENV_PATTERN,
     POSTS,
     Store,
     read_mesh_curves,
     read_metrics,
     run_folders,
     run_init,
+    store_env,
 )
 from lowdim.report.stats import wilson_interval
 from lowdim.report.tables import Table, baseline_post
@@ -112,7 +112,7 @@ def _parent_last_epoch(store: Store, run: Path) -> int | None:
     tail = parts[parts.index("runs") + 1 :]
     # Names of the store's own folders only: an init naming ".." must not lead out of it.
     if len(tail) < 3 or not (
-        ENV_PATTERN.fullmatch(tail[0])
+        store_env(tail[0]) is not None
         and tail[1] in POSTS
         and re.fullmatch(r"seed\d{1,9}", tail[2])
     ):

@@ -37,6 +37,7 @@ import numpy as np
 import pandas as pd
 
 from lowdim._io import check_inside, read_regular
+from lowdim.envs.gym_env import is_gym_name
 from lowdim.envs.tasks import store_env_names, task_names, v4_task_names
 from lowdim.experiment.store import (
     DISTURBANCES,
@@ -49,6 +50,8 @@ from lowdim.experiment.store import (
     RESULT_COLUMNS,
     RESULTS_NAME,
     RUNS_DIR,
+    env_folder,
+    folder_env,
     read_mesh_analysis,
 )
 from lowdim.limits import MAX_RESULT_MAGNITUDE, MAX_SEED
@@ -76,7 +79,11 @@ class _StoreEnvs:
     case, as lowdim writes them); anything else is damage."""
 
     def fullmatch(self, name: object) -> bool:
-        return isinstance(name, str) and name in store_env_names()
+        if not isinstance(name, str):
+            return False
+        if is_gym_name(name):  # the general path: gym:<id> in Gymnasium's id grammar
+            return bool(_GYM_NAME.fullmatch(name)) and _has_folder(name)
+        return name in store_env_names()
 
     def __contains__(self, name: object) -> bool:
         return self.fullmatch(name)
@@ -84,7 +91,29 @@ class _StoreEnvs:
     def describe(self) -> str:
         offered = v4_task_names()
         v4 = f", -v4 for {', '.join(offered)}" if offered else ""
-        return f"a registered task ({', '.join(task_names())}; -v5 accepted{v4})"
+        return (
+            f"a registered task ({', '.join(task_names())}; -v5 accepted{v4}) or gym:<id>, "
+            "a Gymnasium id"
+        )
+
+
+_GYM_NAME = re.compile(r"gym:(?:[\w:.-]+/)?[\w:.-]+")
+"""``gym:`` and an id in Gymnasium's grammar (``[namespace/]name[-vN]``), as lowdim writes it."""
+
+
+def _has_folder(name: str) -> bool:
+    try:
+        env_folder(name)
+    except ValueError:
+        return False
+    return True
+
+
+def store_env(folder: str) -> str | None:
+    """The environment of store folder ``folder`` (:func:`~lowdim.experiment.store.env_folder`
+    inverted), or None when it is not the folder of a name a store may hold."""
+    env = folder_env(folder)
+    return env if env is not None and ENV_PATTERN.fullmatch(env) else None
 
 
 ENV_PATTERN = _StoreEnvs()
@@ -264,7 +293,7 @@ def read_results(path: Path) -> pd.DataFrame:
     if table.empty:
         raise StoreError(f"{where!r} has no rows: the reproduce did not evaluate anything yet")
 
-    bad_env = ~table["env"].isin(list(store_env_names()))
+    bad_env = ~table["env"].map(ENV_PATTERN.fullmatch).astype(bool)
     _refuse_rows(where, table, bad_env, "env", ENV_PATTERN.describe())
     for column, choices in _TEXT_CHOICES.items():
         _refuse_rows(where, table, ~table[column].isin(list(choices)), column, ", ".join(choices))
@@ -360,7 +389,8 @@ def run_folders(store: Store) -> dict[tuple[str, str, int], Path]:
     if not base.is_dir():
         return out
     for env_dir in sorted(base.iterdir()):
-        if not (env_dir.is_dir() and ENV_PATTERN.fullmatch(env_dir.name)):
+        env = store_env(env_dir.name)
+        if not (env_dir.is_dir() and env is not None):
             continue
         for post_dir in sorted(env_dir.iterdir()):
             if not (post_dir.is_dir() and post_dir.name in POSTS):
@@ -368,7 +398,7 @@ def run_folders(store: Store) -> dict[tuple[str, str, int], Path]:
             for seed_dir in sorted(post_dir.iterdir()):
                 match = re.fullmatch(r"seed(\d{1,9})", seed_dir.name)
                 if match and seed_dir.is_dir():
-                    out[(env_dir.name, post_dir.name, int(match.group(1)))] = seed_dir
+                    out[(env, post_dir.name, int(match.group(1)))] = seed_dir
     return out
 
 
@@ -386,7 +416,7 @@ def read_mesh_curves(store: Store, env: str, post: str, seed: int) -> MeshCurves
     None when absent or malformed."""
     from lowdim._npz import NpzLimits, read_npz
 
-    path = store.root / EVALS_DIR / env / post / f"seed{seed}" / MESH_CURVES_NAME
+    path = store.root / EVALS_DIR / env_folder(env) / post / f"seed{seed}" / MESH_CURVES_NAME
     if not path.is_file():
         return None
     try:
@@ -452,10 +482,10 @@ def read_mesh_analyses(store: Store) -> list[MeshAnalysisRow] | None:
         return None
     rows: list[MeshAnalysisRow] = []
     for path in sorted(base.glob("*/*/seed*.json")):
-        env, post, name = path.parent.parent.name, path.parent.name, path.stem
+        env, post, name = store_env(path.parent.parent.name), path.parent.name, path.stem
         match = re.fullmatch(r"seed(\d{1,9})", name)
         where = str(path.relative_to(store.root))
-        if not (ENV_PATTERN.fullmatch(env) and post in POSTS and match):
+        if not (env is not None and post in POSTS and match):
             store.notes.append(f"{where} left out: not a mesh-analysis file name")
             continue
         content = read_mesh_analysis(path)

@@ -55,6 +55,7 @@ def write_report(out: Path, *, render: bool | None = None) -> Path:
 
 
 def _render_overlays(store: Store, report_dir: Path) -> tuple[list[Path], str]:
+    from lowdim.envs.gym_env import is_gym_name
     from lowdim.report.render import render_overlay
 
     folders = run_folders(store)
@@ -62,7 +63,7 @@ def _render_overlays(store: Store, report_dir: Path) -> tuple[list[Path], str]:
     notes: list[str] = []
     for env in store.envs:
         posts = store.posts(env)
-        if "lower-mesh" not in posts:
+        if "lower-mesh" not in posts or is_gym_name(env):  # a gym: id has no task model to draw
             continue
         base = baseline_post(env, posts)
         seeds = sorted(
