@@ -128,13 +128,7 @@ def test_general_path_equals_the_fast_path_on_hopper(keep_stepping):
     policy = load_policy(DATA / "hopper-madogram-seed0.npz", env="Hopper")
     n, steps = 3, 400
     seeds = episode_seeds(np.random.default_rng(0), n)
-    qpos, qvel = [], []
-    for seed in seeds:
-        env = gymnasium.make("Hopper-v5")
-        env.reset(seed=int(seed))
-        qpos.append(env.unwrapped.data.qpos.copy())
-        qvel.append(env.unwrapped.data.qvel.copy())
-        env.close()
+    qpos, qvel = hopper_reset_states(seeds)
     common = dict(steps=steps, record_states=True, action_std=0.05, obs_std=0.01,
                   continue_after_termination=keep_stepping)  # fmt: skip
     args = (policy.W, policy.b, policy.mean, policy.std)
@@ -247,3 +241,16 @@ def test_an_id_a_package_registers_works_after_import(tmp_path):
     failed = _lowdim(["--import", "no_such_module_xyz", *args, "--out", "r2"], plugins, tmp_path)
     assert failed.returncode == 2 and failed.stderr.count("\n") == 1
     assert "no_such_module_xyz" in failed.stderr and not (tmp_path / "r2").exists()
+
+
+def hopper_reset_states(seeds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(qpos, qvel)`` of Gymnasium's Hopper-v5 reset with each seed: the gym path's initial
+    states, to hand to the fast path."""
+    qpos, qvel = [], []
+    for seed in seeds:
+        env = gymnasium.make("Hopper-v5")
+        env.reset(seed=int(seed))
+        qpos.append(env.unwrapped.data.qpos.copy())
+        qvel.append(env.unwrapped.data.qvel.copy())
+        env.close()
+    return np.asarray(qpos), np.asarray(qvel)

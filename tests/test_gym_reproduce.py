@@ -10,7 +10,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import gymnasium
 import numpy as np
 import pandas as pd
 import pytest
@@ -30,6 +29,7 @@ from lowdim.experiment.store import (
     run_dir,
 )
 from lowdim.policy import LinearPolicy, load_policy
+from test_gym_env import hopper_reset_states
 
 PENDULUM = "gym:Pendulum-v1"
 DATA = Path(lowdim.__file__).parent / "data"
@@ -291,13 +291,7 @@ def test_push_body_equals_the_fast_paths_pushes_on_hopper(hold):
     policy = _gym_hopper_policy()
     n, steps = 3, 300
     seeds = episode_seeds(np.random.default_rng(1), n)
-    qpos, qvel = [], []
-    for seed in seeds:
-        env = gymnasium.make("Hopper-v5")
-        env.reset(seed=int(seed))
-        qpos.append(env.unwrapped.data.qpos.copy())
-        qvel.append(env.unwrapped.data.qvel.copy())
-        env.close()
+    qpos, qvel = hopper_reset_states(seeds)
     push = Push(60.0, 0.2, hold=hold)
     args = (policy.W, policy.b, policy.mean, policy.std)
     common = dict(steps=steps, record_states=True, push=push, continue_after_termination=True)

@@ -54,6 +54,13 @@ from lowdim.envs.specs import EnvSpec, env_spec, load_model
 _EXTRA_SKIP = {"cinert": 1, "cvel": 1, "cfrc_ext": 1, "qfrc_actuator": 6}
 
 
+def read_only(array: np.ndarray) -> np.ndarray:
+    """A read-only view of ``array`` (the simulations' flags, which only the env may set)."""
+    view = array.view()
+    view.flags.writeable = False
+    return view
+
+
 class BatchEnv:
     """``nsim`` simulations of one task on ``nthread`` threads, with Gymnasium's semantics.
 
@@ -235,17 +242,13 @@ class BatchEnv:
     @property
     def active(self) -> np.ndarray:
         """``(nsim,)`` bool, read-only: the simulations that :meth:`step` advances."""
-        view = self._active.view()
-        view.flags.writeable = False
-        return view
+        return read_only(self._active)
 
     @property
     def unstable(self) -> np.ndarray:
         """``(nsim,)`` bool, read-only: simulations that blew up since the last reset (MuJoCo
         reset them or their state left finite range; see the module docstring)."""
-        view = self._unstable.view()
-        view.flags.writeable = False
-        return view
+        return read_only(self._unstable)
 
     def set_active(self, mask: np.ndarray) -> None:
         """Choose which simulations :meth:`step` advances (``(nsim,)`` bool)."""

@@ -285,15 +285,15 @@ class GymEnv:
 
     @property
     def active(self) -> np.ndarray:
-        view = self._active.view()
-        view.flags.writeable = False
-        return view
+        from lowdim.envs.batch_env import read_only
+
+        return read_only(self._active)
 
     @property
     def unstable(self) -> np.ndarray:
-        view = self._unstable.view()
-        view.flags.writeable = False
-        return view
+        from lowdim.envs.batch_env import read_only
+
+        return read_only(self._unstable)
 
     def set_active(self, mask: np.ndarray) -> None:
         mask = np.asarray(mask)
