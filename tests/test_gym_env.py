@@ -254,3 +254,17 @@ def hopper_reset_states(seeds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         qvel.append(env.unwrapped.data.qvel.copy())
         env.close()
     return np.asarray(qpos), np.asarray(qvel)
+
+
+def test_a_tasks_policy_fits_its_gymnasium_model_and_no_other():
+    from lowdim.envs.gym_env import task_twin
+
+    assert task_twin("gym:Hopper-v5") == "Hopper" and task_twin("gym:Hopper-v4") == "Hopper-v4"
+    assert task_twin("gym:Pendulum-v1") is None and task_twin("Hopper") is None
+    assert task_twin("gym:Hopper-v3") is None  # no registered spec of that version
+    path = DATA / "hopper-madogram-seed0.npz"
+    for env in ("gym:Hopper-v5", "gym:Hopper-v4"):
+        assert load_policy(path, env=env).env == env
+    for env in ("gym:Walker2d-v5", "gym:Pendulum-v1"):
+        with pytest.raises(ValueError, match="was made for Hopper"):
+            load_policy(path, env=env)

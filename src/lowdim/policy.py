@@ -400,8 +400,9 @@ def load_policy(
         if shape is None:
             spec = env_spec(wanted)
             shape = (spec.act_dim, spec.obs_dim)
-        # The same task in another version (v4/v5: same shapes) is the same policy.
-        if saved_env and env_spec(saved_env).task != env_spec(wanted).task:
+        # The same task in another version (v4/v5: same shapes) is the same policy, and so is
+        # the task's Gymnasium model on the general path (gym:Hopper-v5 for Hopper).
+        if saved_env and _task_of(saved_env) != _task_of(wanted):
             raise ValueError(
                 f"policy {str(path)!r} was made for {saved_env} but is used on {wanted}; "
                 f"pass --env {saved_env} or a policy trained on {wanted}"
@@ -417,3 +418,12 @@ def load_policy(
             f"{saved_env or ''} needs {tuple(shape)}"
         )
     return LinearPolicy(W, b, stats, saved_env)
+
+
+def _task_of(env: str) -> str:
+    """The task a policy for ``env`` is for: a ``gym:`` id of a registered task's Gymnasium
+    model is that task (:func:`lowdim.envs.gym_env.task_twin`)."""
+    from lowdim.envs import env_spec
+    from lowdim.envs.gym_env import task_twin
+
+    return env_spec(task_twin(env) or env).task

@@ -145,6 +145,24 @@ def _some_bodies(spec: GymSpec, shown: int = 8) -> str:
     return ", ".join(names[:shown]) + more
 
 
+def task_twin(name: str) -> str | None:
+    """The registered task whose Gymnasium model ``gym:<id>`` steps (``gym:Hopper-v5`` ->
+    ``Hopper``, ``gym:Hopper-v4`` -> ``Hopper-v4``), or None: a policy trained on either fits
+    the other (the same observation, action and model)."""
+    from lowdim.envs.tasks import TASKS
+
+    if not is_gym_name(name):
+        return None
+    base, _, version = gym_id(name).rpartition("-v")
+    task = TASKS.get(base)
+    if task is None or not version.isdigit():
+        return None
+    for spec in (task.spec, task.v4):
+        if spec is not None and spec.version == int(version):
+            return spec.name
+    return None
+
+
 def make_gym_env(env_id: str) -> Any:
     """``gymnasium.make(env_id)``, its failures as one ``ValueError`` that says what to do."""
     import gymnasium
