@@ -247,7 +247,10 @@ def test_table5_marks_an_unresolved_mesh_and_refuses_a_bad_flag(tiny, tmp_path):
         path.write_text(json.dumps(content))
     result = build_report(copy, render=False)
     (post, seed), (bad_post, bad_seed) = analysed[:2]
-    frame = pd.read_csv(copy / "report" / "table5.csv", keep_default_na=False)
+    # seeds as text: a column holding one seed alone would otherwise read as a number
+    frame = pd.read_csv(
+        copy / "report" / "table5.csv", keep_default_na=False, dtype={"unresolved_seeds": str}
+    )
     row = frame[frame["post"] == post].iloc[0]
     assert row["unresolved_seeds"] == str(seed)
     index = (copy / "report" / "index.md").read_text()
