@@ -92,10 +92,15 @@ def pytest_configure(config: pytest.Config) -> None:
         config._fp_jitter = jitter  # type: ignore[attr-defined]
 
 
+FLOAT32_MODULES = frozenset({"test_warp_physics"})
+"""Modules that simulate on MuJoCo Warp (float32): its state rounds a 1e-12 perturbation away,
+so --fp-jitter would run them again unchanged; they are not marked ``simulation``."""
+
 ONE_WORKER_MODULES = frozenset(
-    {"test_ray_backend", "test_ray_multinode", "test_reproduce_mesh_analysis"}
+    {"test_ray_backend", "test_ray_multinode", "test_reproduce_mesh_analysis", "test_warp_physics"}
 )
-"""Modules whose module fixture is costly (a Ray cluster; a reproduce with its mesh stage):
+"""Modules whose module fixture is costly (a Ray cluster; a reproduce with its mesh stage;
+MuJoCo Warp's kernels, compiled or loaded once per process):
 under ``pytest -n N --dist loadgroup`` (make test) their tests stay on one worker, so the
 fixture is made once; every other test goes to whichever worker is free."""
 
@@ -103,7 +108,7 @@ fixture is made once; every other test goes to whichever worker is free."""
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
         module = Path(str(item.fspath)).stem
-        if module not in PURE_MODULES:
+        if module not in PURE_MODULES | FLOAT32_MODULES:
             item.add_marker(pytest.mark.simulation)
         if module in ONE_WORKER_MODULES:
             item.add_marker(pytest.mark.xdist_group(module))

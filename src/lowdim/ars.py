@@ -23,6 +23,10 @@ same snapshot, so the dimension is measured in the coordinates the policy acts i
 Randomness: an epoch draws everything (directions, then reset noise) from the one
 ``numpy.random.Generator`` it is given; :func:`epoch_rng` derives it from ``(seed, epoch)``, so
 any epoch can be recomputed from a checkpoint without saving generator state.
+
+An epoch is two halves around its rollouts: :func:`plan_epoch` (draw the directions, perturb)
+and :func:`finish_epoch` (post-process, step, update the normaliser); :func:`ars_epoch` runs
+plan, rollouts, finish, and :mod:`lowdim.lockstep` shares one rollout among many runs' plans.
 """
 
 from __future__ import annotations
@@ -165,6 +169,55 @@ def prepare_postprocessor(post: PostProcessor, config: ARSConfig) -> PostProcess
     return post
 
 
+@dataclass(frozen=True)
+class EpochPlan:
+    """The first half of an ARS epoch (:func:`plan_epoch`): the directions drawn and the 2N
+    perturbed policies to roll out, all acting with the normaliser snapshot ``mean``/``std``.
+
+    Row ``k`` of ``weights``/``biases`` is ``theta + sigma*delta_k`` for ``k < N`` and ``theta -
+    sigma*delta_{k-N}`` after. :func:`finish_epoch` takes the plan and the rollouts' result."""
+
+    policy: LinearPolicy  # the policy the epoch starts from
+    config: ARSConfig
+    profile: Profile
+    theta: np.ndarray  # (n_act, n_obs [+ 1]): W, with b as its last column under config.bias
+    deltas: np.ndarray  # (N, *theta.shape), standard normal
+    weights: np.ndarray  # (2N, n_act, n_obs)
+    biases: np.ndarray  # (2N, n_act)
+    mean: np.ndarray  # (n_obs,) the snapshot every rollout of the epoch acts with
+    std: np.ndarray  # (n_obs,)
+
+    @property
+    def rollouts(self) -> int:
+        """2N: the simulations the epoch rolls out."""
+        return 2 * self.config.directions
+
+    @property
+    def clip_actions(self) -> bool:
+        """Whether training actions are clipped (the profile's ``train_clip_actions``)."""
+        return bool(self.profile.train_clip_actions)
+
+
+def plan_epoch(
+    policy: LinearPolicy,
+    config: ARSConfig,
+    rng: np.random.Generator,
+    profile: Profile | str | None = None,
+) -> EpochPlan:
+    """Everything of an epoch before its rollouts: draw the N directions from ``rng`` (its
+    first draws: the rollouts' reset noise comes after them) and perturb the policy both ways."""
+    profile = get_profile(profile)
+    n_dirs = config.directions
+    n_act, n_obs = policy.W.shape
+    theta = np.concatenate([policy.W, policy.b[:, None]], axis=1) if config.bias else policy.W
+    deltas = rng.standard_normal((n_dirs, *theta.shape))
+    perturbed = np.concatenate([theta + config.noise * deltas, theta - config.noise * deltas])
+    weights = perturbed[:, :, :n_obs]
+    biases = perturbed[:, :, n_obs] if config.bias else np.zeros((2 * n_dirs, n_act))
+    mean, std = policy.mean.copy(), policy.std.copy()  # the snapshot every rollout acts with
+    return EpochPlan(policy, config, profile, theta, deltas, weights, biases, mean, std)
+
+
 def ars_epoch(
     policy: LinearPolicy,
     env: Any,
@@ -184,32 +237,45 @@ def ars_epoch(
     ``profile`` (default paper) picks the step rule, the normaliser merge and whether training
     actions are clipped; ``first_epoch`` says this is a run's epoch 0 (the authors' normaliser
     then ignores the statistics the policy starts with).
-    """
-    profile = get_profile(profile)
-    n_dirs, n_top = config.directions, config.top
-    n_act, n_obs = policy.W.shape
-    theta = np.concatenate([policy.W, policy.b[:, None]], axis=1) if config.bias else policy.W
-    deltas = rng.standard_normal((n_dirs, *theta.shape))
-    perturbed = np.concatenate([theta + config.noise * deltas, theta - config.noise * deltas])
-    weights = perturbed[:, :, :n_obs]
-    biases = perturbed[:, :, n_obs] if config.bias else np.zeros((2 * n_dirs, n_act))
-    mean, std = policy.mean.copy(), policy.std.copy()  # the snapshot every rollout acts with
 
+    It is :func:`plan_epoch`, the rollouts (``rollout_fn``, reset from the same ``rng``), then
+    :func:`finish_epoch`; :mod:`lowdim.lockstep` runs the middle part for many runs at once.
+    """
+    plan = plan_epoch(policy, config, rng, profile)
     # MuJoCo would print a line per unstable simulation (and numpy per overflow) onto the
     # progress bar; absurd updates are caught below as divergence instead.
     with simulation_warnings_counted():
-        clip = {} if profile.train_clip_actions else {"clip_actions": False}
+        clip = {} if plan.clip_actions else {"clip_actions": False}
         result = rollout_fn(
             env,
-            weights,
-            biases,
-            mean,
-            std,
+            plan.weights,
+            plan.biases,
+            plan.mean,
+            plan.std,
             steps=config.rollout_steps,
             rng=rng,
             record_states=True,
             **clip,
         )
+    return finish_epoch(plan, result, post, threads=threads, first_epoch=first_epoch)
+
+
+def finish_epoch(
+    plan: EpochPlan,
+    result: Any,
+    post: PostProcessor,
+    *,
+    threads: int = 1,
+    first_epoch: bool = False,
+) -> tuple[LinearPolicy, dict[str, float]]:
+    """Everything of an epoch after its rollouts: check and post-process the returns of the
+    plan's 2N rollouts (``result``: a :class:`lowdim.envs.Rollout` of them, states recorded),
+    take the ARS step, check it for divergence (:class:`TrainingDiverged`) and merge the states
+    into the normaliser. Returns the new policy and the epoch's metrics."""
+    policy, config, profile = plan.policy, plan.config, plan.profile
+    n_dirs, n_top = config.directions, config.top
+    n_obs = policy.W.shape[1]
+    theta, deltas, mean, std = plan.theta, plan.deltas, plan.mean, plan.std
     returns = np.asarray(result.returns, dtype=np.float64)
     if not np.all(np.isfinite(returns)):
         bad = int(np.sum(~np.isfinite(returns)))

@@ -321,6 +321,8 @@ def evaluate_policy(
     state_mean: np.ndarray | None = None,
     state_std: np.ndarray | None = None,
     push_body: str | None = None,
+    physics: str = "mujoco",
+    device: str = "cpu",
 ) -> Evaluation:
     """Run ``episodes`` rollouts of ``steps`` steps in one batch and measure them (paper
     Section 3.4, robustness Section 4; see the module docstring).
@@ -339,7 +341,8 @@ def evaluate_policy(
     ``ValueError`` for a policy whose shapes do not fit ``env`` or a callable that fails or
     returns wrong, non-finite actions (:func:`~lowdim.envs.rollout.rollout_callable`).
     ``push_body``: the body a ``gym:<id>`` MujocoEnv is pushed on (pushes there need it; a task
-    is pushed on its torso, which is the only body it accepts).
+    is pushed on its torso, which is the only body it accepts). ``physics``/``device``: the
+    back end that simulates (:mod:`lowdim.envs.warp_physics`; default ``mujoco.batch``).
     """
     from lowdim.envs import Push, env_spec
     from lowdim.envs.batch_env import available_cores
@@ -372,7 +375,11 @@ def evaluate_policy(
         push_body=push_body,
     )
     # BatchEnv; GymEnv for gym:<id> (pushed on push_body, only when there are pushes)
-    batch = make_env(name, episodes, threads, push_body=push_body if push else None)
+    body = push_body if push else None
+    if physics == "mujoco" and device == "cpu":
+        batch = make_env(name, episodes, threads, push_body=body)
+    else:
+        batch = make_env(name, episodes, threads, push_body=body, physics=physics, device=device)
     if linear and (batch.act_dim, batch.obs_dim) != policy.W.shape:
         raise ValueError(
             f"the policy's W has shape {policy.W.shape} but {name} needs "

@@ -98,11 +98,15 @@ class TrainConfig:
     checkpoint_every: int = CHECKPOINT_EVERY
     # paper or authors (lowdim.profile): step rule, normaliser, clipping, env version, norms
     profile: Profile = field(default_factory=Profile)
+    # the physics back end (lowdim.envs.warp_physics): float32 MuJoCo Warp trains other runs
+    physics: str = "mujoco"
 
     def to_dict(self) -> dict[str, Any]:
         out = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in NESTED}
         out["ars"] = self.ars.to_dict()
         out["profile"] = self.profile.to_dict()
+        if self.physics == "mujoco":  # the default: config.json as before the warp back end
+            del out["physics"]
         return out
 
     @property
@@ -140,6 +144,10 @@ class TrainConfig:
             raise ValueError(f"init must be a policy file or run folder, got {self.init!r}")
         if not isinstance(self.profile, Profile):
             raise ValueError(f"profile must be a lowdim.profile.Profile, got {self.profile!r}")
+        from lowdim.envs.warp_physics import PHYSICS
+
+        if self.physics not in PHYSICS:
+            raise ValueError(f"physics must be one of {', '.join(PHYSICS)}, got {self.physics!r}")
         if not isinstance(self.ars, ARSConfig):
             raise ValueError(f"ars must hold the ARS hyper-parameters, got {self.ars!r}")
         self.ars.validate()
@@ -148,6 +156,8 @@ class TrainConfig:
 
             canonical_env_name(self.env)
             configured_postprocessor(self)
+            if self.physics != "mujoco":
+                check_physics_task(self.env_id, self.physics)
         return self
 
     @classmethod
@@ -463,6 +473,31 @@ def _default_env_factory(name: str, nsim: int, nthread: int | None) -> Any:
     return make_env(name, nsim, nthread)  # BatchEnv, or GymEnv for gym:<id>
 
 
+def check_physics_task(env_id: str, physics: str) -> None:
+    """``ValueError`` unless ``physics`` can simulate ``env_id`` (the warp back end: lowdim's
+    tasks that read only the state, HalfCheetah, Hopper, Walker2d and Swimmer)."""
+    from lowdim.envs.gym_env import is_gym_name
+    from lowdim.envs.specs import env_spec
+
+    if physics == "mujoco":
+        return
+    if is_gym_name(env_id) or env_spec(env_id).needs_derived:
+        raise ValueError(
+            f"--physics {physics} simulates HalfCheetah, Hopper, Walker2d and Swimmer, not "
+            f"{env_id}; use --physics mujoco for it"
+        )
+
+
+def make_physics_env(config: TrainConfig, nsim: int, threads: int | None, device: str) -> Any:
+    """The run's batch of ``nsim`` simulations on its physics back end (``device``: where the
+    warp back end runs; the default back end runs on CPU threads)."""
+    from lowdim.envs.gym_env import make_env
+
+    if config.physics == "mujoco" and device == "cpu":
+        return _default_env_factory(config.env_id, nsim, threads)
+    return make_env(config.env_id, nsim, threads, physics=config.physics, device=device)
+
+
 def env_dims(env: Any) -> tuple[int, int]:
     return int(env.obs_dim), int(env.act_dim)
 
@@ -514,12 +549,14 @@ def train(
     env: Any = None,
     env_factory: EnvFactory = _default_env_factory,
     rollout_fn: RolloutFn = _default_rollout,
+    device: str = "cpu",
 ) -> TrainState:
     """Run ARS epochs until ``config.epochs`` are done; returns the final state.
 
     ``out`` is the run folder (None: nothing is written, e.g. benchmarks). ``resume`` continues
     the run saved there. ``env`` (a batch of ``2 * directions`` sims) is made by ``env_factory``
-    unless given. Raises :class:`TrainingDiverged` (after checkpointing the last good epoch) and
+    unless given (by default on ``config.physics``, on ``device`` for the warp back end).
+    Raises :class:`TrainingDiverged` (after checkpointing the last good epoch) and
     :class:`TrainingInterrupted` (after checkpointing on SIGINT/SIGTERM).
     """
     # Everything that can be refused is checked before anything is forked, built or written,
@@ -538,7 +575,9 @@ def train(
     if post.needs_states:
         # Fork the dimension workers before simulation threads; no more than rollouts per epoch.
         start_workers(min(post_threads, 2 * config.ars.directions))
-    if env is None:
+    if env is None and default_env:
+        env = make_physics_env(config, 2 * config.ars.directions, threads, device)
+    elif env is None:
         env = env_factory(config.env_id, 2 * config.ars.directions, threads)
     n_obs, n_act = env_dims(env)
 

@@ -236,3 +236,23 @@ def emit(result: Mapping[str, Any], as_json: bool, title: str | None = None) -> 
         # Text, not markup: "[12.1, 25.5]" or a path with brackets must print as it is
         table.add_row(Text(terminal_safe(key)), Text(terminal_safe(text)))
     stdout.print(table)
+
+
+PHYSICS_HELP = (
+    "Physics back end: mujoco (mujoco.batch, float64, CPU threads) or warp (MuJoCo Warp, "
+    "float32, many worlds on a GPU; pip install 'lowdim[warp]') [mujoco]."
+)
+DEVICE_HELP = "Where --physics warp runs: cpu (Warp's CPU device, slow) or cuda (NVIDIA GPU)."
+
+
+def check_backend(physics: str, device: str) -> None:
+    """Exit 2 with one line unless ``physics``/``device`` name a back end that can run here
+    (for ``warp``: MuJoCo Warp installed, the ``lowdim[warp]`` extra)."""
+    from lowdim.envs.warp_physics import INSTALL_LINE, check_physics, warp_available
+
+    try:
+        check_physics(physics, device)
+    except ValueError as exc:
+        fail(exc)
+    if physics == "warp" and not warp_available():
+        fail(f"--physics warp needs MuJoCo Warp, which is not installed; {INSTALL_LINE}")

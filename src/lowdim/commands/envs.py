@@ -4,7 +4,15 @@ from __future__ import annotations
 
 import typer
 
-from lowdim.commands._common import bench_app, emit, env_help, exit_on_signals, fail
+from lowdim.commands._common import (
+    DEVICE_HELP,
+    bench_app,
+    check_backend,
+    emit,
+    env_help,
+    exit_on_signals,
+    fail,
+)
 
 ENV_HELP = env_help()
 
@@ -13,7 +21,9 @@ ENV_HELP = env_help()
 def bench_rollout(
     env: str = typer.Option("HalfCheetah", "--env", help=ENV_HELP),
     policies: int = typer.Option(100, "--policies", help="Linear policies, one simulation each."),
-    steps: int = typer.Option(1000, "--steps", help="Control steps per rollout."),
+    steps: int | None = typer.Option(
+        None, "--steps", help="Control steps per rollout [1000; 100 with --physics warp]."
+    ),
     threads: int | None = typer.Option(
         None, "--threads", help="mujoco.batch threads (default: all cores)."
     ),
@@ -21,14 +31,30 @@ def bench_rollout(
         10, "--gym-policies", help="Policies run in the (slow) Gymnasium loop."
     ),
     repeats: int = typer.Option(1, "--repeats", help="Time each loop this often; keep the best."),
+    physics: str = typer.Option(
+        "mujoco",
+        "--physics",
+        help="warp: sweep --worlds on MuJoCo Warp beside mujoco.batch (--steps default 100).",
+    ),
+    device: str = typer.Option("cpu", "--device", help=DEVICE_HELP),
+    worlds: str = typer.Option(
+        "128,1024,4096,16384", "--worlds", help="With --physics warp: world counts to sweep."
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
-    """Env-steps/s of (a) lowdim's rollout, (b) raw mujoco.batch stepping, (c) Gymnasium v5.
+    """Env-steps/s of (a) lowdim's rollout, (b) raw mujoco.batch stepping, (c) Gymnasium v5;
+    with --physics warp, of (a) on MuJoCo Warp at each world count beside mujoco.batch.
 
     Policies: W ~ N(0, 0.1^2) (seed 0), b = 0, mean = 0, std = 1; terminated simulations stop.
     """
     from lowdim.envs import canonical_env_name
     from lowdim.envs.bench import bench_rollout as run
+
+    check_backend(physics, device)
+    if physics == "warp":
+        _bench_warp(env, worlds, 100 if steps is None else steps, threads, device, repeats, as_json)
+        return
+    steps = 1000 if steps is None else steps
 
     try:
         name = canonical_env_name(env)
@@ -44,3 +70,38 @@ def bench_rollout(
     with exit_on_signals("benchmark stopped"):
         result = run(name, policies, steps, threads, min(gym_policies, policies), repeats)
     emit(result, as_json, title=f"lowdim bench rollout: {name}")
+
+
+def _bench_warp(
+    env: str, worlds: str, steps: int, threads: int | None, device: str, repeats: int, js: bool
+) -> None:
+    """``bench rollout --physics warp``: the world-count sweep (issue 22 item 4)."""
+    from lowdim.envs import canonical_env_name
+    from lowdim.envs.bench import bench_warp
+    from lowdim.run import check_physics_task
+
+    try:
+        name = canonical_env_name(env)
+        check_physics_task(name, "warp")
+    except ValueError as error:
+        fail(error)
+    try:
+        counts = tuple(int(part) for part in worlds.split(","))
+    except ValueError:
+        counts = ()
+    if not counts or min(counts) < 1 or max(counts) > 1_000_000:
+        fail(f"--worlds must be comma-separated counts from 1 to 1000000, got {worlds!r}")
+    for value, option in ((steps, "--steps"), (repeats, "--repeats")):
+        if value < 1:
+            fail(f"{option} must be >= 1, got {value}")
+    with exit_on_signals("benchmark stopped"):
+        result = bench_warp(name, counts, steps, threads, device, repeats)
+    if not js:  # one row per world count: env-steps/s on each back end and their ratio
+        shown = {k: v for k, v in result.items() if k != "sweep"}
+        for row in result["sweep"]:
+            n = row["worlds"]
+            shown[f"{n} worlds: warp steps/s"] = row["warp_steps_per_s"]
+            shown[f"{n} worlds: mujoco steps/s"] = row["mujoco_steps_per_s"]
+            shown[f"{n} worlds: warp / mujoco"] = row["warp_over_mujoco"]
+        result = shown
+    emit(result, js, title=f"lowdim bench rollout --physics warp: {name}")

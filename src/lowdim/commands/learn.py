@@ -17,8 +17,11 @@ import typer
 
 from lowdim._text import terminal_safe
 from lowdim.commands._common import (
+    DEVICE_HELP,
+    PHYSICS_HELP,
     app,
     bench_app,
+    check_backend,
     emit,
     env_help,
     exit_on_signals,
@@ -131,6 +134,8 @@ def train(
     transient: int | None = typer.Option(None, help="Tr: states left out by mesh posts [200]."),
     checkpoint_every: int | None = typer.Option(None, help="Checkpoint every K epochs [10]."),
     profile: str | None = typer.Option(None, help=PROFILE_HELP),
+    physics: str | None = typer.Option(None, help=PHYSICS_HELP),
+    device: str = typer.Option("cpu", help=DEVICE_HELP),
     progress: bool = typer.Option(True, help="Show the progress bar on stderr."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
@@ -142,6 +147,7 @@ def train(
     from lowdim.run import RunFolder, TrainConfig, TrainingInterrupted
     from lowdim.run import train as run_training
 
+    check_backend(physics or "mujoco", device)
     folder = RunFolder(out)
     try:
         check_writable_folder(out, "--out")
@@ -172,6 +178,7 @@ def train(
         given = {"env": env and _env_name(env), "post": post and _check_post(post), "seed": seed}
         given["init"] = init  # the checkpoint, not --init, is where a resumed run continues
         given["profile"] = profile and _profile(profile)
+        given["physics"] = physics
         given.update({f"ars.{k}": v for k, v in ars_given.items()})
         for key, value in given.items():
             saved = getattr(config.ars, key[4:]) if key.startswith("ars.") else getattr(config, key)
@@ -207,6 +214,7 @@ def train(
             init=init,
             ars=ars,
             profile=chosen,
+            physics=physics or "mujoco",
         )
         if checkpoint_every is not None:
             config = replace(config, checkpoint_every=checkpoint_every)
@@ -230,7 +238,9 @@ def train(
         )
     try:
         with exit_on_signals("stopped"), _EpochProgress(config.epochs, done, progress) as bar:
-            state = run_training(config, out, resume=resume, threads=threads, on_epoch=bar)
+            state = run_training(
+                config, out, resume=resume, threads=threads, on_epoch=bar, device=device
+            )
     except ValueError as exc:  # found only once the simulation exists (rare)
         fail(exc)
     except OSError as exc:  # lowdim._io.WriteError: disk full, permissions, ...
@@ -247,6 +257,7 @@ def train(
             "env": config.env,
             "post": config.post,
             "profile": config.profile.name,
+            "physics": config.physics,
             "epochs": state.epoch,
             "timesteps": state.timesteps,
             "wall_s": state.wall_s,
@@ -328,10 +339,14 @@ def evaluate(
         None, help="First box size of the mesh dimensions [1e-2; 1e-6 with --profile authors]."
     ),
     threads: int | None = typer.Option(None, help="Simulation threads [all cores]."),
+    physics: str = typer.Option("mujoco", show_default=False, help=PHYSICS_HELP),
+    device: str = typer.Option("cpu", help=DEVICE_HELP),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
     """Returns, mesh and variation dimensions, and failures of a policy (paper Section 3.4)."""
     from dataclasses import replace
+
+    check_backend(physics, device)
 
     from lowdim.evaluate import check_evaluation_options, evaluate_policy
 
@@ -358,6 +373,9 @@ def evaluate(
     loaded, name = _load_for_eval(policy, env)
     try:
         check_evaluation_options(**options, n_obs=loaded.n_obs, env=chosen.env_id(name))
+        from lowdim.run import check_physics_task
+
+        check_physics_task(chosen.env_id(name), physics)
     except ValueError as exc:
         fail(exc)
     push = None
@@ -383,6 +401,8 @@ def evaluate(
                 threads=threads,
                 set_dimensions=True,
                 push_body=push_body,
+                physics=physics,
+                device=device,
             )
     except ValueError as exc:
         fail(exc)

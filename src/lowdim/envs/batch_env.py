@@ -48,6 +48,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from lowdim.envs.specs import EnvSpec, env_spec, load_model
+from lowdim.envs.warp_physics import check_physics
 
 # observation extras: the rows of each field that Gymnasium leaves out (the world body; the free
 # joint's six dofs)
@@ -72,17 +73,23 @@ class BatchEnv:
     it. Arrays returned by :meth:`reset`, :meth:`set_state` and :meth:`step` are fresh copies.
     """
 
-    def __init__(self, name: str, nsim: int, nthread: int | None = None) -> None:
-        from mujoco.batch import Batch
-
+    def __init__(
+        self,
+        name: str,
+        nsim: int,
+        nthread: int | None = None,
+        *,
+        physics: str = "mujoco",
+        device: str = "cpu",
+    ) -> None:
         spec = env_spec(name)
         nsim = _positive_int(nsim, "nsim")
         nthread = _positive_int(available_cores() if nthread is None else nthread, "nthread")
+        self.physics, self.device = check_physics(physics, device)
         model = load_model(spec)
         self.spec: EnvSpec = spec
         self.model = model
-        # Ant, Humanoid: one MjData per simulation, for cfrc_ext (module docstring)
-        self.batch = Batch(model, nsim, nthread, persistent=spec.needs_cfrc_ext)
+        self.batch = self._make_batch(nsim, nthread)
         self.nsim, self.nthread = nsim, nthread
         self.obs_dim, self.act_dim = spec.obs_dim, spec.act_dim
         self._dt = spec.dt
@@ -129,6 +136,24 @@ class BatchEnv:
         self._ids: np.ndarray | None = None  # Batch.step ids: None while all are active
         self._n_active = nsim
         self._observe()
+
+    def _make_batch(self, nsim: int, nthread: int):
+        """The physics: a ``mujoco.batch.Batch`` (Ant, Humanoid: one MjData per simulation, for
+        ``cfrc_ext``; module docstring) or, with ``physics="warp"``, a
+        :class:`~lowdim.envs.warp_physics.WarpBatch` on ``device`` (``nthread`` unused)."""
+        spec = self.spec
+        if self.physics == "warp":
+            if spec.needs_derived:
+                raise ValueError(
+                    f"{spec.name} reads MuJoCo's derived fields, which the warp back end does "
+                    "not compute yet; use --physics mujoco for it"
+                )
+            from lowdim.envs.warp_physics import WarpBatch
+
+            return WarpBatch(self.model, nsim, self.device)
+        from mujoco.batch import Batch
+
+        return Batch(self.model, nsim, nthread, persistent=spec.needs_cfrc_ext)
 
     def _init_derived(self, at: int) -> None:
         """Buffers and bound outputs of what Ant and Humanoid read beyond the state (the
@@ -178,16 +203,7 @@ class BatchEnv:
         (Hopper, Walker2d, Swimmer, Humanoid), with ``s = reset_noise_scale``. ``nsim``
         Gymnasium resets with the same generator draw the same numbers.
         """
-        rng = _generator(rng)
-        s, nq, nv = self.spec.reset_noise_scale, self.model.nq, self.model.nv
-        qpos = np.empty((self.nsim, nq))
-        qvel = np.empty((self.nsim, self.model.nv))
-        for i in range(self.nsim):
-            qpos[i] = self._init_qpos + rng.uniform(low=-s, high=s, size=nq)
-            if self.spec.qvel_noise == "normal":
-                qvel[i] = self._init_qvel + s * rng.standard_normal(nv)
-            else:
-                qvel[i] = self._init_qvel + rng.uniform(low=-s, high=s, size=nv)
+        qpos, qvel = reset_states(self.spec, self._init_qpos, self._init_qvel, self.nsim, rng)
         return self._start(qpos, qvel)
 
     def set_state(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
@@ -206,6 +222,8 @@ class BatchEnv:
         self.batch.reset(stage=mjtStage.mjSTAGE_NONE)  # mj_resetData: zero ctrl, forces, warm start
         self._qpos[...] = qpos
         self._qvel[...] = qvel
+        if self.physics == "warp":  # the state as the device holds it, float32
+            self.batch.round_state()
         if self.spec.needs_derived:  # Gymnasium's set_state: mj_forward (derived fields)
             self.batch.forward()
         if self.spec.needs_cfrc_ext:  # zeroed by mj_resetData, not computed by mj_forward
@@ -445,6 +463,27 @@ class BatchEnv:
             for values, finite in self._finite_checks:
                 np.isfinite(values, out=finite)
                 healthy &= np.all(finite, axis=1, out=flags)
+
+
+def reset_states(
+    spec: EnvSpec, init_qpos: np.ndarray, init_qvel: np.ndarray, n: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """The ``(n, nq)`` qpos and ``(n, nv)`` qvel that :meth:`BatchEnv.reset` draws from ``rng``
+    for ``n`` simulations (it calls this), in the same order: simulation by simulation, ``qpos =
+    init_qpos + U(-s, s)``, then ``qvel`` (``spec.qvel_noise``). Starting a batch at them with
+    :meth:`BatchEnv.set_state` is starting it with ``reset(rng)``; :mod:`lowdim.lockstep` draws
+    each run's part of one large batch so."""
+    rng = _generator(rng)
+    s, nq, nv = spec.reset_noise_scale, len(init_qpos), len(init_qvel)
+    qpos = np.empty((n, nq))
+    qvel = np.empty((n, nv))
+    for i in range(n):
+        qpos[i] = init_qpos + rng.uniform(low=-s, high=s, size=nq)
+        if spec.qvel_noise == "normal":
+            qvel[i] = init_qvel + s * rng.standard_normal(nv)
+        else:
+            qvel[i] = init_qvel + rng.uniform(low=-s, high=s, size=nv)
+    return qpos, qvel
 
 
 def available_cores() -> int:

@@ -170,3 +170,54 @@ def bench_rollout(
         "load_average_before": load_before,
         "load_average_after": os.getloadavg()[0],
     }
+
+
+WARP_WORLDS = (128, 1024, 4096, 16384)
+"""``lowdim bench rollout --physics warp``'s default sweep of world counts (issue 22 item 4)."""
+
+
+def bench_warp(
+    env_name: str,
+    worlds: tuple[int, ...] = WARP_WORLDS,
+    steps: int = 100,
+    threads: int | None = None,
+    device: str = "cpu",
+    repeats: int = 1,
+) -> dict[str, Any]:
+    """(a) on MuJoCo Warp at each world count, beside (a) on ``mujoco.batch`` with the same
+    simulations on this machine's cores (``threads``); best of ``repeats`` each. Warp's kernels
+    are compiled (or loaded from its cache) by an untimed one-step rollout first."""
+    spec = env_spec(env_name)
+    load_before = os.getloadavg()[0]
+    rows = []
+    for n in worlds:
+        policy = benchmark_policies(spec, n)
+        warp_env = BatchEnv(spec.name, n, threads, physics="warp", device=device)
+        rollout(warp_env, *policy, steps=1, rng=np.random.default_rng(1))  # compile, untimed
+        cpu_env = BatchEnv(spec.name, n, threads)
+        best: dict[str, float] = {}
+        for label, env in (("warp", warp_env), ("mujoco", cpu_env)):
+            for _ in range(repeats):
+                timer, result = time_rollout(env, policy, steps)
+                rate = result.steps_taken / timer.wall
+                best[label] = max(best.get(label, 0.0), rate)
+        rows.append(
+            {
+                "worlds": n,
+                "warp_steps_per_s": best["warp"],
+                "mujoco_steps_per_s": best["mujoco"],
+                "warp_over_mujoco": best["warp"] / best["mujoco"],
+            }
+        )
+    return {
+        "env": spec.name,
+        "physics": "warp",
+        "device": device,
+        "steps": steps,
+        "threads": BatchEnv(spec.name, 1, threads).nthread,
+        "sweep": rows,
+        "repeats": repeats,
+        "cpu_count": os.cpu_count(),
+        "load_average_before": load_before,
+        "load_average_after": os.getloadavg()[0],
+    }

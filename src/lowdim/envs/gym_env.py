@@ -374,18 +374,32 @@ class GymEnv:
 
 
 def make_env(
-    name: str, nsim: int, nthread: int | None = None, *, push_body: str | None = None
+    name: str,
+    nsim: int,
+    nthread: int | None = None,
+    *,
+    push_body: str | None = None,
+    physics: str = "mujoco",
+    device: str = "cpu",
 ) -> Any:
     """The batch of ``nsim`` simulations of ``name``: a :class:`GymEnv` for ``gym:<id>`` (its
     ``push_body``: the body pushes act on), else the fast path's :class:`~lowdim.envs.BatchEnv`
-    (every registered task; pushes act on its torso, ``push_body`` must be that or None)."""
+    (every registered task; pushes act on its torso, ``push_body`` must be that or None) on
+    ``physics`` (``"mujoco"``, or ``"warp"`` on ``device``: :mod:`lowdim.envs.warp_physics`)."""
     if is_gym_name(name):
+        if physics != "mujoco":
+            raise ValueError(
+                f"{name} runs on Gymnasium's own MuJoCo; --physics {physics} is for lowdim's "
+                "tasks (HalfCheetah, Hopper, Walker2d, Swimmer)"
+            )
         return GymEnv(name, nsim, nthread, push_body=push_body)
     if push_body is not None:
         check_task_push_body(name, push_body)
     from lowdim.envs import BatchEnv  # the package's name, which tests replace to catch runs
 
-    return BatchEnv(name, nsim, nthread=nthread)
+    if physics == "mujoco" and device == "cpu":  # as before (test doubles take no physics)
+        return BatchEnv(name, nsim, nthread=nthread)
+    return BatchEnv(name, nsim, nthread=nthread, physics=physics, device=device)
 
 
 def check_task_push_body(name: str, body: str) -> None:
