@@ -109,9 +109,11 @@ class WarpBatch:
             "ctrl": np.zeros((nsim, model.nu)),
             "xfrc_applied": np.zeros((nsim, model.nbody, 6)),
         }
-        # float32 staging rows for the uploads; inactive rows hold the initial state
+        # float32 staging rows for the uploads; inactive rows hold the initial state, at rest
+        # and unforced (nothing there can blow up and crowd the worlds' shared contact arrays)
         self._stage = {name: np.zeros(a.shape, np.float32) for name, a in self._host.items()}
-        self._initial = {"qpos": model.qpos0.astype(np.float32), "qvel": 0.0}
+        self._initial = {"qpos": model.qpos0.astype(np.float32), "qvel": 0.0, "ctrl": 0.0}
+        self._initial["xfrc_applied"] = 0.0
         self.warning = np.zeros((nsim, int(mujoco.mjtWarning.mjNWARNING), 2), dtype=np.int32)
         self._bad_qpos = int(mujoco.mjtWarning.mjWARN_BADQPOS)
         self._bad_qvel = int(mujoco.mjtWarning.mjWARN_BADQVEL)
@@ -137,11 +139,15 @@ class WarpBatch:
         for name in ("qvel", "ctrl", "xfrc_applied"):
             self._host[name].fill(0.0)
         self.warning.fill(0)
+        self._stale = True  # the host state goes to the device with the next step
+        self._pushed = True
+        self._stepped: np.ndarray | None = None
 
     def round_state(self) -> None:
         """Round the host state to what the device holds (float32), after it was set."""
         for name in ("qpos", "qvel"):
             self._host[name][...] = self._host[name].astype(np.float32)
+        self._stale = True
 
     def forward(self) -> None:
         raise NotImplementedError("the warp back end does not compute MuJoCo's derived fields")
@@ -152,12 +158,7 @@ class WarpBatch:
         if ids is not None:
             active = np.zeros(self.nsim, dtype=bool)
             active[ids] = True
-        for name, rows in self._host.items():
-            staged = self._stage[name]
-            np.copyto(staged, rows, casting="same_kind")
-            if active is not None and name in self._initial:
-                staged[~active] = self._initial[name]
-            getattr(self._data, name).assign(staged)
+        self._upload(active)
         self._data.overflow.zero_()
         with self._wp.ScopedDevice(self.device):
             for _ in range(nstep):
@@ -169,12 +170,37 @@ class WarpBatch:
         bad |= self._count_bad(~(np.abs(qvel) <= _MAXVAL).all(axis=1), self._bad_qvel, active)
         if bad.any():  # as MuJoCo does: reset the world (mj_resetData's state) and carry on
             qpos[bad], qvel[bad] = self.model.qpos0, 0.0
+            self._stale = True
         if active is None:
             self._host["qpos"][...] = qpos
             self._host["qvel"][...] = qvel
         else:
             self._host["qpos"][active] = qpos[active]
             self._host["qvel"][active] = qvel[active]
+
+    def _upload(self, active: np.ndarray | None) -> None:
+        """The host rows the device does not hold yet, as float32: the controls always; the
+        state after it was set, a world reset, or the active set changed (inactive worlds get
+        the initial state, no control, no push); pushes while any is on. Between those the
+        device's state is exactly the host's (float32 values both): nothing else needs to go."""
+        same = (active is None) == (self._stepped is None) and (
+            active is None or np.array_equal(active, self._stepped)
+        )
+        self._stale |= not same
+        self._stepped = None if active is None else active.copy()
+        pushing = bool(self._host["xfrc_applied"].any())
+        names = ["ctrl"]
+        if self._stale:
+            names += ["qpos", "qvel"]
+        if pushing or self._pushed:  # a push on, or one to clear (inactive rows: never on)
+            names.append("xfrc_applied")
+        for name in names:
+            staged = self._stage[name]
+            np.copyto(staged, self._host[name], casting="same_kind")
+            if active is not None and name in self._initial:
+                staged[~active] = self._initial[name]
+            getattr(self._data, name).assign(staged)
+        self._stale, self._pushed = False, pushing
 
     def _count_bad(self, bad: np.ndarray, warning: int, active: np.ndarray | None) -> np.ndarray:
         """Raise ``warning``'s counter of each stepped world flagged ``bad`` (NaN compares
