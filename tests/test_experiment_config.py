@@ -53,9 +53,13 @@ def test_presets_parse_and_round_trip(name):
     raw = tomllib.loads(preset_text(name))
     full = config.to_dict()
     assert set(raw) == set(full)
+    # to_dict leaves out [train]'s lockstep and physics at their defaults (stores made before
+    # them keep their manifests), which a preset may still spell out
+    omitted = {"train": {"lockstep", "physics"}}
     for section in ("ars", "train", "evaluation", "robustness", "mesh_analysis"):
         if section in full:
-            assert set(raw[section]) == set(full[section]), section
+            assert set(full[section]) <= set(raw[section]), section
+            assert set(raw[section]) - set(full[section]) <= omitted.get(section, set()), section
 
 
 def test_paper_preset_is_the_papers_protocol():

@@ -62,6 +62,8 @@ def lower_mesh_dims(states: np.ndarray) -> np.ndarray:
 
 
 def closed_loop(env: BatchEnv, name: str, **options) -> object:
+    """Short rollouts from fixed starts: on a warp env without noise or pushes the device path
+    (:mod:`lowdim.envs.warp_rollout`, what training runs), else the host's task semantics."""
     qpos, qvel = start_states(name, env.nsim, 7)
     return rollout(
         env,
@@ -71,7 +73,6 @@ def closed_loop(env: BatchEnv, name: str, **options) -> object:
         record_states=True,
         init_qpos=qpos,
         init_qvel=qvel,
-        action_std=0.3,
         **options,
     )
 
@@ -121,6 +122,35 @@ def test_returns_and_mesh_dimensions_agree_as_statistics(name, warp_envs, monkey
     monkeypatch.setattr(warp, "spec", replace(spec, frame_skip=2 * spec.frame_skip))
     wrong = lower_mesh_dims(closed_loop(warp, name).states).mean()
     assert not dim_low <= wrong <= dim_high
+
+
+@pytest.mark.parametrize("name", list(TASKS))
+def test_the_device_path_computes_the_hosts_task(name, warp_envs):
+    """The device's observation, policy, reward terms, health and termination against the
+    host's on the same float32 physics: equal lengths and, over the first steps (before
+    float32 policy arithmetic and chaos part them), returns and states within 1e-4."""
+    from lowdim.envs.rollout import rollout_callable
+
+    env = warp_envs[name]
+    W, b, mean, std = policy(env, 3, 0.6)
+    qpos, qvel = start_states(name, env.nsim, 9)
+    qpos[:8, 2] = 0.15 if name == "Hopper" else qpos[:8, 2]  # some Hoppers tip over at once
+    qvel[:8, 2] = 10.0 if name == "Hopper" else qvel[:8, 2]
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        return np.clip(np.einsum("ao,po->pa", W, (obs - mean) / std) + b, -1.0, 1.0)
+
+    options = dict(steps=3, rng=np.random.default_rng(0), record_states=True,
+                   init_qpos=qpos, init_qvel=qvel)  # fmt: skip
+    device, host = rollout(env, W, b, mean, std, **options), rollout_callable(env, act, **options)
+    np.testing.assert_array_equal(device.lengths, host.lengths)
+    np.testing.assert_array_equal(device.terminated, host.terminated)
+    assert device.steps_taken == host.steps_taken
+    np.testing.assert_allclose(device.returns, host.returns, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(device.states, host.states, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(device.final_x, host.final_x, rtol=1e-5, atol=1e-5)
+    if name == "Hopper":
+        assert device.terminated[:8].all() and not device.terminated[8:].any()
 
 
 @pytest.mark.parametrize("name", list(TASKS))

@@ -14,7 +14,15 @@ from pathlib import Path
 import typer
 
 from lowdim._text import plain_text, terminal_safe
-from lowdim.commands._common import app, emit, exit_on_signals, fail, print_note, stderr
+from lowdim.commands._common import (
+    app,
+    check_backend,
+    emit,
+    exit_on_signals,
+    fail,
+    print_note,
+    stderr,
+)
 
 
 def _config(preset: str | None, config: Path | None, env: str | None = None):
@@ -90,6 +98,11 @@ def reproduce(
     threads: int | None = typer.Option(
         None, help="Simulation threads per training run [cores / jobs]."
     ),
+    device: str = typer.Option(
+        "cpu",
+        help='Where training simulates when [train] physics = "warp": cpu (Warp\'s CPU device) '
+        "or cuda (an NVIDIA GPU).",
+    ),
     progress: bool = typer.Option(True, help="Show the progress display on stderr."),
     report: bool = typer.Option(True, help="Write the report (lowdim report) at the end."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
@@ -117,6 +130,12 @@ def reproduce(
     for name, value in (("--jobs", jobs), ("--threads", threads), ("--cpus-per-run", cpus_per_run)):
         if value is not None and value < 1:
             fail(f"{name} must be >= 1, got {value}")
+    if experiment.train.physics == "warp":
+        check_backend("warp", device)
+    elif device != "cpu":
+        fail(f'--device {device} needs physics = "warp" in the config\'s [train] section')
+    if backend == "ray" and device != "cpu":
+        fail("--device is a --backend local option")
     if backend == "local" and (address is not None or cpus_per_run is not None):
         fail("--address and --cpus-per-run are --backend ray options")
     if backend == "ray":
@@ -148,7 +167,13 @@ def reproduce(
                 )
             else:
                 summary = run_local(
-                    experiment, out, jobs=jobs, threads=threads, progress=progress, console=stderr
+                    experiment,
+                    out,
+                    jobs=jobs,
+                    threads=threads,
+                    progress=progress,
+                    console=stderr,
+                    device=device,
                 )
     except StageFailed as exc:
         fail(f"{exc}; what finished is kept in {out}", code=1)

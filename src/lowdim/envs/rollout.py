@@ -120,6 +120,22 @@ def rollout(
     std = _policy_part(std, (P, n_obs), "std")
     if not (std > 0).all():
         raise ValueError("std must be > 0 everywhere (it divides the observation)")
+    if getattr(env, "physics", "mujoco") == "warp":  # training's rollouts: on the device
+        from lowdim.envs.warp_rollout import device_rollout, device_rollout_supported
+
+        options = dict(action_std=action_std, obs_std=obs_std, push=push, steps=steps,
+                       continue_after_termination=continue_after_termination,
+                       return_steps=return_steps)  # fmt: skip
+        if device_rollout_supported(env, **options):
+            if (init_qpos is None) != (init_qvel is None):
+                raise ValueError(
+                    "give both init_qpos and init_qvel, or neither (then: reset noise)"
+                )
+            return device_rollout(
+                env, W, b, mean, std, steps=_positive_int(steps, "steps"), rng=_generator(rng),
+                record_states=record_states, init_qpos=init_qpos, init_qvel=init_qvel,
+                clip_actions=clip_actions,
+            )  # fmt: skip
     z = np.zeros((P, n_obs))
 
     def linear(observed: np.ndarray, actions: np.ndarray) -> None:  # W z + b into actions

@@ -39,6 +39,11 @@ here and the paper preset (``presets/paper.toml``) are tested against the datacl
                                    # madogram) use the package's shipped policy
                                    # data/<env>-<post>-seed<k>.npz where one exists
     checkpoint_every = 10
+    lockstep = false               # true: the runs of an env that are ready train together,
+                                   # one batched rollout per epoch (lowdim.lockstep; each run's
+                                   # result is the one it has alone); lowdim's tasks only
+    physics = "mujoco"             # the runs' back end (TrainConfig.physics): "mujoco", or
+                                   # "warp" (float32 MuJoCo Warp: other runs; its tasks only)
 
     [evaluation]                   # every trained policy, undisturbed
     episodes = 5                   # rollouts per policy, simulated as one batch
@@ -82,7 +87,16 @@ here and the paper preset (``presets/paper.toml``) are tested against the datacl
 
 The mesh-analysis stage is off unless ``mesh_analysis.enabled``; a config that does not name the
 table has the same :meth:`ExperimentConfig.to_dict` (and so the same store marker) as before
-the table existed.
+the table existed. Likewise ``train.lockstep`` and ``train.physics`` are in
+:meth:`ExperimentConfig.to_dict` only when not their defaults.
+
+``train.lockstep`` (issue 22 item 2) changes how the runs are scheduled, never what they
+produce: the local back end trains every run of an env whose deps are done in one child
+process, with :func:`lowdim.lockstep.train_lockstep` (one rollout of all their perturbed
+policies per epoch, so a GPU back end sees thousands of worlds), and each run's policy and
+metrics are bit for bit those of training it alone. ``train.physics = "warp"`` trains on MuJoCo
+Warp (float32: other policies than ``"mujoco"``'s, and another run ``config.json``); shipped
+runs stay the mujoco runs that made them, and evaluations and robustness simulate on MuJoCo.
 
 An env may be ``gym:<id>`` (issue 21 item 3: any Gymnasium environment with 1-D Box spaces, on
 the general path, :mod:`lowdim.envs.gym_env`). Its baseline post is ``identity``, no policy
@@ -119,6 +133,7 @@ from lowdim.disturbance import PAPER_DISTURBANCES
 from lowdim.envs.disturbances import PUSH_MAGNITUDE, PUSH_RATE
 from lowdim.envs.specs import ENV_NAMES
 from lowdim.envs.tasks import task_names, v4_task_names
+from lowdim.envs.warp_physics import PHYSICS as PHYSICS_BACKENDS
 from lowdim.evaluate import EPISODES, RETURN_STEPS, STEPS, TRANSIENT
 from lowdim.limits import CHECKPOINT_EVERY, EPOCHS, MAX_CONFIG_KEY_PARTS, SEED
 from lowdim.params import ParamError, Rule, check_field, ruled
@@ -157,6 +172,17 @@ TABLE2 = Rule("table2", bool, meaning="also evaluate under the paper's Table 2 n
 PAPER_LEVELS = Rule("paper_levels", bool, meaning="also measure at the paper's Table 4 levels")
 ENABLED = Rule("enabled", bool, meaning="run the mesh-analysis stage (beyond the paper)")
 MONTE_CARLO = Rule("monte_carlo", bool, meaning="also the Monte Carlo MFPT of each policy")
+LOCKSTEP = Rule(
+    "lockstep",
+    bool,
+    meaning="train the ready runs of each env together, one batched rollout per epoch",
+)
+PHYSICS = Rule(
+    "physics",
+    str,
+    choices=PHYSICS_BACKENDS,
+    meaning="the training runs' physics back end: mujoco, or warp (float32 MuJoCo Warp)",
+)
 _METASTABILITY = "lowdim.analysis.metastability"  # imports scipy: its rules are read on use
 _MESH = "lowdim.analysis.mesh"
 
@@ -193,6 +219,17 @@ class TrainSettings:
     mesh_epochs: int = setting(250, EPOCHS)
     shipped_identity: bool = setting(False, SHIPPED_IDENTITY)
     checkpoint_every: int = setting(10, CHECKPOINT_EVERY)
+    lockstep: bool = setting(False, LOCKSTEP)
+    physics: str = setting("mujoco", PHYSICS)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data; ``lockstep`` and ``physics`` are left out at their defaults (so stores
+        made before they existed still match)."""
+        out = asdict(self)
+        for key, default in (("lockstep", False), ("physics", "mujoco")):
+            if out[key] == default:
+                del out[key]
+        return out
 
 
 @dataclass(frozen=True)
@@ -284,15 +321,15 @@ class ExperimentConfig:
     def to_dict(self) -> dict[str, Any]:
         """Plain data (lists, not tuples) that :meth:`from_dict` turns back into this config;
         the profile and ARS tables list every switch and hyper-parameter. ``mesh_analysis``
-        and ``env_posts`` are there only when not the default (so older stores' markers still
-        match)."""
+        and ``env_posts`` are there only when not the default, nor ``train.lockstep`` and
+        ``train.physics`` (so older stores' markers still match)."""
         out = {
             "envs": list(self.envs),
             "posts": list(self.posts),
             "seeds": list(self.seeds),
             "profile": self.profile.to_dict(),
             "ars": self.ars.to_dict(),
-            "train": asdict(self.train),
+            "train": self.train.to_dict(),
             "evaluation": asdict(self.evaluation),
             "robustness": {
                 **asdict(self.robustness),
@@ -527,6 +564,7 @@ def validate(config: ExperimentConfig) -> ExperimentConfig:
             "rollouts; use a smaller transient or table2 = false"
         )
     _check_gym_envs(config)
+    _check_training_backend(config)
     rb = config.robustness
     if rb.disturbances:
         from lowdim.robustness import can_fail
@@ -603,6 +641,35 @@ def _check_gym_envs(config: ExperimentConfig) -> None:
                     "final x and the failure rule 'final-x' (the config's default) can never "
                     'fail it; set profile.failure = "termination" or robustness.disturbances '
                     "= []"
+                )
+
+
+def _check_training_backend(config: ExperimentConfig) -> None:
+    """``train.physics`` can simulate every env, and ``train.lockstep`` runs only on lowdim's
+    tasks (a Gymnasium environment cannot start at given states with its reset noise)."""
+    from lowdim.envs.gym_env import is_gym_name
+
+    physics = config.train.physics
+    if physics != "mujoco":
+        from lowdim.envs.specs import env_spec
+        from lowdim.run import check_physics_task
+
+        for env in config.envs:
+            try:
+                check_physics_task(config.profile.env_id(env), physics)
+            except ValueError:
+                able = [n for n in task_names() if not env_spec(n).needs_derived]
+                raise ConfigError(
+                    f"train.physics = {physics!r} simulates {', '.join(able)} (lowdim's tasks "
+                    f'that read only the state), not {env}; set train.physics = "mujoco"'
+                ) from None
+    if config.train.lockstep:
+        for env in config.envs:
+            if is_gym_name(env):
+                raise ConfigError(
+                    f"train.lockstep: lockstep training runs lowdim's own batched tasks, not "
+                    f"{env} (a Gymnasium environment cannot start at given states with its "
+                    "reset noise); set train.lockstep = false"
                 )
 
 

@@ -9,10 +9,19 @@ grid from the store's own marker, so parent and child cannot disagree on it).
 simulations, and Hopper's and Walker2d's rollouts end early and leave it half empty. So training
 runs that do not depend on each other run at once, ``jobs`` of them with ``threads`` simulation
 threads each (default: as many runs as the widest stage has, up to the cores, and the cores
-shared between them); a run's result does not depend on how many ran at once. Evaluations,
-robustness and mesh-analysis tasks are small simulations whose per-step work holds Python's
-GIL: up to one child per core, each taking every k-th pending task of the stage; a stage with
-one child runs its tasks in this process.
+shared between them); a run's result does not depend on how many ran at once.
+
+**Lockstep** (``train.lockstep``, issue 22 item 2). Instead of one child per run, one child per
+env trains every run of that env whose deps are done (a *group*: at first the runs from scratch,
+then, once they finished, the runs that continue them), ``jobs`` groups at once with ``threads``
+threads each (default: one group per env, the cores shared between them). The child rolls out
+all of the group's perturbed policies as one batch each epoch
+(:func:`lowdim.experiment.tasks.train_group`), on ``device`` for the warp back end, and each
+run's folder is bit for bit the one it trains alone.
+
+Evaluations, robustness and mesh-analysis tasks are small simulations whose per-step work holds
+Python's GIL: up to one child per core, each taking every k-th pending task of the stage; a
+stage with one child runs its tasks in this process.
 
 **Stopping.** Each child is asked by the kernel to stop (SIGTERM) if reproduce dies, and a
 training run checkpoints on SIGTERM; it holds its run's lock while it trains
@@ -38,7 +47,7 @@ from lowdim.experiment.config import ExperimentConfig
 from lowdim.experiment.grid import Grid, build_grid
 from lowdim.experiment.scheduler import TASK_STAGES, Pass, StageFailed, Summary, run_grid
 from lowdim.experiment.store import Store
-from lowdim.experiment.tasks import Task, run_name
+from lowdim.experiment.tasks import Task, TrainTask, run_name, train_group
 from lowdim.plugins import child_environment, import_inherited
 
 POLL_S = 0.2
@@ -50,14 +59,21 @@ def available_cores() -> int:
     return cores()
 
 
-def parallelism(grid: Grid, jobs: int | None, threads: int | None) -> tuple[int, int]:
-    """``(jobs, threads)``: training runs at once and simulation threads per run.
+def parallelism(
+    grid: Grid, jobs: int | None, threads: int | None, lockstep: bool = False
+) -> tuple[int, int]:
+    """``(jobs, threads)``: training runs at once and simulation threads per run (with
+    ``lockstep``: lockstep groups at once and threads per group).
 
     Given neither: as many runs as the widest training stage holds (runs from scratch, or the
-    mesh runs that continue them), at most one per core, and the cores split between them."""
+    mesh runs that continue them; lockstep: one group per env that trains), at most one per
+    core, and the cores split between them."""
     cores = available_cores()
     if jobs is None and threads is None:
-        jobs = min(cores, grid.width())
+        width = grid.width()
+        if lockstep:
+            width = max(1, len({t.env for t in grid.train if t.shipped is None}))
+        jobs = min(cores, width)
     if jobs is None:
         jobs = max(1, cores // threads)
     if threads is None:
@@ -76,13 +92,19 @@ class _Child:
         indices: list[int],
         threads: int,
         log: str,
+        device: str = "cpu",
     ) -> None:
         from lowdim._io import open_regular, safe_dir
 
         self.tasks = tasks
         self.log_path = store.root / layout.LOGS_DIR / f"{log}.log"
         self.label = tasks[0].label if stage == "train" else f"{stage} worker {log}"
+        if stage == "train" and len(tasks) > 1:
+            runs = ", ".join(f"{t.post} seed {t.seed}" for t in tasks[:3])
+            more = ", ..." if len(tasks) > 3 else ""
+            self.label = f"{tasks[0].env} {runs}{more} ({len(tasks)} in lockstep)"
         args = [str(os.getpid()), str(store.root), stage, ",".join(map(str, indices)), str(threads)]
+        args += [device] if device != "cpu" else []
         safe_dir(store.root, self.log_path.parent)  # the store's own log, never a link's target
         flags = os.O_WRONLY | os.O_CREAT | os.O_APPEND
         with os.fdopen(open_regular(self.log_path, flags, root=store.root), "ab") as log_file:
@@ -119,15 +141,17 @@ class _Child:
         except OSError:
             lines = []
         last = lines[-1] if lines else "(no output)"
-        what = f"training run {self.label}" if self.tasks[0].stage == "train" else self.label
+        what = self.label
+        if self.tasks[0].stage == "train":
+            what = f"training {'runs' if len(self.tasks) > 1 else 'run'} {self.label}"
         return f"{what} failed (exit {self.process.returncode}): {last} (log: {self.log_path})"
 
 
 class LocalExecutor:
     """Runs tasks in child processes of this machine (module docstring)."""
 
-    def __init__(self, jobs: int, threads: int) -> None:
-        self.jobs, self.threads = jobs, threads
+    def __init__(self, jobs: int, threads: int, device: str = "cpu") -> None:
+        self.jobs, self.threads, self.device = jobs, threads, device
 
     def manifest(self, this: Pass) -> None:
         return None
@@ -143,7 +167,8 @@ class LocalExecutor:
             this.end(stage)
 
     def _train(self, store: Store, grid: Grid, pending: list[Task], this: Pass) -> None:
-        """Every pending run, ``jobs`` at once, each once the run it continues has finished."""
+        """Every pending run, ``jobs`` children at once, each run once the run it continues has
+        finished: a child per run, or with ``train.lockstep`` per group (module docstring)."""
         pending = list(pending)
         running: dict[Any, _Child] = {}
         try:
@@ -153,18 +178,27 @@ class LocalExecutor:
                         continue
                     del running[key]
                     if child.process.returncode != 0:
-                        this.stopped(child.tasks[0])
+                        for task in child.tasks:  # a lockstep group's other runs may be done
+                            if task.done(store):
+                                this.finished(task)
+                            else:
+                                this.stopped(task)
                         raise StageFailed(child.failure())
-                    this.finished(child.tasks[0])
-                for task in [t for t in pending if all(d in this.done for d in t.deps)]:
+                    for task in child.tasks:
+                        this.finished(task)
+                ready = [t for t in pending if all(d in this.done for d in t.deps)]
+                for group in _groups(ready, store.config.train.lockstep):
                     if len(running) >= self.jobs:
                         break
-                    pending.remove(task)
-                    index = grid.train.index(task)
-                    running[task.key] = _Child(
-                        store, "train", [task], [index], self.threads, run_name(task)
+                    for task in group:
+                        pending.remove(task)
+                    indices = [grid.train.index(task) for task in group]
+                    log = run_name(group[0]) + ("-lockstep" if len(group) > 1 else "")
+                    running[group[0].key] = _Child(
+                        store, "train", group, indices, self.threads, log, self.device
                     )
-                    this.running_run(task)
+                    for task in group:
+                        this.running_run(task)
                 if pending and not running:
                     raise StageFailed(
                         f"{pending[0].label} depends on a run that is not in the grid"
@@ -221,6 +255,17 @@ class LocalExecutor:
             raise StageFailed(f"{stage} of {left[0].label} did not finish")
 
 
+def _groups(ready: list[Any], lockstep: bool) -> list[list[TrainTask]]:
+    """The children to start for the ``ready`` runs: one run each, or with ``lockstep`` every
+    ready run of an env together (envs in the grid's order)."""
+    if not lockstep:
+        return [[task] for task in ready]
+    by_env: dict[str, list[TrainTask]] = {}
+    for task in ready:
+        by_env.setdefault(task.env, []).append(task)
+    return list(by_env.values())
+
+
 def _stop(children: Any) -> None:
     """Ask every child to stop (a training run checkpoints first) and wait for it."""
     children = list(children)
@@ -238,13 +283,25 @@ def run_local(
     threads: int | None = None,
     progress: bool = True,
     console: Any = None,
+    device: str = "cpu",
 ) -> Summary:
     """Run the grid of ``config`` into the store ``out`` on this machine
-    (:func:`lowdim.experiment.scheduler.run_grid` with a :class:`LocalExecutor`)."""
+    (:func:`lowdim.experiment.scheduler.run_grid` with a :class:`LocalExecutor`). ``device``:
+    where the training runs of ``train.physics = "warp"`` simulate (``"cuda"``: the GPU)."""
+    from lowdim.envs.warp_physics import DEVICES
+
+    if device not in DEVICES:
+        raise ValueError(f"device must be one of {', '.join(DEVICES)}, got {device!r}")
+    if device != "cpu" and config.train.physics != "warp":
+        raise ValueError(
+            f'device {device!r} needs train.physics = "warp" (the mujoco back end runs on '
+            "CPU threads)"
+        )
+    lockstep = config.train.lockstep
     return run_grid(
         config,
         out,
-        lambda grid: LocalExecutor(*parallelism(grid, jobs, threads)),
+        lambda grid: LocalExecutor(*parallelism(grid, jobs, threads, lockstep), device=device),
         progress=progress,
         console=console,
     )
@@ -254,10 +311,12 @@ def run_local(
 
 
 def _child_main(argv: list[str]) -> None:
-    """``python -m lowdim.experiment.local PARENT STORE STAGE INDICES THREADS``: die with the
-    parent (Linux: SIGTERM when it exits, so an orphan checkpoints and stops), then run the
-    tasks of the store's own grid."""
-    parent, root, stage, indices, threads = argv
+    """``python -m lowdim.experiment.local PARENT STORE STAGE INDICES THREADS [DEVICE]``: die
+    with the parent (Linux: SIGTERM when it exits, so an orphan checkpoints and stops), then run
+    the tasks of the store's own grid (training with ``train.lockstep``: all of them as one
+    lockstep group, :func:`~lowdim.experiment.tasks.train_group`)."""
+    parent, root, stage, indices, threads, *rest = argv
+    device = rest[0] if rest else "cpu"
     if sys.platform.startswith("linux"):
         import ctypes
 
@@ -278,17 +337,22 @@ def _child_main(argv: list[str]) -> None:
     config = ExperimentConfig.from_dict(marker["config"])
     store = Store(Path(root), config)
     tasks = build_grid(config).stage(stage)
-    for i in (int(i) for i in indices.split(",") if i):
-        if stage != "train" and tasks[i].done(store):
-            continue
-        try:
-            tasks[i].run(store, int(threads))
-        except TrainingInterrupted as exc:
-            print(f"lowdim: {exc}", file=sys.stderr)
-            sys.exit(128 + exc.signum)
-        except (ValueError, OSError, TrainingDiverged) as exc:
-            print(f"lowdim: error: {' '.join(str(exc).split())}", file=sys.stderr)
-            sys.exit(1)
+    chosen = [tasks[int(i)] for i in indices.split(",") if i]
+    try:
+        if stage == "train" and config.train.lockstep:
+            train_group(store, chosen, int(threads), device)
+        else:
+            for task in chosen:
+                if stage == "train":
+                    task.run(store, int(threads), device=device)
+                elif not task.done(store):
+                    task.run(store, int(threads))
+    except TrainingInterrupted as exc:
+        print(f"lowdim: {exc}", file=sys.stderr)
+        sys.exit(128 + exc.signum)
+    except (ValueError, OSError, TrainingDiverged) as exc:
+        print(f"lowdim: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        sys.exit(1)
 
 
 if __name__ == "__main__":

@@ -213,7 +213,13 @@ def run_ray(
     ``env_vars`` merged with the CPU pinning). Interrupted (``KeyboardInterrupt``, or whatever
     the caller's signal handler raises), it cancels the running tasks, whose training runs
     checkpoint, writes the manifest (``complete`` false) and propagates; a failed task raises
-    :class:`StageFailed` naming it."""
+    :class:`StageFailed` naming it. ``train.lockstep`` is refused (``ValueError``) before
+    anything runs: Ray trains each run as a task of its own."""
+    if config.train.lockstep:
+        raise ValueError(
+            "train.lockstep: the Ray back end trains each run as a Ray task of its own; "
+            "run lockstep groups with --backend local, or set train.lockstep = false"
+        )
     ray = require_ray()
     # Workers on other nodes open the same paths: the store must be named absolutely.
     out = Path(out).resolve()

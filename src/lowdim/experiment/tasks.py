@@ -12,9 +12,11 @@ Every task is a small frozen dataclass (so any process, or a Ray worker, can be 
 
 A :class:`TrainTask` runs :func:`lowdim.run.train` on its run folder (``resume=True``: exactly
 where a killed run stopped) while it holds the run's lock, whoever calls it: the local back end's
-child processes and Ray's workers call the same ``run``. The measuring tasks compute their numbers
-with the library (:func:`lowdim.evaluate.evaluate_policy`, :mod:`lowdim.robustness`,
-:mod:`lowdim.analysis`) and hand them to the store layer, which owns the files and the row format.
+child processes and Ray's workers call the same ``run``. With ``train.lockstep`` the local back
+end trains an env's ready runs together instead (:func:`train_group`), with the same result.
+The measuring tasks compute their numbers with the library
+(:func:`lowdim.evaluate.evaluate_policy`, :mod:`lowdim.robustness`, :mod:`lowdim.analysis`) and
+hand them to the store layer, which owns the files and the row format.
 Which tasks exist and what they depend on is :func:`lowdim.experiment.grid.build_grid`'s business;
 when and where they run is :mod:`lowdim.experiment.scheduler`'s.
 """
@@ -24,6 +26,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from importlib.resources import files
 from pathlib import Path
@@ -157,6 +160,7 @@ class TrainTask:
             ars=config.ars,
             checkpoint_every=config.train.checkpoint_every,
             profile=config.profile,
+            physics=config.train.physics,
         )
 
     def done(self, store: Store) -> bool:
@@ -185,9 +189,10 @@ class TrainTask:
         if not run.exists():
             run.write_config(wanted)
 
-    def run(self, store: Store, threads: int | None = None) -> dict[str, Any]:
+    def run(self, store: Store, threads: int | None = None, device: str = "cpu") -> dict[str, Any]:
         """Train (or resume) the run to its epochs while holding its lock, which waits for any
-        other process still training the folder (an orphan of a killed reproduce)."""
+        other process still training the folder (an orphan of a killed reproduce); ``device``:
+        where the warp back end simulates (``train.physics``)."""
         from lowdim import run as training
 
         folder = self.folder(store)
@@ -197,7 +202,7 @@ class TrainTask:
             run = training.RunFolder(folder)
             if run.checkpoint_path.is_file():
                 resumed_from = run.load_checkpoint(env=config.env).epoch
-            state = training.train(config, folder, resume=True, threads=threads)
+            state = training.train(config, folder, resume=True, threads=threads, device=device)
         return {"resumed_from": resumed_from, "epochs": state.epoch}
 
     def env_steps(self, store: Store) -> int:
@@ -216,6 +221,36 @@ class TrainTask:
                 return min(self.epochs, max(0, sum(1 for _ in f) - 1))
         except OSError:
             return 0
+
+
+def train_group(
+    store: Store, tasks: Sequence[TrainTask], threads: int | None = None, device: str = "cpu"
+) -> list[Any]:
+    """Train (or resume) the runs ``tasks`` of one env in lockstep
+    (:func:`lowdim.lockstep.train_lockstep`: one batched rollout per epoch, each run's folder
+    bit for bit what :meth:`TrainTask.run` makes alone) while holding every run's lock, taken
+    in name order. Diverged runs are named by their labels in the
+    :class:`~lowdim.lockstep.LockstepDiverged` raised once the others finished."""
+    from contextlib import ExitStack
+
+    from lowdim.lockstep import LockstepDiverged, train_lockstep
+
+    tasks = list(tasks)
+    with ExitStack() as locks:
+        for name in sorted(run_name(t) for t in tasks):
+            locks.enter_context(layout.run_lock(store.root, name))
+        configs = [t.train_config(store) for t in tasks]
+        folders = [t.folder(store) for t in tasks]
+        try:
+            return train_lockstep(configs, folders, resume=True, threads=threads, device=device)
+        except LockstepDiverged as exc:
+            named = "; ".join(f"{tasks[i].label}: {why}" for i, why in exc.diverged.items())
+            raise LockstepDiverged(
+                f"{len(exc.diverged)} of {len(tasks)} lockstep runs diverged (the others "
+                f"trained to the end): {named}",
+                exc.states,
+                exc.diverged,
+            ) from None
 
 
 def _load_policy(store: Store, env: str, post: str, seed: int) -> Any:
