@@ -77,15 +77,16 @@ def alone(tmp_path_factory):
     return folders, states
 
 
-@pytest.mark.fp_exact  # reset() starts the simulator; reset_states only draws
 def test_reset_states_draws_what_reset_draws():
+    # to 1e-9: reset() starts the simulator, which --fp-jitter perturbs by ~1e-12 (in every
+    # xdist worker); a draw out of order or of another law would be off by ~0.1
     for name in ("Hopper", "HalfCheetah"):  # uniform and normal qvel noise
         env = BatchEnv(name, 3, 1)
         rng, again = np.random.default_rng(5), np.random.default_rng(5)
         env.reset(rng)
         qpos, qvel = reset_states(env.spec, env._init_qpos, env._init_qvel, 3, again)
-        np.testing.assert_array_equal(env.qpos, qpos)
-        np.testing.assert_array_equal(env.qvel, qvel)
+        np.testing.assert_allclose(env.qpos, qpos, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(env.qvel, qvel, rtol=1e-9, atol=1e-9)
         assert rng.random() == again.random()  # the same number of draws
 
 
