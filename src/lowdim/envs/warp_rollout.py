@@ -30,14 +30,13 @@ def device_rollout_supported(env: Any, **options: Any) -> bool:
     pushes, stopping at termination, returns over all steps (what ARS training asks)."""
     if getattr(env, "physics", "mujoco") != "warp":
         return False
-    plain = (
+    return (
         not options.get("action_std")
         and not options.get("obs_std")
         and options.get("push") is None
         and not options.get("continue_after_termination")
         and options.get("return_steps") in (None, options.get("steps", 1000))
     )
-    return plain
 
 
 @cache
