@@ -93,9 +93,11 @@ def rollout(
     ``W`` ``(P, act, obs)``, ``b`` ``(P, act)``, ``mean``/``std`` ``(P, obs)`` with ``P ==
     env.nsim``, or one unbatched policy for all. The env is reset with Gymnasium's reset noise
     from ``rng`` (or started at ``init_qpos``/``init_qvel``); the same ``rng`` then draws the
-    disturbances in the order documented in :mod:`lowdim.envs.disturbances`. A return is
-    Gymnasium's episode return: rewards up to the first termination (its step included) within
-    the first ``return_steps`` (default ``steps``) steps. ``states[:, t]`` is the noise-free
+    disturbances in the order documented in :mod:`lowdim.envs.disturbances` (on a warp env
+    the whole rollout runs on the device, which draws them from one seed that ``rng`` gives:
+    :mod:`lowdim.envs.warp_rollout`). A return is Gymnasium's episode return: rewards up to the
+    first termination (its step included) within the first ``return_steps`` (default
+    ``steps``) steps. ``states[:, t]`` is the noise-free
     observation the policy acted on at step ``t`` (with ``record_noisy_obs``: that observation
     plus its noise, as the policy saw it; the authors' code, issue 8 item 5); rows after
     termination are NaN unless ``continue_after_termination``, with which terminated
@@ -120,22 +122,17 @@ def rollout(
     std = _policy_part(std, (P, n_obs), "std")
     if not (std > 0).all():
         raise ValueError("std must be > 0 everywhere (it divides the observation)")
-    if getattr(env, "physics", "mujoco") == "warp":  # training's rollouts: on the device
-        from lowdim.envs.warp_rollout import device_rollout, device_rollout_supported
+    if getattr(env, "physics", "mujoco") == "warp":  # wholly on the device, every option
+        from lowdim.envs.warp_rollout import device_rollout
 
-        options = dict(action_std=action_std, obs_std=obs_std, push=push, steps=steps,
-                       continue_after_termination=continue_after_termination,
-                       return_steps=return_steps)  # fmt: skip
-        if device_rollout_supported(env, **options):
-            if (init_qpos is None) != (init_qvel is None):
-                raise ValueError(
-                    "give both init_qpos and init_qvel, or neither (then: reset noise)"
-                )
-            return device_rollout(
-                env, W, b, mean, std, steps=_positive_int(steps, "steps"), rng=_generator(rng),
-                record_states=record_states, init_qpos=init_qpos, init_qvel=init_qvel,
-                clip_actions=clip_actions,
-            )  # fmt: skip
+        return device_rollout(
+            env, W, b, mean, std, steps=steps, rng=rng, record_states=record_states,
+            action_std=action_std, obs_std=obs_std, push=push,
+            continue_after_termination=continue_after_termination, return_steps=return_steps,
+            init_qpos=init_qpos, init_qvel=init_qvel, clip_actions=clip_actions,
+            action_noise_before_clip=action_noise_before_clip,
+            record_noisy_obs=record_noisy_obs, returns_past_termination=returns_past_termination,
+        )  # fmt: skip
     z = np.zeros((P, n_obs))
 
     def linear(observed: np.ndarray, actions: np.ndarray) -> None:  # W z + b into actions
