@@ -89,6 +89,7 @@ import scipy.sparse as sp
 from lowdim.analysis.markov import (
     FAIL,
     ChainSummary,
+    absorption_times,
     occupation_measure,
     summarize_chain,
     transient_block,
@@ -557,9 +558,11 @@ def _occupation_draw(
     seed_cells: np.ndarray,
     rng: np.random.Generator,
 ) -> np.ndarray:
-    """``m`` samples a cell, drawn (systematic resampling) from its arrivals with weights of
-    the chain's occupation measure: a seed ``1/n_seeds``, an outcome of sample ``s`` in cell
-    ``c`` ``G_c w_s / (W_c K)``. Arrivals not yet expanded are expanded; returns sample ids."""
+    """``m`` samples a cell on average, drawn (systematic resampling) from its arrivals with
+    weights of the chain's occupation measure: a seed ``1/n_seeds``, an outcome of sample ``s``
+    in cell ``c`` ``G_c w_s / (W_c K)``. The ``m`` x cells draws are shared among the cells in
+    proportion to their arrivals' weight, at least :func:`_fewest_draws` each (module
+    docstring). Arrivals not yet expanded are expanded; returns sample ids."""
     cells, k = len(g.keys), g.k
     occupation = _occupation(g, weights, seed_cells)
     cell_of_sample = np.asarray(g.s_cell, dtype=np.int64)
@@ -580,15 +583,60 @@ def _occupation_draw(
     cum = np.cumsum(w[order])
     start = np.concatenate([[0.0], np.cumsum(wc)[:-1]])
     drawn = np.flatnonzero(wc > 0)
-    u = rng.random(len(drawn))
-    targets = start[drawn, None] + wc[drawn, None] * (u[:, None] + np.arange(g.m)) / g.m
-    at = np.searchsorted(cum, targets.ravel(), side="right").clip(0, len(order) - 1)
+    spread = _outcome_spread(g, weights)
+    n = _draws_per_cell(wc[drawn], spread[drawn], g.m)
+    u = np.repeat(rng.random(len(drawn)), n)
+    cell = np.repeat(drawn, n)
+    rank = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)  # 0 .. n_c - 1 in each cell
+    targets = start[cell] + wc[cell] * (u + rank) / np.repeat(n, n)
+    at = np.searchsorted(cum, targets, side="right").clip(0, len(order) - 1)
     picked = order[at]
     # rounding may land a target on a neighbouring cell's first arrival: keep each in its cell
-    picked = picked[a_cell[picked] == np.repeat(drawn, g.m)]
+    picked = picked[a_cell[picked] == cell]
     new = np.unique(picked[[int(a) not in g.a_sample for a in picked]])
     g.expand(new, None)
     return np.asarray([g.a_sample[int(a)] for a in picked], dtype=np.int64)
+
+
+def _fewest_draws(m: int) -> int:
+    """The draws every reachable cell gets, however rarely visited: a sixteenth of the mean."""
+    return max(1, m // 16)
+
+
+def _draws_per_cell(visits: np.ndarray, spread: np.ndarray, m: int) -> np.ndarray:
+    """``m`` x cells draws shared in proportion to ``visits x spread`` (rounded, at least
+    :func:`_fewest_draws` each): Neyman's allocation, the one that makes the MFPT's sampling
+    error smallest, as a cell's row errs by its outcomes' spread over the draws and weighs in
+    the MFPT by its visits (module docstring). No spread anywhere: by visits alone."""
+    need = visits * spread
+    if not need.sum() > 0:
+        need = visits
+    share = need / need.sum()
+    return np.maximum(_fewest_draws(m), np.rint(m * len(visits) * share)).astype(np.int64)
+
+
+def _outcome_spread(g: _Grower, weights: np.ndarray) -> np.ndarray:
+    """Per cell, the standard deviation over its counted samples' outcomes (weighted as its
+    row) of the steps to failure the current chain gives their destinations (0 for failure):
+    how much one more draw tells about the MFPT. A cell without counted samples gets the
+    largest spread (nothing is known of it); a chain with a closed set that never fails
+    (infinite times) gets 1 everywhere."""
+    cells = len(g.keys)
+    cell_of = np.asarray(g.s_cell, dtype=np.int64)
+    dst = _dst(g)
+    w = np.concatenate([weights, np.zeros(len(cell_of) - len(weights))])
+    t = absorption_times(_transition_block(cells, cell_of, dst, w))
+    if not np.isfinite(t).all():
+        return np.ones(cells)
+    value = np.where(dst >= 0, t[np.maximum(dst, 0)], 0.0)  # FAIL and OUTSIDE: 0 steps left
+    total = np.bincount(cell_of, weights=w, minlength=cells)
+    share = np.where(w > 0, w / np.maximum(total[cell_of], 1e-300), 0.0)
+    mean = np.bincount(cell_of, weights=share * value.mean(axis=1), minlength=cells)
+    square = np.bincount(cell_of, weights=share * (value**2).mean(axis=1), minlength=cells)
+    spread = np.sqrt(np.maximum(square - mean**2, 0.0))
+    known = total > 0
+    spread[~known] = spread[known].max() if known.any() else 1.0
+    return spread
 
 
 def _close(g: _Grower, weights: np.ndarray, on_sweep: Callable | None) -> np.ndarray:
