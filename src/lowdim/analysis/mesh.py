@@ -31,13 +31,24 @@ the mesh overestimates the MFPT (the shipped Walker2d at d = 4: 451 steps with 8
 arrivals a cell, 170 with 32, against Monte Carlo's 52). ``refine_rounds`` > 0 then redraws the
 samples from that measure: each round solves the current chain for ``G``, weighs every recorded
 arrival of a cell (a seed: ``1 / n_seeds``; an outcome of sample ``s`` of cell ``c``: ``G_c w_s
-/ (W_c K)``), draws ``m`` of them per cell by systematic resampling, expands those not yet
-expanded, and gives every cell newly reachable samples of its own (its first ``m`` arrivals,
-as in growth). The fixed point of the rounds is the exact weighting, and the rows of the rounds
-after a burn-in are pooled (a sample drawn twice counts twice; a first arrival no longer drawn
-counts 0). What remains is sampling error, which shrinks with the samples per cell and rounds;
-the box size only trades cells against samples per cell. The same draws are seeded (``seed``),
-so a mesh is repeatable.
+/ (W_c K)``), draws from them by systematic resampling, expands those not yet expanded, and
+gives every cell newly reachable samples of its own (its first ``m`` arrivals, as in growth).
+The fixed point of the rounds is the exact weighting, and the rows of the rounds after a
+burn-in are pooled (a sample drawn twice counts twice; a first arrival no longer drawn counts
+0). What remains is sampling error, which shrinks with the samples and rounds; the box size
+only trades cells against samples per cell. The same draws are seeded (``seed``), so a mesh
+is repeatable.
+
+Where the draws go. A round draws ``m`` x cells states, shared among the cells by Neyman's
+allocation: in proportion to ``G_c s_c``, where ``s_c`` is the spread (standard deviation) over
+the cell's outcomes of the steps to failure the current chain gives their destinations (0 for
+a failure), with at least ``m / 16`` each. A row's error moves the MFPT by the cell's visits
+times that error, and the error shrinks as ``s_c / sqrt(draws)``, so this allocation makes the
+MFPT's sampling error smallest for the draws: the cells the walker lives in and the cells
+where it is decided whether it falls get the states. The same number in every cell (as first
+built) let a chain settle on a guess: on a lower-mesh HalfCheetah of the demo (70 cells, 32 a
+cell, Monte Carlo 24.0 [20.9, 27.7] section steps) ten rounds gave 46.8, and the MFPT of single
+rounds jumped between 12 and 480; with the allocation, 24.2.
 
 Long-lived policies: covering enough failures. The MFPT ``T`` is one over the failure
 probability per step under the occupation measure, and the rows estimate it from their samples'
@@ -126,7 +137,7 @@ SAMPLES_PER_CELL = Rule(
     int,
     low=1,
     limit=MAX_SAMPLES_PER_CELL,
-    meaning="states expanded per cell (Ulam averaging; cost x this) [the task's default, 32]",
+    meaning="states expanded per cell on average (Ulam; cost x this) [the task's default, 32]",
 )
 REFINE_ROUNDS = Rule(
     "refine_rounds",

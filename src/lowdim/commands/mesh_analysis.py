@@ -102,7 +102,8 @@ def mesh_analysis(
     ),
     samples_per_cell: int | None = typer.Option(
         None,
-        help="States kept and expanded per cell; a cell's transitions average them (Ulam's "
+        help="States kept and expanded per cell, on average (refinement shares them among "
+        "the cells by how much each moves the MFPT); a cell's transitions average them (Ulam's "
         "method), which shrinks a coarse mesh's bias at up to that many times the simulation "
         f"[{_per_task('samples_per_cell', 'other tasks {}')}; at most 1024].",
     ),
