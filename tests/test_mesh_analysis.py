@@ -220,6 +220,44 @@ def test_a_refined_mesh_of_a_noisy_2d_map_agrees_with_monte_carlo_within_ten_per
     assert mesh.summary.mfpt_linear == pytest.approx(mc.mean, rel=0.1)
 
 
+def test_draws_are_shared_by_visits_times_spread():
+    # Neyman's allocation: 16 a cell on average, by visits x spread, never below 16 // 16
+    visits, spread = np.array([10.0, 1.0, 1.0, 4.0]), np.array([1.0, 1.0, 0.0, 0.5])
+    n = analysis.mesh._draws_per_cell(visits, spread, 16)
+    np.testing.assert_array_equal(n, [49, 5, 1, 10])  # 64 x (10, 1, 0, 2) / 13, rounded
+    # no spread anywhere (a chain that never fails, say): by visits alone
+    np.testing.assert_array_equal(
+        analysis.mesh._draws_per_cell(visits, 0 * spread, 4), [10, 1, 1, 4]
+    )
+
+
+@pytest.mark.parametrize("name", ["linear", "rotation"])
+def test_refined_rows_are_drawn_where_they_move_the_mfpt(name):
+    """The pooled draws per cell follow the cell's visits (G) times the spread of its outcomes'
+    steps to failure, recomputed here from the final chain: an equal share per cell, or one by
+    visits alone, would not (the linear map's centre is visited most, its edges decide)."""
+    from lowdim.analysis.markov import absorption_times, occupation_measure
+
+    step, d = (NoisyLinearMap(), 0.5) if name == "linear" else (NoisyRotationMap(), 0.25)
+    seed = np.zeros((1, step.w.shape[1] if step.w.ndim == 2 else 1))
+    mesh = grow_mesh(step, seed, seed, d, samples_per_cell=64, refine_rounds=10, seed=0)
+    drawn = np.bincount(mesh.sample_cell, weights=mesh.weights, minlength=mesh.cells)
+    Q = mesh.transition_block()
+    visits = occupation_measure(Q, mesh.start_weights / mesh.start_weights.sum())
+    t = absorption_times(Q)
+    steps_left = np.where(mesh.dst >= 0, t[np.maximum(mesh.dst, 0)], 0.0).mean(axis=1)
+    share = mesh.weights / drawn[mesh.sample_cell]
+    mean = np.bincount(mesh.sample_cell, weights=share * steps_left, minlength=mesh.cells)
+    spread = np.sqrt(
+        np.bincount(mesh.sample_cell, weights=share * steps_left**2, minlength=mesh.cells) - mean**2
+    )
+    assert np.corrcoef(drawn, visits * spread)[0, 1] > 0.95
+    assert np.corrcoef(drawn, visits)[0, 1] < np.corrcoef(drawn, visits * spread)[0, 1]
+    assert drawn.max() > 3 * drawn.min()
+    pooled_rounds = 10 - 10 // 3
+    assert drawn.min() >= pooled_rounds * (64 // 16)
+
+
 def test_monte_carlo_standard_error():
     from lowdim.analysis.montecarlo import standard_error
 
