@@ -211,7 +211,10 @@ def test_table5_names_samples_per_cell_and_refuses_a_bad_one(tiny, tmp_path):
             path.write_text(json.dumps(content))
     result = build_report(copy, render=False)
     index = (copy / "report" / "index.md").read_text()
-    assert "averaged over 4 of its states, drawn by how often the chain itself visits" in index
+    assert (
+        "averaged over its states (4 a cell on average), drawn by how often the chain itself visits"
+        in index
+    )
     assert any("seed1.json left out: samples_per_cell" in n for n in result.notes), result.notes
     assert "HalfCheetah: the files mix push magnitudes (N) (70, 150)" in index
 

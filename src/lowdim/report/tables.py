@@ -791,8 +791,9 @@ def _table5_markdown(title: str, frame: pd.DataFrame, notes: list[str]) -> str:
     samples = (
         ""
         if m == 1
-        else f", each cell's transitions averaged over {m} of its states, drawn by how often "
-        "the chain itself visits them before failure"
+        else f", each cell's transitions averaged over its states ({m} a cell on average), drawn "
+        "by how often the chain itself visits them before failure and shared among the cells "
+        "by how much each moves the MFPT"
     )
     lines.append(
         "From `mesh_analysis/` (`lowdim reproduce`'s optional stage; `lowdim.analysis`): each "
