@@ -333,7 +333,7 @@ def test_the_device_path_ends_worlds_as_the_host(warp_envs):
         options = dict(steps=4, rng=np.random.default_rng(0), record_states=True,
                        init_qpos=qpos, init_qvel=qvel, **options)  # fmt: skip
         device = rollout(env, W, b, mean, std, **options)
-        device_state = env.qpos, env.qvel, env.active
+        device_state = np.array(env.qpos), np.array(env.qvel), np.array(env.active)  # copies
         host = linear_callable(env, W, b, mean, std, **options)
         for field in ("lengths", "terminated", "unstable"):
             np.testing.assert_array_equal(getattr(device, field), getattr(host, field))
@@ -351,6 +351,28 @@ def test_the_device_path_ends_worlds_as_the_host(warp_envs):
     assert (past[:4] != continued[:4]).all()  # the rewards after termination count
     np.testing.assert_array_equal(past[4:6], 0.0)  # blown up at the first step: nothing
     assert (counted[6:] != past[6:]).all()  # two steps of four
+
+
+def test_stepping_on_after_a_device_rollout_starts_from_the_envs_state(warp_envs):
+    """After a rollout in which worlds stopped (their device rows fall on, unforced, while the
+    env keeps their end states), stepping every world again starts from the env's state: the
+    same as setting that state and stepping (on CUDA the device rows are no view of the host's,
+    so only an upload makes it so)."""
+    name = "Hopper"
+    env = warp_envs[name]
+    W, b, mean, std = policy(env, 3, 0.6)
+    qpos, qvel = start_states(name, env.nsim, 9)
+    qpos[:4, 2], qvel[:4, 2] = 0.15, 10.0  # tipped over: stopped at the first step
+    rollout(env, W, b, mean, std, steps=6, rng=np.random.default_rng(0), init_qpos=qpos,
+            init_qvel=qvel)  # fmt: skip
+    left_qpos, left_qvel = np.array(env.qpos), np.array(env.qvel)
+    actions = np.random.default_rng(1).uniform(-1, 1, (env.nsim, env.act_dim))
+    env.set_active(np.ones(env.nsim, dtype=bool))
+    stepped, _, _ = env.step(actions)
+    stepped = np.array(stepped)
+    env.set_state(left_qpos, left_qvel)
+    expected, _, _ = env.step(actions)
+    np.testing.assert_allclose(stepped, expected, rtol=1e-5, atol=1e-5)
 
 
 def same_rollout(one, other, worlds: slice = slice(None)) -> None:

@@ -476,7 +476,8 @@ class _World:
         """The results to the host, once, and the env left as the host path leaves it: running
         worlds as they are, stopped terminated ones as they ended, blown-up ones reset; the
         stopped worlds out of ``env.active``; the last step's actions in its controls and
-        the running worlds' last pushes in its ``xfrc_applied``."""
+        the running worlds' last pushes in its ``xfrc_applied`` (the stopped worlds': zero,
+        where the host path leaves their last ones; nothing reads them)."""
         from lowdim.envs.rollout import Rollout
 
         batch = env.batch
@@ -484,7 +485,9 @@ class _World:
         lengths, ends = self.lengths.numpy().astype(np.int64), self.ends.numpy().astype(np.int64)
         terminated = self.terminated.numpy().astype(bool)
         unstable = self.unstable.numpy().astype(bool)
-        qpos, qvel = batch._data.qpos.numpy(), batch._data.qvel.numpy()
+        # copies: on the CPU device .numpy() is the device's memory, on CUDA a copy; the host
+        # rows below are the env's state, and _stale sends them with the next step
+        qpos, qvel = batch._data.qpos.numpy().copy(), batch._data.qvel.numpy().copy()
         frozen = terminated & ~alive & ~unstable  # stopped at their termination
         qpos[frozen], qvel[frozen] = (
             self.frozen_qpos.numpy()[frozen],
@@ -494,6 +497,7 @@ class _World:
         # stopped worlds have been stepping from there since, unforced)
         batch._host["qpos"][...] = qpos
         batch._host["qvel"][...] = qvel
+        batch._stale = True  # the stopped worlds' device rows fell on since: not the env's
         batch._host["ctrl"][...] = batch._data.ctrl.numpy()  # the last actions (stopped: 0)
         force = np.where(alive[:, None], self.force.numpy(), 0.0)
         batch._host["xfrc_applied"][:, env.torso_id, 0] = force[:, 0]
