@@ -268,18 +268,10 @@ def _closed_loop(
     """The loop of :func:`rollout`; ``actions_into(observed, actions)`` writes the policy's
     actions (before clipping and action noise) into ``actions``."""
     P, n_act, n_obs = env.nsim, env.act_dim, env.obs_dim
-    steps = _positive_int(steps, "steps")
-    return_steps = steps if return_steps is None else _positive_int(return_steps, "return_steps")
-    action_std, obs_std = _noise_std(action_std, "action_std"), _noise_std(obs_std, "obs_std")
-    rng = _generator(rng)
-    if (init_qpos is None) != (init_qvel is None):
-        raise ValueError("give both init_qpos and init_qvel, or neither (then: reset noise)")
-    if returns_past_termination and not continue_after_termination:
-        raise ValueError("returns_past_termination needs continue_after_termination")
-    if init_qpos is None:
-        env.reset(rng)
-    else:
-        env.set_state(init_qpos, init_qvel)
+    steps, return_steps, action_std, obs_std, rng = start_rollout(
+        env, steps, return_steps, action_std, obs_std, rng, init_qpos, init_qvel,
+        returns_past_termination, continue_after_termination,
+    )  # fmt: skip
 
     obs, reward, terminated = env._obs, env._reward, env._terminated  # live env buffers
     seen, obs_noise = np.zeros((P, n_obs)), np.zeros((P, n_obs))
@@ -343,6 +335,36 @@ def _closed_loop(
         steps_taken=taken,
         unstable=seen_unstable if n_unstable else None,
     )
+
+
+def start_rollout(
+    env: Any,
+    steps: int,
+    return_steps: int | None,
+    action_std: float,
+    obs_std: float,
+    rng: Any,
+    init_qpos: np.ndarray | None,
+    init_qvel: np.ndarray | None,
+    returns_past_termination: bool,
+    continue_after_termination: bool,
+) -> tuple[int, int, float, float, np.random.Generator]:
+    """The options every rollout loop (host, device) checks, then the env's start: reset
+    noise from ``rng``, or ``init_qpos``/``init_qvel``. Returns the checked ``steps``,
+    ``return_steps`` (default ``steps``), noise stds and generator."""
+    steps = _positive_int(steps, "steps")
+    return_steps = steps if return_steps is None else _positive_int(return_steps, "return_steps")
+    action_std, obs_std = _noise_std(action_std, "action_std"), _noise_std(obs_std, "obs_std")
+    rng = _generator(rng)
+    if (init_qpos is None) != (init_qvel is None):
+        raise ValueError("give both init_qpos and init_qvel, or neither (then: reset noise)")
+    if returns_past_termination and not continue_after_termination:
+        raise ValueError("returns_past_termination needs continue_after_termination")
+    if init_qpos is None:
+        env.reset(rng)
+    else:
+        env.set_state(init_qpos, init_qvel)
+    return steps, return_steps, action_std, obs_std, rng
 
 
 def action_bounds(env: BatchEnv) -> tuple[float | np.ndarray, float | np.ndarray]:

@@ -360,21 +360,14 @@ def device_rollout(
     if any disturbance is on, the one seed of the device's random numbers."""
     import warp as wp
 
-    from lowdim.envs.batch_env import _generator, _positive_int
-    from lowdim.envs.rollout import _noise_std
+    from lowdim.envs.batch_env import _positive_int
+    from lowdim.envs.rollout import start_rollout
 
-    steps = _positive_int(steps, "steps")
-    return_steps = steps if return_steps is None else _positive_int(return_steps, "return_steps")
-    action_std, obs_std = _noise_std(action_std, "action_std"), _noise_std(obs_std, "obs_std")
-    rng = _generator(rng)
-    if (init_qpos is None) != (init_qvel is None):
-        raise ValueError("give both init_qpos and init_qvel, or neither (then: reset noise)")
-    if returns_past_termination and not continue_after_termination:
-        raise ValueError("returns_past_termination needs continue_after_termination")
-    if init_qpos is None:
-        env.reset(rng)
-    else:
-        env.set_state(init_qpos, init_qvel)
+    steps, return_steps, action_std, obs_std, rng = start_rollout(
+        env, steps, return_steps, action_std, obs_std, rng, init_qpos, init_qvel,
+        returns_past_termination, continue_after_termination,
+    )  # fmt: skip
+    check_every = _positive_int(check_every, "check_every")
     disturbed = bool(action_std or obs_std or push is not None)
     seed = int(rng.integers(2**31)) if disturbed else 0  # the one draw (module docstring)
     Task, Options, _, _ = _kernels()
