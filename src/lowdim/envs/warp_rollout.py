@@ -36,10 +36,16 @@ world's disturbances do not depend on the other worlds, the batch size, which wo
 running, nor on which other disturbances are on; the same seed gives the same rollout bit for
 bit. The stream is not the host's (``numpy``'s generator, in the order documented in
 :mod:`lowdim.envs.disturbances`), so a rollout here equals a host rollout in distribution only
-(tested as such), as its float32 physics does: the numbers are float32 throughout, so even
-without disturbances a rollout here is close to, not equal to, the host-semantics rollout on the
-same physics. A run trained on ``physics="warp"`` uses this path for every training epoch, so
-its results are the same wherever it is resumed or batched with other runs.
+(tested as such), as its float32 physics does. Two limits of 32 bits, both far below the
+statistics' resolution: a stream starts from one 32-bit state, so among the 12 million streams
+of 4,096 worlds x 1,000 steps about 0.14% start where another does (the same noise vector or
+push draw twice); and a push's chance is a float32 uniform, so a rate is resolved to 2^-24
+(a rate below ~1e-6 is pushed more often than asked). Returns sum float32 rewards, ~1e-2
+over 1,000 steps, against float32 physics that moves them far more. The numbers are float32
+throughout, so even without disturbances a rollout here is close to, not equal to, the
+host-semantics rollout on the same physics. A run trained on ``physics="warp"`` uses this
+path for every training epoch, so its results are the same wherever it is resumed or batched
+with other runs.
 """
 
 # no `from __future__ import annotations`: Warp reads the structs' and kernels' annotations
