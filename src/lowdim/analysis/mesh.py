@@ -543,22 +543,28 @@ def _pooled(rounds: list[tuple[np.ndarray, np.ndarray]], n: int) -> np.ndarray:
 def _round_coverage(g: _Grower, weights: np.ndarray, seed_cells: np.ndarray) -> float:
     """:attr:`Mesh.coverage` of the mesh so far (its MFPT: the occupation measure's total)."""
     counted = int((weights > 0).sum()) * g.k
-    return _coverage(counted, float(_occupation(g, weights, seed_cells).sum()))
+    return _coverage(counted, float(_occupation(g, _chain(g, weights), seed_cells).sum()))
 
 
 def _dst(g: _Grower) -> np.ndarray:
     return np.asarray(g.s_dst, dtype=np.int64).reshape(len(g.s_cell), g.k)
 
 
-def _occupation(g: _Grower, weights: np.ndarray, seed_cells: np.ndarray) -> np.ndarray:
+def _padded(g: _Grower, weights: np.ndarray) -> np.ndarray:
+    """``weights`` for every sample (the ones made since count 0)."""
+    return np.concatenate([weights, np.zeros(len(g.s_cell) - len(weights))])
+
+
+def _chain(g: _Grower, weights: np.ndarray) -> sp.csr_matrix:
+    """The current chain's ``Q``, its rows averaging the samples with ``weights``."""
+    cell_of = np.asarray(g.s_cell, dtype=np.int64)
+    return _transition_block(len(g.keys), cell_of, _dst(g), _padded(g, weights))
+
+
+def _occupation(g: _Grower, Q: sp.csr_matrix, seed_cells: np.ndarray) -> np.ndarray:
     """The chain's expected visits per cell before failure from the seeds' cells: ``G`` of
     ``G = mu0 + G Q`` (module docstring)."""
-    cells = len(g.keys)
-    cell_of = np.asarray(g.s_cell, dtype=np.int64)
-    dst = _dst(g)
-    w = np.concatenate([weights, np.zeros(len(cell_of) - len(weights))])
-    Q = _transition_block(cells, cell_of, dst, w)
-    mu = np.bincount(seed_cells[seed_cells >= 0], minlength=cells) / len(seed_cells)
+    mu = np.bincount(seed_cells[seed_cells >= 0], minlength=len(g.keys)) / len(seed_cells)
     return occupation_measure(Q, mu)
 
 
@@ -571,11 +577,12 @@ def _occupation_draw(
 ) -> np.ndarray:
     """``m`` samples a cell on average, drawn (systematic resampling) from its arrivals with
     weights of the chain's occupation measure: a seed ``1/n_seeds``, an outcome of sample ``s``
-    in cell ``c`` ``G_c w_s / (W_c K)``. The ``m`` x cells draws are shared among the cells in
-    proportion to their arrivals' weight, at least :func:`_fewest_draws` each (module
-    docstring). Arrivals not yet expanded are expanded; returns sample ids."""
+    in cell ``c`` ``G_c w_s / (W_c K)``. The ``m`` x cells draws are shared among the cells by
+    visits x spread (:func:`_draws_per_cell`, module docstring). Arrivals not yet expanded are
+    expanded; returns sample ids."""
     cells, k = len(g.keys), g.k
-    occupation = _occupation(g, weights, seed_cells)
+    Q = _chain(g, weights)
+    occupation = _occupation(g, Q, seed_cells)
     cell_of_sample = np.asarray(g.s_cell, dtype=np.int64)
     total = np.bincount(cell_of_sample, weights=weights, minlength=cells)
     n_arrivals = len(g.a_cell)
@@ -594,7 +601,7 @@ def _occupation_draw(
     cum = np.cumsum(w[order])
     start = np.concatenate([[0.0], np.cumsum(wc)[:-1]])
     drawn = np.flatnonzero(wc > 0)
-    spread = _outcome_spread(g, weights)
+    spread = _outcome_spread(g, weights, Q)
     n = _draws_per_cell(wc[drawn], spread[drawn], g.m)
     u = np.repeat(rng.random(len(drawn)), n)
     cell = np.repeat(drawn, n)
@@ -626,17 +633,17 @@ def _draws_per_cell(visits: np.ndarray, spread: np.ndarray, m: int) -> np.ndarra
     return np.maximum(_fewest_draws(m), np.rint(m * len(visits) * share)).astype(np.int64)
 
 
-def _outcome_spread(g: _Grower, weights: np.ndarray) -> np.ndarray:
+def _outcome_spread(g: _Grower, weights: np.ndarray, Q: sp.csr_matrix) -> np.ndarray:
     """Per cell, the standard deviation over its counted samples' outcomes (weighted as its
     row) of the steps to failure the current chain gives their destinations (0 for failure):
     how much one more draw tells about the MFPT. A cell without counted samples gets the
     largest spread (nothing is known of it); a chain with a closed set that never fails
-    (infinite times) gets 1 everywhere."""
+    (infinite times) gets 1 everywhere. ``Q``: the chain of these weights (:func:`_chain`)."""
     cells = len(g.keys)
     cell_of = np.asarray(g.s_cell, dtype=np.int64)
     dst = _dst(g)
-    w = np.concatenate([weights, np.zeros(len(cell_of) - len(weights))])
-    t = absorption_times(_transition_block(cells, cell_of, dst, w))
+    w = _padded(g, weights)
+    t = absorption_times(Q)
     if not np.isfinite(t).all():
         return np.ones(cells)
     value = np.where(dst >= 0, t[np.maximum(dst, 0)], 0.0)  # FAIL and OUTSIDE: 0 steps left
@@ -657,7 +664,7 @@ def _close(g: _Grower, weights: np.ndarray, on_sweep: Callable | None) -> np.nda
     ``m``). Returns the weights, one per sample (new samples count once)."""
     while True:
         n = len(g.s_cell)
-        w = np.concatenate([weights, np.zeros(n - len(weights))])
+        w = _padded(g, weights)
         cell_of = np.asarray(g.s_cell, dtype=np.int64)
         counted = np.bincount(cell_of[w > 0], minlength=len(g.keys))
         out = np.asarray(g.s_out, dtype=np.int64).reshape(n, g.k)[w > 0].ravel()
@@ -670,7 +677,7 @@ def _close(g: _Grower, weights: np.ndarray, on_sweep: Callable | None) -> np.nda
         chosen = g.first_m(np.unique(bare), held)
         fresh = np.asarray([a for a in chosen if int(a) not in g.a_sample], dtype=np.int64)
         g.expand(fresh, on_sweep)
-        w = np.concatenate([w, np.zeros(len(g.s_cell) - len(w))])
+        w = _padded(g, w)
         for a in chosen:
             w[g.a_sample[int(a)]] += 1.0
         weights = w
