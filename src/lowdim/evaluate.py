@@ -97,6 +97,9 @@ class Evaluation:
     unstable: np.ndarray | None = None  # (episodes,) bool: blew up (failed); None: none did
     correlation: np.ndarray | None = None  # (episodes,) with set_dimensions, else None
     mle: np.ndarray | None = None
+    # (episodes,) with set_dimensions: the scale (normalised units) within which each episode's
+    # trajectory comes back to its own states (0: it does not); lowdim.dims.SetDimensions
+    revisit_scale: np.ndarray | None = None
 
     @property
     def unstable_mask(self) -> np.ndarray:
@@ -143,8 +146,17 @@ class Evaluation:
             "madogram_mean": _nanmean(self.madogram),
             "variogram_mean": _nanmean(self.variogram),
             **(
-                {"correlation_mean": _nanmean(self.correlation), "mle_mean": _nanmean(self.mle)}
-                if self.correlation is not None and self.mle is not None
+                {
+                    "correlation_mean": _nanmean(self.correlation),
+                    "mle_mean": _nanmean(self.mle),
+                    "revisiting_episodes": int(np.sum(self.revisit_scale > 0)),
+                    "revisit_scale_max": _nanmean(np.nanmax(self.revisit_scale, keepdims=True))
+                    if np.isfinite(self.revisit_scale).any()
+                    else float("nan"),
+                }
+                if self.correlation is not None
+                and self.mle is not None
+                and self.revisit_scale is not None
                 else {}
             ),
             "failure_rate": self.failure_rate,
@@ -270,19 +282,15 @@ def trajectory_dimensions(
     set_dimensions: bool = False,
 ) -> tuple[float, ...]:
     """(lower, upper, madogram, variogram) of one normalised trajectory, then (correlation,
-    mle) with ``set_dimensions``; NaN if too short.
+    mle, revisit scale) with ``set_dimensions`` (:func:`lowdim.dims.set_dimensions`, one
+    call for the three); NaN if too short.
 
     ``d0`` starts Algorithm 2's box sizes (the authors' mesh tables used 1e-6);
     ``variation_norm`` is ``"euclidean"`` (the paper) or ``"authors"`` (their code)."""
-    from lowdim.dims import (
-        correlation_dimension,
-        madogram,
-        mesh_dimension,
-        mle_dimension,
-        variogram,
-    )
+    from lowdim.dims import madogram, mesh_dimension, variogram
+    from lowdim.dims import set_dimensions as read_set_dimensions
 
-    count = 6 if set_dimensions else 4
+    count = 7 if set_dimensions else 4
     if len(states) < 3 or not np.all(np.isfinite(states)):
         return (float("nan"),) * count
     mesh = mesh_dimension(states, d0=d0)
@@ -294,7 +302,8 @@ def trajectory_dimensions(
         float(variogram(states, **variant)),
     )
     if set_dimensions:
-        values += (float(correlation_dimension(states)), float(mle_dimension(states)))
+        found = read_set_dimensions(states)
+        values += (found.correlation, found.mle, found.revisit_scale)
     return values
 
 
@@ -456,6 +465,7 @@ def evaluate_policy(
         variogram=dims[:, 3],
         correlation=dims[:, 4] if set_dimensions else None,
         mle=dims[:, 5] if set_dimensions else None,
+        revisit_scale=dims[:, 6] if set_dimensions else None,
         disturbed=disturbed,
         failed_authors=failed_authors,
         reference_final_x=reference_x,

@@ -185,14 +185,7 @@ def dim_command(
     trajectory file."""
     import math
 
-    from lowdim.dims import (
-        as_trajectory,
-        correlation_dimension,
-        madogram,
-        mesh_dimension,
-        mle_dimension,
-        variogram,
-    )
+    from lowdim.dims import as_trajectory, madogram, mesh_dimension, set_dimensions, variogram
     from lowdim.profile import Profile
 
     if skip < 0:
@@ -214,6 +207,7 @@ def dim_command(
         if normalize:
             states = zscore(states)
         mesh = mesh_dimension(states, d0=d0)
+        found = set_dimensions(states)
         result: dict[str, Any] = {
             "n_states": int(states.shape[0]),
             "n_dims": int(states.shape[1]),
@@ -221,8 +215,19 @@ def dim_command(
             "upper": mesh.upper,
             "madogram": madogram(states, norm=variation_norm),
             "variogram": variogram(states, norm=variation_norm),
-            "correlation": correlation_dimension(states),
-            "mle": mle_dimension(states),
+            "correlation": found.correlation,
+            "mle": found.mle,
+            # whether the trajectory comes back to its own states, and within what distance:
+            # a converged gait, whose mesh boxes (down to 1e-9) fall below that scale
+            "revisits": found.revisits,
+            "revisit_scale": found.revisit_scale,
+            "revisit_lag": found.revisit_lag,
+            "mesh_below_revisit_scale": bool(
+                found.revisits and float(mesh.box_sizes[0]) < found.revisit_scale
+            ),
+            "scale_low": found.scale_low,
+            "scale_high": found.scale_high,
+            "capped": bool(found.capped or mesh.capped),
             "skip": skip,
             "normalized": normalize,
             "variation_norm": variation_norm,
@@ -426,15 +431,23 @@ def bench_estimators(
         "all",
         "--systems",
         show_default=False,
-        help="Comma-separated reference systems, or all: limit-cycle, torus-2, torus-3, henon, "
-        "lorenz, rossler, sierpinski, fbm-0.3, fbm-0.5, fbm-0.7 [all].",
+        help="Comma-separated reference systems, all, or gaits (the last seven): limit-cycle, "
+        "torus-2, torus-3, henon, lorenz, rossler, sierpinski, fbm-0.3, fbm-0.5, fbm-0.7, "
+        "periodic-20, periodic-100, periodic-200, drifting-99.01, van-der-pol, "
+        "fixed-point-below, fixed-point-above [all].",
     ),
     estimator_names: str = typer.Option(
         "all",
         "--estimators",
         show_default=False,
         help="Comma-separated estimators, or all: lower-mesh, upper-mesh, correlation, mle, "
-        "madogram, variogram [all].",
+        "madogram, variogram; with --peers also skdim-corrint, skdim-mle, skdim-twonn, "
+        "skdim-mom, nolds-corr-dim [all].",
+    ),
+    peers: bool = typer.Option(
+        False,
+        "--peers",
+        help="Add the peer estimators of scikit-dimension and nolds (pip install 'lowdim[peers]').",
     ),
     seed: int = typer.Option(0, "--seed", show_default=False, help="Seed of every set [0]."),
     realisations_at: str = typer.Option(
@@ -466,10 +479,13 @@ def bench_estimators(
 
     Every reference system (quasi-periodic orbits on a circle and on 2- and 3-tori, the Henon
     map, the Lorenz and Rossler attractors, the Sierpinski triangle, all in 17 dimensions, and
-    fractional Brownian motion with H = 0.3, 0.5, 0.7) is drawn at each size and noise level,
-    and every applicable estimator is run on each realisation: the mesh dimensions against the
-    box-counting dimension, correlation and MLE against the correlation dimension, madogram
-    and variogram against the graph dimension. See docs/estimators.md.
+    fractional Brownian motion with H = 0.3, 0.5, 0.7; and the gaits: closed curves repeating
+    exactly every 20, 100 or 200 samples or drifting at 99.01, the van der Pol limit cycle,
+    fixed points with jitter below and above the mesh's resolution) is drawn at each size and
+    noise level (the fixed points at noise 0 only), and every applicable estimator is run on
+    each realisation: the mesh dimensions against the box-counting dimension, correlation and
+    MLE (and the --peers) against the correlation dimension, madogram and variogram against
+    the graph dimension. See docs/estimators.md.
     """
     from lowdim.dims.reference import SYSTEMS
     from lowdim.dims.suite import FULL, QUICK, SuiteConfig, check_config, estimators, run_suite
@@ -487,15 +503,29 @@ def bench_estimators(
     if len(set(size_list)) < len(size_list):
         fail(f"--sizes: a size is named twice in {sizes!r}")
     noises = tuple(_comma_list(noise, "--noise", float, "numbers"))
-    table = estimators()
+    try:
+        table = estimators(peers)
+    except ImportError as err:
+        fail(f"--peers: {err}")
+    if systems.strip().lower() == "gaits":
+        system_names = tuple(s for s in SYSTEMS if SYSTEMS[s].family == "gait")
+    else:
+        system_names = _names(systems, "--systems", list(SYSTEMS), "system")
+    if not peers:
+        from lowdim.dims.suite import PEERS
+
+        for name in _comma_list(estimator_names, "--estimators", str, "estimator names"):
+            if name in PEERS:
+                fail(f"--estimators: {name!r} is a peer estimator: add --peers")
     config = SuiteConfig(
-        systems=_names(systems, "--systems", list(SYSTEMS), "system"),
+        systems=system_names,
         sizes=size_list,
         noises=noises,
         realisations=base.realisations if realisations is None else realisations,
         estimator_names=_names(estimator_names, "--estimators", list(table), "estimator"),
         seed=seed,
         realisations_at=_realisations_at(realisations_at, size_list),
+        peers=peers,
     )
     if plot is not None:
         if plot.suffix.lower() not in _SUITE_PLOT_SUFFIXES:

@@ -57,6 +57,9 @@ class MeshDimension:
     lower_intercept: float
     upper_segment: int | None
     n_states: int
+    capped: bool = False
+    """A slope above the number of coordinates was held at it (a few states: three in two
+    coordinates read 2.7). No set in ``n_dims`` coordinates has a larger dimension."""
 
 
 def _box_size_search(
@@ -241,6 +244,7 @@ def mesh_dimension(
         n_states,
         upper_ratio=upper_ratio,
         exclude_last_segment=exclude_last_segment,
+        n_dims=states.shape[1],
     )
 
 
@@ -251,13 +255,15 @@ def fit_mesh_curve(
     *,
     upper_ratio: float = 0.8,
     exclude_last_segment: bool = True,
+    n_dims: int | None = None,
 ) -> MeshDimension:
     """Steps 2-4 of Algorithm 2 on a mesh curve already counted: the fits of
     :func:`mesh_dimension`, for curves that were saved (``lowdim report`` draws them).
 
     ``box_sizes`` ascending and ``mesh_sizes`` as :func:`mesh_dimension` builds them: the last
     point is the one-box mesh. ``n_states`` is the trajectory's length (the fit region is every
-    point with fewer than ``round(upper_ratio * n_states)`` boxes).
+    point with fewer than ``round(upper_ratio * n_states)`` boxes). With ``n_dims``, slopes
+    above it are held at it and ``capped`` says so.
     """
     box_sizes = np.asarray(box_sizes, dtype=np.float64)
     sizes = np.asarray(mesh_sizes, dtype=np.int64)
@@ -287,7 +293,11 @@ def fit_mesh_curve(
         best = int(np.argmax(segment_slopes))
         upper, upper_segment = float(segment_slopes[best]), fit_start + best
 
+    capped = n_dims is not None and max(lower, upper) > n_dims
+    if capped:
+        lower, upper = min(lower, float(n_dims)), min(upper, float(n_dims))
     return MeshDimension(
+        capped=bool(capped),
         lower=float(lower),
         upper=upper,
         box_sizes=box_sizes,
