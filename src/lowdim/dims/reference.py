@@ -51,8 +51,32 @@ How the time series are made, so they look like a 20 Hz rollout of a ~0.4 s gait
   Euclidean increments still scale like ``lag**H``, so the variation estimators' target is
   unchanged.
 
-Pass ``embed_dim=None`` for the native coordinates (2-D Henon and Sierpinski, 3-D Lorenz and
-Rossler, the 6m harmonic features of a torus), still z-scored; :func:`henon_orbit`,
+Gaits (issue 31), the sets a rollout of a trained walker gives, on which an estimator must read
+1 however exactly the samples of the closed curve repeat and 0 for a trajectory standing still
+(``family="gait"`` in :data:`SYSTEMS`):
+
+- ``periodic-P`` for P = 20, 100, 200: the harmonic features of the limit cycle with the angle
+  ``2 pi ((t mod P) / P)`` at step ``t`` (an integer remainder before the one division), so
+  every turn repeats the first bit for bit: ``x[t] == x[t + P]``; ``n / P`` turns (at n = 800,
+  40 turns of 20 samples or 4 of 200).
+- ``drifting-99.01``: the same closed curve with a period of 99.01 samples, so each turn's
+  samples fall 0.01 of a step behind the previous turn's and no state repeats before 9901
+  samples (100 turns).
+- ``van-der-pol``: the limit cycle of the van der Pol oscillator (mu = 1, period 6.6633),
+  integrated like Lorenz from a random start, a transient of 100 time units (15 turns; the
+  cycle attracts by a factor of about 1e-3 per turn) dropped, sampled every ``period / 61.7``
+  (61.7 samples per turn), linear map into 17 dimensions.
+- ``fixed-point-below`` and ``fixed-point-above``: every state is one point ``p`` (the fixed
+  map of the number 1 into 17 dimensions, standard normal coordinates) plus i.i.d. Gaussian
+  jitter of standard deviation 1e-11 (below the mesh's smallest box size 1e-9: a still
+  trajectory, dimension 0) or 1e-3 (a Gaussian cloud in 17 coordinates: dimension 17, which
+  estimators read far lower at small n). These are **not** z-scored (that would blow the
+  jitter up to unit size) and their ``noise`` argument adds nothing: the jitter is their
+  noise, and the suite runs them without added noise only (``takes_noise=False``).
+
+Pass ``embed_dim=None`` for the native coordinates (2-D Henon, Sierpinski and van der Pol,
+3-D Lorenz and Rossler, the 6m harmonic features of a torus or a closed curve), still z-scored
+(a fixed point has no native coordinates: ``None`` gives 17); :func:`henon_orbit`,
 :func:`chaos_game` and :func:`fbm` return the raw, unscaled samples.
 
 Pure NumPy/SciPy; nothing else from :mod:`lowdim` is imported. Every operation here is
@@ -80,12 +104,15 @@ __all__ = [
     "fbm",
     "fbm_series",
     "fgn",
+    "fixed_point",
     "henon",
     "henon_orbit",
     "lorenz",
+    "periodic_orbit",
     "quasi_periodic",
     "rossler",
     "sierpinski",
+    "van_der_pol",
     "zscore_columns",
 ]
 
@@ -106,6 +133,15 @@ HARMONICS = 3
 
 LORENZ_DT = 0.075
 ROSSLER_DT = 0.6
+VAN_DER_POL_PERIOD = 6.66328685932313
+"""Period of the van der Pol limit cycle at mu = 1 (DOP853 at 1e-13, upward zero crossings)."""
+VAN_DER_POL_SAMPLES_PER_TURN = 61.7
+PERIODS = (20, 100, 200)
+"""Samples per turn of the exactly periodic gaits."""
+DRIFTING_PERIOD = 99.01
+JITTER_BELOW = 1e-11
+"""Jitter of the still fixed point: below the mesh's smallest box size (``d_min`` = 1e-9)."""
+JITTER_ABOVE = 1e-3
 _ODE_TOLERANCE = 1e-9
 
 
@@ -394,6 +430,85 @@ def fbm_series(
     return _finish(fbm(n, rng, hurst, columns), rng, noise, None)
 
 
+# --- gaits (issue 31) ----------------------------------------------------------------------
+
+
+def periodic_orbit(
+    n: int,
+    rng: np.random.Generator,
+    *,
+    period: float,
+    noise: float = NOISE,
+    embed_dim: int | None = EMBED_DIM,
+) -> np.ndarray:
+    """``n`` samples of the limit cycle's closed curve (the harmonic features of
+    :func:`quasi_periodic` with ``torus_dim=1``, random initial angle) at ``period`` samples
+    per turn. An integer ``period`` P gives the angle ``2 pi ((t mod P) / P)`` from an integer
+    remainder, so ``x[t]`` and ``x[t + P]`` are the same bits (``noise=0``); any other period
+    wraps ``t / period`` to [0, 1), and the turns drift against the samples."""
+    n, rng, noise = _check_n(n), _check_rng(rng), _check_noise(noise)
+    if isinstance(period, bool) or not isinstance(period, int | np.integer | float):
+        raise TypeError(f"period must be a number, got {type(period).__name__}")
+    if not (math.isfinite(period) and period >= 2):
+        raise ValueError(f"period must be a finite number >= 2 samples, got {period!r}")
+    start = rng.uniform(0.0, 2 * np.pi, size=1)
+    steps = np.arange(n, dtype=np.int64)
+    if isinstance(period, int | np.integer):
+        cycles = (steps % int(period)) / int(period)  # the same remainder, the same bits
+    else:
+        cycles = np.mod(steps / float(period), 1.0)
+    theta = start[0] + 2 * np.pi * cycles
+    features = []
+    for k in range(1, HARMONICS + 1):
+        features += [np.cos(k * theta) / k, np.sin(k * theta) / k]
+    return _finish(np.stack(features, axis=1), rng, noise, embed_dim)
+
+
+def _van_der_pol_rhs(t: float, s: np.ndarray, mu: float) -> list[float]:
+    x, y = s
+    return [y, mu * (1.0 - x * x) * y - x]
+
+
+def van_der_pol(
+    n: int,
+    rng: np.random.Generator,
+    *,
+    noise: float = NOISE,
+    embed_dim: int | None = EMBED_DIM,
+    dt: float = VAN_DER_POL_PERIOD / VAN_DER_POL_SAMPLES_PER_TURN,
+    transient: float = 100.0,
+) -> np.ndarray:
+    """The van der Pol limit cycle (mu = 1) after ``transient``, sampled every ``dt`` (61.7
+    samples per turn by default), mapped linearly into ``embed_dim`` dimensions."""
+    n, rng, noise = _check_n(n), _check_rng(rng), _check_noise(noise)
+    start = rng.uniform(-3.0, 3.0, size=2)
+    rhs = partial(_van_der_pol_rhs, mu=1.0)
+    return _finish(_integrate(rhs, start, n, dt, transient), rng, noise, embed_dim)
+
+
+def fixed_point(
+    n: int,
+    rng: np.random.Generator,
+    *,
+    jitter: float,
+    noise: float = NOISE,
+    embed_dim: int | None = EMBED_DIM,
+) -> np.ndarray:
+    """``n`` states at one point plus i.i.d. Gaussian jitter of standard deviation ``jitter``
+    in each of ``embed_dim`` coordinates (``None``: 17). The point is the fixed map of the
+    number 1 (:func:`embedding_matrix` ``(1, embed_dim)``: order-1 coordinates, the same for
+    every realisation). Not z-scored; ``noise`` is checked and adds nothing (the jitter is this
+    set's noise)."""
+    n, rng = _check_n(n), _check_rng(rng)
+    _check_noise(noise)
+    jitter = float(jitter)
+    if not (math.isfinite(jitter) and jitter >= 0):
+        raise ValueError(f"jitter must be a finite number >= 0, got {jitter!r}")
+    dim = EMBED_DIM if embed_dim is None else _check_n(embed_dim, 1)
+    point = embedding_matrix(1, dim)[0]
+    return point + jitter * rng.standard_normal((n, dim))
+
+
 # --- the registry --------------------------------------------------------------------------
 
 
@@ -404,6 +519,8 @@ class ReferenceSystem:
     ``known`` maps a kind of dimension (``"box"``: box-counting/Hausdorff of the set;
     ``"correlation"``: correlation dimension of its natural measure; ``"graph"``: dimension of
     the graph of the time series) to its value; a kind that does not apply is absent.
+    ``family`` tells the gaits from the sets of issue 18; ``takes_noise`` is False for a set
+    whose own jitter is its noise (the fixed points: added noise would make another set).
     """
 
     name: str
@@ -411,8 +528,10 @@ class ReferenceSystem:
     known: dict[str, float]
     citation: str
     description: str
-    kind: str  # "flow", "map" or "process"
+    kind: str  # "flow", "map", "process" or "point" (a fixed point: not z-scored)
     notes: dict[str, str] = field(default_factory=dict)
+    family: str = "reference"  # "reference" (issue 18) or "gait" (issue 31)
+    takes_noise: bool = True  # False: the suite runs it without added noise only
 
     def __call__(self, n: int, rng: np.random.Generator, *, noise: float = NOISE) -> np.ndarray:
         return self.generator(n, rng, noise=noise)
@@ -510,3 +629,72 @@ for _hurst in (0.3, 0.5, 0.7):
         "process",
     )
 del _hurst
+
+_CLOSED_CURVE = (
+    "a smooth closed curve (a C1 embedded circle) has dimension 1 in every sense, and the "
+    "natural measure of a curve sampled at a fixed step is its arc-length measure, however "
+    "often the samples repeat; " + _SMOOTH_GRAPH
+)
+for _period in PERIODS:
+    SYSTEMS[f"periodic-{_period}"] = ReferenceSystem(
+        f"periodic-{_period}",
+        partial(periodic_orbit, period=_period),
+        {"box": 1.0, "correlation": 1.0, "graph": 1.0},
+        _CLOSED_CURVE,
+        f"exactly periodic closed curve, {_period} samples per turn (x[t] == x[t + {_period}] "
+        "bit for bit), smooth map into 17-D",
+        "flow",
+        family="gait",
+    )
+del _period
+SYSTEMS[f"drifting-{DRIFTING_PERIOD}"] = ReferenceSystem(
+    f"drifting-{DRIFTING_PERIOD}",
+    partial(periodic_orbit, period=DRIFTING_PERIOD),
+    {"box": 1.0, "correlation": 1.0, "graph": 1.0},
+    _CLOSED_CURVE,
+    f"nearly periodic closed curve, {DRIFTING_PERIOD} samples per turn (each turn 0.01 of a "
+    "step behind the last), smooth map into 17-D",
+    "flow",
+    family="gait",
+)
+SYSTEMS["van-der-pol"] = ReferenceSystem(
+    "van-der-pol",
+    van_der_pol,
+    {"box": 1.0, "correlation": 1.0, "graph": 1.0},
+    "the attracting limit cycle of the van der Pol oscillator is a smooth closed curve: "
+    "dimension 1 (B. van der Pol, 'On relaxation-oscillations', Phil. Mag. 2, 978 (1926); "
+    "S. H. Strogatz, Nonlinear Dynamics and Chaos, 2nd ed., Westview 2015, Sec. 7.5); "
+    + _SMOOTH_GRAPH,
+    f"van der Pol mu = 1 after a transient, {VAN_DER_POL_SAMPLES_PER_TURN} samples per turn, "
+    "linear map into 17-D",
+    "flow",
+    family="gait",
+)
+SYSTEMS["fixed-point-below"] = ReferenceSystem(
+    "fixed-point-below",
+    partial(fixed_point, jitter=JITTER_BELOW),
+    {"box": 0.0, "correlation": 0.0},
+    "a single point has dimension 0 in every sense; the jitter (std 1e-11) lies below the "
+    "smallest box size 1e-9 of the mesh dimensions, the resolution at which the states are "
+    "one point (" + _FALCONER + ", Ch. 3)",
+    "a still trajectory: one point in 17-D plus i.i.d. Gaussian jitter of std 1e-11, not z-scored",
+    "point",
+    family="gait",
+    takes_noise=False,
+)
+SYSTEMS["fixed-point-above"] = ReferenceSystem(
+    "fixed-point-above",
+    partial(fixed_point, jitter=JITTER_ABOVE),
+    {"box": float(EMBED_DIM), "correlation": float(EMBED_DIM)},
+    "the i.i.d. Gaussian jitter (std 1e-3, far above the smallest box size 1e-9) fills 17 "
+    "coordinates: a Gaussian measure with a positive density on R^17 has correlation and "
+    "box dimension 17 at small scales; estimators read far less at small n (a "
+    "17-dimensional cloud needs exponentially many points: J.-P. Eckmann, D. Ruelle, "
+    "'Fundamental limitations for estimating dimensions and Lyapunov exponents in dynamical "
+    "systems', Physica D 56, 185 (1992))",
+    "a jittered fixed point: one point in 17-D plus i.i.d. Gaussian jitter of std 1e-3, "
+    "not z-scored",
+    "point",
+    family="gait",
+    takes_noise=False,
+)

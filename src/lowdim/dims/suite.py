@@ -22,6 +22,29 @@ rough), the maps (Henon, Sierpinski) have no graph dimension, so no variation es
 The correlation and MLE estimators are in the table when their modules
 (:mod:`lowdim.dims.correlation`, :mod:`lowdim.dims.mle`) can be imported.
 
+The gaits (issue 31: exactly and nearly periodic closed curves, the van der Pol limit cycle,
+fixed points with jitter; ``family="gait"`` in :data:`~lowdim.dims.reference.SYSTEMS`) run like
+the other systems; the fixed points, whose jitter is their noise (``takes_noise=False``), run at
+noise 0 only.
+
+Peer estimators (``estimators(peers=True)``, ``SuiteConfig(peers=True)``, ``lowdim bench
+estimators --peers``; ``pip install 'lowdim[peers]'``), all against the correlation dimension,
+each at its package's defaults:
+
+- ``skdim-corrint``, ``skdim-mle``, ``skdim-twonn``, ``skdim-mom``: scikit-dimension's
+  ``skdim.id.CorrInt()``, ``MLE()``, ``TwoNN()``, ``MOM()``, ``.fit(x).dimension_`` on the
+  states;
+- ``nolds-corr-dim``: ``nolds.corr_dim`` (Grassberger-Procaccia, radii 0.1 to 0.5 times the
+  standard deviation of all entries, RANSAC line fit). nolds delay-embeds a scalar series; the
+  states are passed whole with ``emb_dim=1`` (each embedded vector is then one state) and a
+  ``dist`` that is the Euclidean distance between states, so it measures the same set as the
+  others. Its RANSAC fit draws from NumPy's global random state: it is seeded (0) for the call
+  and restored after, so the suite stays deterministic. It holds all ``n**2`` distances
+  (800 MB at n = 10,000).
+
+A peer that raises or returns a non-finite value on a set gives NaN (a failed estimate) in its
+row; its warnings are silenced.
+
 Determinism: the set of realisation ``r`` of system ``s`` at size ``n`` is drawn from
 ``SeedSequence(seed, spawn_key=(crc32(s), n, r))`` (its first spawned child; the second draws
 the noise, the same standard normals scaled for every noise level, so noise levels are
@@ -46,6 +69,7 @@ from lowdim.dims.variation import madogram, variogram
 
 __all__ = [
     "FULL",
+    "PEERS",
     "QUICK",
     "TARGETS",
     "Estimator",
@@ -54,6 +78,8 @@ __all__ = [
     "check_config",
     "estimators",
     "markdown_tables",
+    "noises_for",
+    "peer_estimators",
     "run_suite",
 ]
 
@@ -82,9 +108,110 @@ def _upper_mesh(x: np.ndarray) -> float:
     return mesh_dimension(x).upper
 
 
-def estimators() -> dict[str, Estimator]:
+PEERS = ("skdim-corrint", "skdim-mle", "skdim-twonn", "skdim-mom", "nolds-corr-dim")
+"""The peer estimators' names (:func:`peer_estimators`), in display order."""
+
+_PEERS_HINT = "pip install 'lowdim[peers]'"
+_SKDIM_CLASSES = {
+    "skdim-corrint": "CorrInt",
+    "skdim-mle": "MLE",
+    "skdim-twonn": "TwoNN",
+    "skdim-mom": "MOM",
+}
+
+
+def _peer_call(fn: Callable[[np.ndarray], Any], x: np.ndarray) -> float:
+    """``float(fn(x))`` with the peer's warnings silenced; whatever it raises becomes a
+    ValueError (a failed estimate, NaN in the table)."""
+    import warnings
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return float(fn(x))
+    except ValueError:
+        raise
+    except Exception as exc:  # a peer's failure, whatever it is, is a failed estimate
+        raise ValueError(f"{type(exc).__name__}: {exc}") from exc
+
+
+def _skdim_dimension(class_name: str, x: np.ndarray) -> float:
+    import skdim
+
+    return _peer_call(lambda s: getattr(skdim.id, class_name)().fit(s).dimension_, x)
+
+
+def _state_distance(vectors: np.ndarray, vector: np.ndarray) -> np.ndarray:
+    """nolds' ``dist(2d-array, 1d-array)`` for embedded vectors that are whole states
+    (``emb_dim=1``: shapes ``(k, 1, d)`` and ``(1, d)``): the Euclidean distance of each."""
+    diff = np.asarray(vectors, dtype=np.float64) - vector
+    flat = diff.reshape(diff.shape[0], math.prod(diff.shape[1:]))  # (0, d) for the last state
+    return np.sqrt((flat**2).sum(axis=1))
+
+
+def _nolds_corr_dim(x: np.ndarray) -> float:
+    import nolds
+
+    def call(states: np.ndarray) -> float:
+        # RANSAC (sklearn, no random_state) draws from NumPy's legacy global state
+        saved = np.random.get_state()  # noqa: NPY002
+        np.random.seed(0)  # noqa: NPY002
+        try:
+            return nolds.corr_dim(states, 1, dist=_state_distance)
+        finally:
+            np.random.set_state(saved)  # noqa: NPY002
+
+    return _peer_call(call, np.asarray(x, dtype=np.float64))
+
+
+def _import_problem(module: str) -> str | None:
+    """Why ``module`` does not import (any exception: nolds 0.6.3 raises a TypeError on
+    Python 3.11), or None."""
+    import importlib
+    import warnings
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # nolds 0.6.2 on pkg_resources: deprecated
+            importlib.import_module(module)
+    except Exception as exc:
+        return f"{module}: {type(exc).__name__}: {exc}"
+    return None
+
+
+def peer_estimators() -> dict[str, Estimator]:
+    """The peer estimators (module docstring), name -> :class:`Estimator`; ``ImportError``
+    saying ``pip install 'lowdim[peers]'`` when scikit-dimension or nolds does not import."""
+    problems = [p for p in map(_import_problem, ("skdim", "nolds")) if p]
+    if problems:
+        raise ImportError(
+            f"the peer estimators need scikit-dimension and nolds: {_PEERS_HINT} "
+            f"({'; '.join(problems)})"
+        )
+    from functools import partial
+
+    table = {
+        name: Estimator(
+            name,
+            partial(_skdim_dimension, class_name),
+            "correlation",
+            f"scikit-dimension skdim.id.{class_name}() at its defaults (peer)",
+        )
+        for name, class_name in _SKDIM_CLASSES.items()
+    }
+    table["nolds-corr-dim"] = Estimator(
+        "nolds-corr-dim",
+        _nolds_corr_dim,
+        "correlation",
+        "nolds.corr_dim on the states (emb_dim=1, Euclidean distance), its defaults (peer)",
+    )
+    return table
+
+
+def estimators(peers: bool = False) -> dict[str, Estimator]:
     """The estimator table, name -> :class:`Estimator`, in display order; ``correlation`` and
-    ``mle`` only when their modules import."""
+    ``mle`` only when their modules import; ``peers=True`` adds :func:`peer_estimators` (an
+    ``ImportError`` when their packages are missing)."""
     table = {
         "lower-mesh": Estimator(
             "lower-mesh", _lower_mesh, "box", "lower box-mesh dimension (Algorithm 2)"
@@ -117,14 +244,24 @@ def estimators() -> dict[str, Estimator]:
         )
     table["madogram"] = Estimator("madogram", madogram, "graph", "variation estimator, order 1")
     table["variogram"] = Estimator("variogram", variogram, "graph", "variation estimator, order 2")
+    if peers:
+        table.update(peer_estimators())
     return table
+
+
+def noises_for(system: str, noises: Iterable[float]) -> tuple[float, ...]:
+    """The noise levels ``system`` runs at: all of them, or only 0 for a system whose own
+    jitter is its noise (``takes_noise=False``: the fixed points)."""
+    if SYSTEMS[system].takes_noise:
+        return tuple(noises)
+    return tuple(v for v in noises if v == 0)
 
 
 @dataclass(frozen=True)
 class SuiteConfig:
-    """What to run. ``estimator_names`` empty: every estimator of :func:`estimators`.
-    ``realisations_at`` overrides ``realisations`` for the sizes it names (fewer for the
-    largest, where the run is slow)."""
+    """What to run. ``estimator_names`` empty: every estimator of :func:`estimators`
+    (``peers=True``: with the peer estimators). ``realisations_at`` overrides
+    ``realisations`` for the sizes it names (fewer for the largest, where the run is slow)."""
 
     systems: tuple[str, ...] = tuple(SYSTEMS)
     sizes: tuple[int, ...] = (800, 2000, 10_000)
@@ -133,23 +270,25 @@ class SuiteConfig:
     estimator_names: tuple[str, ...] = ()
     seed: int = 0
     realisations_at: tuple[tuple[int, int], ...] = ()
+    peers: bool = False
 
     def realisations_for(self, n: int) -> int:
         return dict(self.realisations_at).get(n, self.realisations)
 
     def chosen_estimators(self) -> tuple[str, ...]:
-        return self.estimator_names or tuple(estimators())
+        return self.estimator_names or tuple(estimators(self.peers))
 
 
 FULL = SuiteConfig()
-"""The suite of issue 18: 10 systems x n in (800, 2000, 10000) x noise in (0, 0.01) x 30."""
+"""The suite of issues 18 and 31: every system (the 10 of issue 18 and 7 gaits) x n in (800,
+2000, 10000) x noise in (0, 0.01) x 30 realisations."""
 QUICK = SuiteConfig(sizes=(800,), realisations=2)
 """A small version for tests and a first look: n = 800 (the paper's), 2 realisations."""
 
 
 def check_config(config: SuiteConfig) -> SuiteConfig:
     """``config`` with its names and numbers checked; ``ValueError`` says what is wrong."""
-    table = estimators()
+    table = estimators(config.peers)
     unknown = [s for s in config.systems if s not in SYSTEMS]
     if unknown or not config.systems:
         raise ValueError(
@@ -159,6 +298,10 @@ def check_config(config: SuiteConfig) -> SuiteConfig:
         )
     unknown = [e for e in config.estimator_names if e not in table]
     if unknown:
+        if unknown[0] in PEERS:
+            raise ValueError(
+                f"{unknown[0]!r} is a peer estimator: ask for the peers (peers=True, --peers)"
+            )
         missing = {"correlation", "mle"} - set(table)
         hint = f" ({', '.join(sorted(missing))} not importable here)" if missing else ""
         raise ValueError(f"unknown estimator {unknown[0]!r}; choose from {', '.join(table)}{hint}")
@@ -189,6 +332,10 @@ def check_config(config: SuiteConfig) -> SuiteConfig:
             "estimators need a time series with a graph dimension: a flow or fBm; the others "
             "a set: not fBm)"
         )
+    if not any(noises_for(s, config.noises) for s in config.systems):
+        raise ValueError(
+            "the chosen systems (fixed points) run at noise 0 only: add 0 to the noise levels"
+        )
     return config
 
 
@@ -200,6 +347,7 @@ class _Task:
     noises: tuple[float, ...]
     estimator_names: tuple[str, ...]
     seed: int
+    peers: bool = False
 
 
 def _stable_id(name: str) -> int:
@@ -222,11 +370,11 @@ _Record = tuple[str, int, float, str, int, float, float, str]
 def _run_task(task: _Task) -> list[_Record]:
     """One realisation: draw the set, add each noise level, run each applicable estimator."""
     system = SYSTEMS[task.system]
-    table = estimators()
+    table = estimators(task.peers)
     rng, noise_seq = realisation_rngs(task.seed, task.system, task.n, task.realisation)
     clean = system(task.n, rng, noise=0.0)
     out: list[_Record] = []
-    for noise in task.noises:
+    for noise in noises_for(task.system, task.noises):
         x = add_noise(clean, noise, np.random.default_rng(noise_seq))
         for name in task.estimator_names:
             estimator = table[name]
@@ -258,7 +406,7 @@ class SuiteResult:
 
     def to_dict(self) -> dict[str, Any]:
         """Everything as JSON-ready values (``lowdim bench estimators --json``)."""
-        table = estimators()
+        table = estimators(self.config.peers)
         names = self.config.chosen_estimators()
         return {
             "rows": self.rows,
@@ -267,6 +415,7 @@ class SuiteResult:
                     "known": SYSTEMS[s].known,
                     "citation": SYSTEMS[s].citation,
                     "description": SYSTEMS[s].description,
+                    "family": SYSTEMS[s].family,
                 }
                 for s in self.config.systems
             },
@@ -289,7 +438,7 @@ class SuiteResult:
 
 
 def _summaries(config: SuiteConfig, records: Iterable[_Record]) -> list[dict[str, Any]]:
-    table = estimators()
+    table = estimators(config.peers)
     grouped: dict[tuple[str, int, float, str], list[_Record]] = {}
     for record in records:
         grouped.setdefault(record[:4], []).append(record)
@@ -344,12 +493,13 @@ def run_suite(
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise ValueError(f"jobs must be an integer >= 1, got {jobs!r}")
     names = config.chosen_estimators()
+    table = estimators(config.peers)
     tasks = [
-        _Task(s, n, r, tuple(config.noises), names, config.seed)
+        _Task(s, n, r, tuple(config.noises), names, config.seed, config.peers)
         for s in config.systems
         for n in config.sizes
         for r in range(config.realisations_for(n))
-        if any(estimators()[e].target in SYSTEMS[s].known for e in names)
+        if any(table[e].target in SYSTEMS[s].known for e in names) and noises_for(s, config.noises)
     ]
     total = len(tasks)
     records: list[_Record] = []
