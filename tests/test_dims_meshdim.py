@@ -145,8 +145,9 @@ def test_last_segment_into_one_box_is_left_out_by_default():
     log_m = np.log(plain.mesh_sizes[plain.fit_start :])
     log_d = np.log(plain.box_sizes[plain.fit_start :])
     last_slope = -(log_m[-1] - log_m[-2]) / (log_d[-1] - log_d[-2])
-    assert plain.upper == pytest.approx(last_slope)
-    assert default.upper < plain.upper
+    assert last_slope > 2  # steeper than any set in 2 coordinates: held at 2, and said so
+    assert plain.upper == 2.0 and plain.capped
+    assert default.upper < plain.upper and not default.capped
     assert plain.upper_segment == len(plain.mesh_sizes) - 2
 
 

@@ -73,8 +73,12 @@ MIN_COPIES = 0.5
 """Revisits need at least this many copies per reference state on average below the plateau."""
 MIN_SPAN = 2.0
 """The fit region spans at least this factor in ``r`` (past the neighbour limit if need be)."""
+MIN_RESOLVED_SPAN = 1.5
+"""Less than this factor of resolved scales above the revisit scale: no scaling region (0)."""
 EDGE_REACH = 2.0**0.25
-"""The likelihood's window ends move to the widest gap within this ratio of them."""
+"""The likelihood's window ends move to the widest gap within this ratio of them..."""
+MIN_GAP = 1.05
+"""...when it is at least this ratio (a count that steps: a lattice-like sample)."""
 RADII_PER_OCTAVE = 8
 _SEED = 31  # the subsamples of states: fixed, so an estimate never depends on a global state
 _TOP_SUBSET = 128  # reference states whose counts place the top of the radii
@@ -160,8 +164,8 @@ def set_dimensions(
     n, n_dims = states.shape
     e = _exponent(states)
     w = _auto_theiler(states, e) if _is_auto(theiler) else _check_theiler(theiler, n)
-    extent = float(np.linalg.norm(np.ptp(states, axis=0)))
-    if not extent > RESOLUTION:
+    extent = float(np.linalg.norm(np.ptp(np.ldexp(states, -e), axis=0)))  # in units of 2**e
+    if not extent > np.ldexp(RESOLUTION, -e):
         return _nothing_resolved(w, n, revisits=n > 1)
     pairs = _NeighbourPairs(states, e, w)
     reach = max_fraction * max(pairs.pool - 1 - 2 * w, 1)  # curvature: a share of the states
@@ -336,6 +340,8 @@ class _Counts:
         if idx.size < 2:
             return 0.0, 0.0, 0.0, 0.0
         corner = self.d[idx - 1]
+        if corner[-1] < MIN_RESOLVED_SPAN * corner[0]:  # e.g. a fall, then lying still
+            return 0.0, 0.0, 0.0, 0.0
         log_r, log_c = np.log(corner), np.log((idx - base).astype(np.float64))
         lo, hi = _flattest_window(log_r, log_c, math.log(window))
         dx = log_r[lo:hi] - log_r[lo:hi].mean()
@@ -363,7 +369,8 @@ class _Counts:
         if hi <= lo:
             return k
         ratios = d[lo : hi + 1] / d[lo - 1 : hi]
-        return lo + int(np.argmax(ratios))
+        best = int(np.argmax(ratios))
+        return lo + best if ratios[best] >= MIN_GAP else k  # no step to cut between: stay
 
     def _between(self, k: int) -> float:
         """Halfway between the ``k``-th and the ``k+1``-th distance: the edge of a cell, so a
