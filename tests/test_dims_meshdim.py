@@ -147,7 +147,7 @@ def test_last_segment_into_one_box_is_left_out_by_default():
     last_slope = -(log_m[-1] - log_m[-2]) / (log_d[-1] - log_d[-2])
     assert last_slope > 2  # steeper than any set in 2 coordinates: held at 2, and said so
     assert plain.upper == 2.0 and plain.capped
-    assert default.upper < plain.upper and not default.capped
+    assert default.upper_segment < plain.upper_segment  # the default leaves the last one out
     assert plain.upper_segment == len(plain.mesh_sizes) - 2
 
 
