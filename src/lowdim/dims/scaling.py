@@ -330,10 +330,10 @@ class _Counts:
         grid = grid[grid > rev]
         counts = np.searchsorted(self.d, grid, side="right")
         beyond = (counts - base) / self.references
+        if not (beyond > 0).any():  # nothing resolved past the copies
+            return 0.0, 0.0, 0.0, 0.0
         keep = (beyond >= min_neighbors) & (beyond <= limit)
         start = int(np.argmax(keep)) if keep.any() else int(np.argmax(beyond > 0))
-        if not (beyond > 0).any():
-            return 0.0, 0.0, 0.0, 0.0
         # at least a factor MIN_SPAN in r: a gait of few samples a turn has no more room
         keep[start:] |= grid[start:] <= grid[start] * MIN_SPAN
         idx = np.unique(counts[keep])  # corners, each once
