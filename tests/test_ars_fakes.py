@@ -64,3 +64,28 @@ def lq_rollout(env, W, b, mean, std, *, steps, rng, record_states=False, init=No
         final_x=np.zeros(P),
         steps_taken=P * steps,
     )
+
+
+def test_a_post_that_trains_under_noise_gets_it_on_every_rollout_and_others_get_none():
+    """``lower-mesh-noisy`` (paper Section 4's suggestion) asks the rollout for Table 2's noise;
+    every other built-in post trains noiselessly, as the paper did."""
+    from lowdim.ars import ARSConfig, ars_epoch, epoch_rng
+    from lowdim.policy import LinearPolicy
+    from lowdim.postprocess import make_postprocessor, postprocessor_names
+    from lowdim.profile import TABLE2_ACTION_STD, TABLE2_OBS_STD
+
+    env = LinearQuadratic(nsim=4)
+    seen: list[dict] = []
+
+    def recording_rollout(*args, **kw):
+        seen.append({k: kw[k] for k in ("action_std", "obs_std") if k in kw})
+        return lq_rollout(*args, **kw)
+
+    config = ARSConfig(directions=2, top=1, rollout_steps=300, transient=10)
+    for name in postprocessor_names():
+        seen.clear()
+        policy = LinearPolicy.zeros(env.obs_dim, env.act_dim)
+        post = make_postprocessor(name)
+        ars_epoch(policy, env, post, config, epoch_rng(0, 0), rollout_fn=recording_rollout)
+        want = {"action_std": TABLE2_ACTION_STD, "obs_std": TABLE2_OBS_STD}
+        assert seen == [want if name == "lower-mesh-noisy" else {}], name

@@ -151,3 +151,20 @@ def test_cli_bad_inputs_exit_2(tmp_path, extra, message):
     r = CliRunner().invoke(app, ["evaluate", str(tmp_path / "p.npz"), "--steps", "10", *extra])
     assert r.exit_code == 2, r.output
     assert message in r.output
+
+
+def test_still_share_reads_a_standing_policy_as_still_and_a_gait_as_moving():
+    from lowdim.evaluate import STILL_STEP, still_share
+
+    t = np.arange(2000)
+    gait = np.stack([np.cos(t * 0.2), np.sin(t * 0.2), np.cos(t * 0.4)], axis=1)
+    assert still_share(gait) == 0.0
+    standing = np.ones((2000, 3)) + 1e-6 * np.random.default_rng(0).standard_normal((2000, 3))
+    assert still_share(standing) == 1.0
+    # a fall, then lying still: the share of the time spent lying
+    fall = np.concatenate([gait[:500], np.repeat(gait[499:500], 1500, axis=0)])
+    assert still_share(fall) == pytest.approx(1500 / 1999)
+    # steps just above and just below the threshold
+    line = np.outer(np.arange(10), [1.0, 0.0]) * (STILL_STEP * 1.01)
+    assert still_share(line) == 0.0 and still_share(line / 1.02) == 1.0
+    assert np.isnan(still_share(gait[:1])) and np.isnan(still_share(np.full((5, 2), np.nan)))

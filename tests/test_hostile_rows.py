@@ -296,7 +296,7 @@ def test_an_unmeasurable_dimension_leaves_out_its_row_not_the_whole_file(tmp_pat
             terminated=np.zeros(2, bool), final_x=np.array([1.0, 1.0]), lower=values,
             upper=values, madogram=values, variogram=values, disturbed=True,
             failed_authors=np.array([False, True]), reference_final_x=1.0,
-            correlation=values, mle=values,
+            correlation=values, mle=values, revisit_scale=values, still=values,
         )  # fmt: skip
 
     monkeypatch.setattr(evaluate, "evaluate_policy", fake_evaluate)

@@ -222,3 +222,20 @@ def test_refusals_of_folders_and_lists(tmp_path):
     with pytest.raises(ValueError, match="at least one run"):
         train_lockstep([], [], threads=1)
     assert not (tmp_path / "a").exists()
+
+
+def test_lockstep_refuses_a_post_that_trains_under_noise(tmp_path):
+    """One batched rollout would draw every run's noise together, so no run would be the one
+    it is alone: refused before anything is written."""
+    from lowdim.lockstep import train_lockstep
+    from lowdim.run import TrainConfig
+
+    configs = [
+        TrainConfig(env="HalfCheetah", post=p, seed=0) for p in ("lower-mesh", "lower-mesh-noisy")
+    ]
+    outs = [tmp_path / "a", tmp_path / "b"]
+    with pytest.raises(
+        ValueError, match="run 1's post-processor 'lower-mesh-noisy' trains under noise"
+    ):
+        train_lockstep(configs, outs)
+    assert not any(o.exists() for o in outs)

@@ -93,8 +93,9 @@ def test_builtin_registry_facts():
         "upper-mesh",
         "correlation",
         "mle",
+        "lower-mesh-noisy",
     }
-    assert postprocess.posts_in_table("mesh") == ("lower-mesh", "upper-mesh")
+    assert postprocess.posts_in_table("mesh") == ("lower-mesh", "upper-mesh", "lower-mesh-noisy")
     assert set(postprocess.posts_in_table("variation")) == {"madogram", "variogram"}
     with pytest.raises(ValueError, match="unknown report table"):
         postprocess.posts_in_table("nope")

@@ -92,8 +92,9 @@ def test_one_pass_writes_the_store(tiny):
     assert set(table["disturbance"]) == {"none", "table2", "action"}
     assert set(table["metric"]) <= set(store.METRICS)
     undisturbed = table[table.disturbance == "none"]
-    # 2 posts x 2 seeds x 2 episodes x 8 metrics (return, 6 dimensions, failed)
-    assert len(undisturbed) == 64
+    # 2 posts x 2 seeds x 2 episodes x 10 metrics (return, 6 dimensions, failed, revisit
+    # scale, still share)
+    assert len(undisturbed) == 80
     assert set(undisturbed["metric"]) == set(store.METRICS)
     robust = table[table.disturbance == "action"]
     assert set(robust["post"]) == {"identity", "lower-mesh"} and set(robust["metric"]) == {"failed"}

@@ -24,9 +24,9 @@ from lowdim.experiment.grid import build_grid
 from lowdim.experiment.tasks import shipped_policy
 
 STUDY_POSTS = {
-    "HalfCheetah": {"identity", "lower-mesh", "mle", "correlation"},
-    "Hopper": {"madogram", "lower-mesh", "mle", "correlation"},
-    "Walker2d": {"identity", "lower-mesh", "mle", "correlation"},
+    "HalfCheetah": {"identity", "lower-mesh", "mle", "correlation", "lower-mesh-noisy"},
+    "Hopper": {"madogram", "lower-mesh", "mle", "correlation", "lower-mesh-noisy"},
+    "Walker2d": {"identity", "lower-mesh", "mle", "correlation", "lower-mesh-noisy"},
 }
 
 
@@ -118,7 +118,7 @@ def test_a_tiny_study_runs_end_to_end(tmp_path):
     command += ["--env", "Hopper", "--out", str(out), "--json", "--no-progress", "--no-report"]
     done = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
-    assert json.loads(done.stdout)["runs_trained"] == 4  # madogram installed, 3 trained
+    assert json.loads(done.stdout)["runs_trained"] == 5  # madogram installed, 4 trained
     manifest = json.loads((out / store.MANIFEST_NAME).read_text())
     assert manifest["complete"] is True
     # The store holds Hopper alone, with its own posts; madogram came from the package.

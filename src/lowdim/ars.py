@@ -256,6 +256,7 @@ def ars_epoch(
             rng=rng,
             record_states=True,
             **clip,
+            **post.training_noise(),  # drawn from rng after the reset noise
         )
     return finish_epoch(plan, result, post, threads=threads, first_epoch=first_epoch)
 

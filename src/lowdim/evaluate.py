@@ -100,6 +100,9 @@ class Evaluation:
     # (episodes,) with set_dimensions: the scale (normalised units) within which each episode's
     # trajectory comes back to its own states (0: it does not); lowdim.dims.SetDimensions
     revisit_scale: np.ndarray | None = None
+    # (episodes,): the share of each episode's steps (after the transient) that move the
+    # normalised state by at most STILL_STEP: near 1 for a policy that stands or lies still
+    still: np.ndarray | None = None
 
     @property
     def unstable_mask(self) -> np.ndarray:
@@ -159,6 +162,7 @@ class Evaluation:
                 and self.revisit_scale is not None
                 else {}
             ),
+            "still_mean": _nanmean(self.still) if self.still is not None else float("nan"),
             "failure_rate": self.failure_rate,
             "episodes": self.episodes,
             "env": self.env,
@@ -272,6 +276,22 @@ def check_evaluation_options(
             "use fewer {episodes} or {steps}",
             ("episodes", "steps"),
         )
+
+
+STILL_STEP = 1e-3
+"""A step that moves the normalised state (about unit spread per coordinate) by at most this
+(Euclidean) is standing still: a gait's steps are hundreds of times longer."""
+
+
+def still_share(states: np.ndarray) -> float:
+    """The share of the steps of ``states`` (time, coordinates) that move by at most
+    :data:`STILL_STEP`; NaN for fewer than two states. A policy that stands, or falls and
+    lies still, reads near 1: its low dimension is that of a point, not of a gait."""
+    states = np.asarray(states, dtype=np.float64)
+    if len(states) < 2 or not np.all(np.isfinite(states)):
+        return float("nan")
+    steps = np.linalg.norm(np.diff(states, axis=0), axis=1)
+    return float(np.mean(steps <= STILL_STEP))
 
 
 def trajectory_dimensions(
@@ -466,6 +486,7 @@ def evaluate_policy(
         correlation=dims[:, 4] if set_dimensions else None,
         mle=dims[:, 5] if set_dimensions else None,
         revisit_scale=dims[:, 6] if set_dimensions else None,
+        still=np.array([still_share(states) for states in trajectories]),
         disturbed=disturbed,
         failed_authors=failed_authors,
         reference_final_x=reference_x,

@@ -257,6 +257,15 @@ def _check_lockstep(configs: list[TrainConfig], outs: list[Any], env_names: bool
                 f"lockstep runs share one env, so they must have the same {what}: run 0 has "
                 f"{values[0]!r}, run {other} has {values[other]!r}; train them in separate groups"
             )
+    noisy = next(
+        (i for i, c in enumerate(configs) if configured_postprocessor(c).training_noise()), None
+    )
+    if noisy is not None:  # one rollout draws every run's noise: not what each run draws alone
+        raise ValueError(
+            f"run {noisy}'s post-processor {configs[noisy].post!r} trains under noise, which "
+            "lockstep training cannot give each run as it would alone; train it on its own "
+            "(reproduce: [train] lockstep = false)"
+        )
     from lowdim.envs.gym_env import is_gym_name
 
     if is_gym_name(configs[0].env_id):

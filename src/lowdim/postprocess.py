@@ -16,6 +16,10 @@ on the states the policy acted on, normalised with the policy's running mean/std
 - ``correlation`` / ``mle``: beyond the paper, the correlation dimension and the
   maximum-likelihood dimension of :mod:`lowdim.dims`, clipped and measured like the mesh ones
   (``Tr`` left out, ``n_obs / 2`` for a terminated rollout).
+- ``lower-mesh-noisy``: ``lower-mesh`` trained under Table 2's noise (action 0.01, observation
+  0.001 std) on every training rollout: the paper's own suggestion (Section 4, "if we were to add
+  noise at training time, the learning may be able to find ways to lower the mesh dimension that
+  is more robust to noise").
 - ``madogram`` / ``variogram``: the variation estimators of the Appendix (order 1 / 2) over the
   whole rollout, inserted directly (no clipping, no transient, as in the paper). Decisions where
   the paper is silent: a terminated rollout is measured over the states it has (termination
@@ -50,6 +54,8 @@ from typing import ClassVar
 
 import numpy as np
 
+from lowdim.profile import TABLE2_ACTION_STD, TABLE2_OBS_STD
+
 TRANSIENT_STEPS = 200
 """Tr of Section 3.1: states before this step are left out of the mesh dimension."""
 
@@ -79,6 +85,16 @@ class PostProcessor:
     report_tables: ClassVar[tuple[str, ...]] = ()
     """The report's tables that compare it with the baseline (:data:`REPORT_TABLES`); every
     post appears in Table 4 (robustness) and the learning curves whatever this says."""
+    train_action_std: ClassVar[float] = 0.0
+    """Gaussian noise (std) on every training rollout's actions (0: none, as the paper)."""
+    train_obs_std: ClassVar[float] = 0.0
+    """Gaussian noise (std) on the observations the policy sees in training (0: none)."""
+
+    @classmethod
+    def training_noise(cls) -> dict[str, float]:
+        """The rollout options of its training noise (empty without noise)."""
+        noise = {"action_std": cls.train_action_std, "obs_std": cls.train_obs_std}
+        return {key: float(value) for key, value in noise.items() if value}
 
     def dimension(self, states: np.ndarray, terminated: bool) -> float:
         """``D`` for one rollout: ``states`` (length, n_obs), normalised, until termination."""
@@ -274,6 +290,15 @@ class LowerMesh(MeshDimension):
     report_tables = ("mesh", "set")
 
 
+class LowerMeshUnderNoise(LowerMesh):
+    """``lower-mesh`` trained with Table 2's noise on every rollout (paper Section 4's
+    suggestion): ARS then favours policies whose dimension stays low when disturbed."""
+
+    name = "lower-mesh-noisy"
+    train_action_std = TABLE2_ACTION_STD
+    train_obs_std = TABLE2_OBS_STD
+
+
 class UpperMesh(MeshDimension):
     name = "upper-mesh"
     bound = "upper"
@@ -382,7 +407,16 @@ def register(factory: Callable[..., PostProcessor], name: str | None = None) -> 
     POSTPROCESSORS[key] = factory
 
 
-for _cls in (Identity, Madogram, Variogram, LowerMesh, UpperMesh, Correlation, MaximumLikelihood):
+for _cls in (
+    Identity,
+    Madogram,
+    Variogram,
+    LowerMesh,
+    UpperMesh,
+    Correlation,
+    MaximumLikelihood,
+    LowerMeshUnderNoise,
+):
     register(_cls)
 
 

@@ -86,7 +86,18 @@ RESULT_COLUMNS = ("env", "post", "seed", "episode", "disturbance", "level", "met
 DISTURBANCES = RESULT_DISTURBANCES
 """The ``disturbance`` column's values: ``none``, every registered disturbance
 (:mod:`lowdim.disturbance`), ``table2`` (a live view)."""
-METRICS = ("return", "lower", "upper", "madogram", "variogram", "correlation", "mle", "failed")
+METRICS = (
+    "return",
+    "lower",
+    "upper",
+    "madogram",
+    "variogram",
+    "correlation",
+    "mle",
+    "failed",
+    "revisit_scale",  # within it the trajectory returns to its own states (0: it does not)
+    "still",  # the share of steps that barely move the state (lowdim.evaluate.still_share)
+)
 MANIFEST_NAME = "manifest.json"
 RESULTS_NAME = "results.csv"
 RUNS_DIR = "runs"

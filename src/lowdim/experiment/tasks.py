@@ -350,7 +350,10 @@ class EvalTask:
             "return": result.returns,
             **{name: getattr(result, name) for name in layout.DIMENSION_METRICS},
             "failed": np.asarray(result.failed, dtype=np.float64),  # an unstable one failed
+            "revisit_scale": result.revisit_scale,
+            "still": result.still,
         }
+        metrics = {name: values for name, values in metrics.items() if values is not None}
         rows = layout.result_rows(self.env, self.post, self.seed, self.kind, level, metrics)
         extra = {
             "task": list(self.key),
