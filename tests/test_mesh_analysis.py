@@ -484,3 +484,36 @@ def test_a_cheetah_that_flips_undisturbed_is_refused(tmp_path):
     for extra in ([], ["--section", "time", "--section-steps", 10]):
         r = run(path, "--no-progress", "--mc-episodes", "0", *extra)
         assert_one_line_error(r, "without any push", code=1)
+
+
+def test_the_default_box_is_halved_until_the_mesh_has_structure(monkeypatch):
+    """A one-cell mesh's MFPT is a geometric survival time that agrees with Monte Carlo by
+    construction: with the default box size the mesh is grown again at half the size while it
+    has fewer than 10 cells (at most 3 times), and every mesh tried is kept as the curve; a box
+    size the user gives is kept as given."""
+    from types import SimpleNamespace
+
+    import lowdim.analysis.metastability as meta
+
+    grown: list[float] = []
+
+    class CellsGrowAsTheBoxShrinks:
+        def __init__(self, policy, options):
+            self.options, self.nominal = options, None
+
+        def mesh(self, d, **_):
+            grown.append(d)
+            return SimpleNamespace(box_size=d, cells=int(12 / d), complete=True, resolved=True)
+
+    monkeypatch.setattr(meta, "PolicyMeshStudy", CellsGrowAsTheBoxShrinks)
+    options = meta.MeshOptions(env="HalfCheetah", magnitude=150.0)
+    result = meta.analyze(None, options, mc_episodes=0)  # default box 4: 3, 6, then 12 cells
+    assert grown == [4.0, 2.0, 1.0] and result.mesh.box_size == 1.0 and result.mesh.cells == 12
+    assert [m.box_size for m in result.curve] == [1.0, 2.0, 4.0]
+    grown.clear()
+    result = meta.analyze(None, options, 4.0, mc_episodes=0)
+    assert grown == [4.0] and result.mesh.cells == 3 and result.curve == []
+    grown.clear()
+    monkeypatch.setattr(meta, "MIN_INFORMATIVE_CELLS", 10_000)  # never reached: 3 halvings
+    assert meta.analyze(None, options, mc_episodes=0).mesh.box_size == 0.5
+    assert grown == [4.0, 2.0, 1.0, 0.5]

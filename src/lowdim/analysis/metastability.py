@@ -114,6 +114,13 @@ def mesh_defaults(env: str) -> MeshDefaults:
 
 
 DEFAULT_PUSHES = 8
+MIN_INFORMATIVE_CELLS = 10
+"""A mesh of fewer cells is uninformative: with one cell its MFPT is a geometric survival time,
+equal to Monte Carlo's by construction whatever the dynamics (issue 32's Hopper case: one cell
+at box size 4, 17 at 1.0, 27 at 0.5, all agreeing with Monte Carlo)."""
+MAX_BOX_HALVINGS = 3
+"""With the default box size, a mesh of fewer than :data:`MIN_INFORMATIVE_CELLS` cells is grown
+again at half the box size, at most this many times (4 -> 2 -> 1 -> 0.5)."""
 DEFAULT_MAX_CELLS = 5_000
 DEFAULT_MC_EPISODES = 200
 DEFAULT_MC_MAX_STEPS = 2000
@@ -567,6 +574,8 @@ class MeshAnalysis:
             "magnitude": self.options.magnitude,
             "push_steps": self.options.push_steps,
             "cells": mesh.cells,
+            # fewer than MIN_INFORMATIVE_CELLS: the MFPT is a survival time, not the mesh's
+            "informative": mesh.cells >= MIN_INFORMATIVE_CELLS,
             "samples_per_cell": mesh.samples_per_cell,
             "samples": mesh.samples,
             "refine_rounds": mesh.refine_rounds,
@@ -614,6 +623,18 @@ class MeshAnalysis:
         return out
 
 
+def _refine_box(mesh: Mesh, tried: int) -> bool:
+    """Whether the default box size is halved after ``mesh``: too few cells to be informative,
+    halvings left, and the mesh neither capped nor out of transitions (a finer one would be
+    too)."""
+    return (
+        mesh.cells < MIN_INFORMATIVE_CELLS
+        and tried <= MAX_BOX_HALVINGS
+        and mesh.complete
+        and mesh.resolved
+    )
+
+
 def analyze(
     policy: LinearPolicy,
     options: MeshOptions,
@@ -630,9 +651,10 @@ def analyze(
     min_failures: int = DEFAULT_MIN_FAILURES,
     max_transitions: int = DEFAULT_MAX_TRANSITIONS,
 ) -> MeshAnalysis:
-    """The whole analysis: mesh at ``box_size`` (``None``, like ``samples_per_cell``: the task's
-    default), Monte Carlo (``mc_episodes`` 0: skipped), and meshes at ``curve_box_sizes`` for a
-    plot."""
+    """The whole analysis: mesh at ``box_size``, Monte Carlo (``mc_episodes`` 0: skipped), and
+    meshes at ``curve_box_sizes`` for a plot. ``box_size`` ``None`` (like ``samples_per_cell``):
+    the task's default, halved up to :data:`MAX_BOX_HALVINGS` times while the mesh has fewer
+    than :data:`MIN_INFORMATIVE_CELLS` cells (the meshes tried are the result's ``curve``)."""
     started = time.perf_counter()
     options, d = check_analysis_options(
         options,
@@ -659,14 +681,23 @@ def analyze(
         "on_sweep": on_sweep,
     }
     mesh = study.mesh(d, **grow)
+    tried = [mesh]
+    # the default box: halved while the mesh is too coarse to say more than Monte Carlo does
+    while box_size is None and _refine_box(mesh, len(tried)):
+        d /= 2
+        say(f"{mesh.cells} cells (fewer than {MIN_INFORMATIVE_CELLS}): mesh at box size {d:g}")
+        mesh = study.mesh(d, **grow)
+        tried.append(mesh)
     mc = None
     if mc_episodes:
         say(f"Monte Carlo: {mc_episodes} episodes")
         mc = study.monte_carlo(episodes=mc_episodes, max_steps=mc_max_steps)
-    curve = []
+    curve = list(tried) if len(tried) > 1 else []
+    done = {m.box_size for m in curve}
     for x in sizes:
-        if x == d:
-            curve.append(mesh)
+        if x in done or x == d:
+            if x == d and x not in done:
+                curve.append(mesh)
             continue
         say(f"mesh at box size {x:g} (plot)")
         curve.append(study.mesh(x, **grow))

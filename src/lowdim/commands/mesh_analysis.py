@@ -70,7 +70,8 @@ def mesh_analysis(
     box_size: float | None = typer.Option(
         None,
         help="Box size d of the mesh, in policy-normalised units "
-        f"[{_per_task('box_size', 'other tasks {}')}].",
+        f"[{_per_task('box_size', 'other tasks {}')}, halved up to 3 times while the mesh has "
+        "fewer than 10 cells].",
     ),
     pushes: int = typer.Option(
         8, show_default=False, help="K: push angles, one per sector of the circle [8]."
@@ -152,7 +153,11 @@ def mesh_analysis(
 ) -> None:
     """Mesh-based metastability: MFPT of the reachable mesh vs Monte Carlo (Byl & Tedrake 2009)."""
     from lowdim.analysis import MeshOptions
-    from lowdim.analysis.metastability import check_analysis_options, mesh_defaults
+    from lowdim.analysis.metastability import (
+        MIN_INFORMATIVE_CELLS,
+        check_analysis_options,
+        mesh_defaults,
+    )
     from lowdim.commands.learn import _load_for_eval
 
     # every option first, so a typo costs nothing; the policy file after (it names the env)
@@ -243,6 +248,14 @@ def mesh_analysis(
             f"lowdim: note: the mesh reached --max-cells {max_cells}; "
             f"{result.mesh.outside} transitions left it and count as failures, so mfpt_mesh is "
             "a lower bound (raise --max-cells or --box-size)",
+            soft_wrap=True,
+        )
+    if not summary["informative"]:
+        stderr.print(
+            f"lowdim: note: the mesh has {result.mesh.cells} cell(s), fewer than "
+            f"{MIN_INFORMATIVE_CELLS}: its MFPT is a survival time that agrees with Monte Carlo "
+            "by construction and says nothing about the states' structure (pass a smaller "
+            "--box-size)",
             soft_wrap=True,
         )
     if not result.mesh.resolved:
