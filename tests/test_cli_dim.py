@@ -157,3 +157,21 @@ def test_dim_bad_profile_or_d0_is_one_line(tmp_path, circle_states, args):
     np.save(path, circle_states)
     result = run("dim", path, *args)
     assert result.exit_code == 2 and "lowdim: error:" in result.output
+
+
+def test_bench_estimators_speed_gives_the_ratio_of_the_set_estimators_to_the_mesh(monkeypatch):
+    """``--speed`` times both sides on the same states in one process; the ratio is their
+    quotient (no wall-clock bound: machines are noisy)."""
+    import lowdim.dims.suite as suite
+
+    monkeypatch.setattr(suite, "SPEED_SIZES", (300, 600))
+    monkeypatch.setattr(suite.speed_ratios, "__defaults__", ((300, 600), 2, 0))
+    result = runner.invoke(app, ["bench", "estimators", "--speed", "--json"])
+    assert result.exit_code == 0, result.output
+    rows = json.loads(result.stdout)["speed"]
+    assert [r["n"] for r in rows] == [300, 600]
+    for r in rows:
+        assert r["mesh_ms"] > 0 and r["correlation_and_mle_ms"] > 0
+        assert r["ratio"] == pytest.approx(r["correlation_and_mle_ms"] / r["mesh_ms"])
+    text = runner.invoke(app, ["bench", "estimators", "--speed"]).stdout
+    assert "n =    300" in text and "x the mesh" in text

@@ -406,6 +406,20 @@ def _realisations_at(text: str, sizes: tuple[int, ...]) -> tuple[tuple[int, int]
     return tuple(pairs)
 
 
+def _print_speed(as_json: bool) -> None:
+    from lowdim.dims.suite import speed_ratios
+
+    rows = speed_ratios()
+    if as_json:
+        emit({"speed": rows}, True)
+        return
+    for row in rows:
+        typer.echo(
+            f"n = {row['n']:>6}: mesh {row['mesh_ms']:.3g} ms, correlation and MLE "
+            f"{row['correlation_and_mle_ms']:.3g} ms: {row['ratio']:.1f}x the mesh"
+        )
+
+
 @bench_app.command("estimators")
 def bench_estimators(
     realisations: int | None = typer.Option(
@@ -466,6 +480,13 @@ def bench_estimators(
     quick: bool = typer.Option(
         False, "--quick", help="A small suite (n = 800, 2 realisations): seconds."
     ),
+    speed: bool = typer.Option(
+        False,
+        "--speed",
+        help="Only the speed ratio: correlation and MLE (one call) over the mesh dimension's "
+        "time on the same gait, at 800 and 10,000 states (run with one thread, e.g. "
+        "OMP_NUM_THREADS=1, for the issue's measure).",
+    ),
     plot: Path | None = typer.Option(
         None,
         "--plot",
@@ -489,6 +510,10 @@ def bench_estimators(
     """
     from lowdim.dims.reference import SYSTEMS
     from lowdim.dims.suite import FULL, QUICK, SuiteConfig, check_config, estimators, run_suite
+
+    if speed:
+        _print_speed(as_json)
+        return
 
     base = QUICK if quick else FULL
     if as_json and markdown:

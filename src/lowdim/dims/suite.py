@@ -612,3 +612,44 @@ def markdown_tables(result: SuiteResult) -> str:
         + markdown(*time_table(result), 1)
         + "\n"
     )
+
+
+SPEED_SIZES = (800, 10_000)
+"""The sizes of the speed benchmark: a training rollout after its transient, an evaluation's."""
+SPEED_PERIOD = 37.3
+"""Samples per turn of the benchmark's gait (a drifting closed curve in 17 coordinates)."""
+
+
+def speed_ratios(
+    sizes: Iterable[int] = SPEED_SIZES, repeats: int = 5, seed: int = 0
+) -> list[dict[str, Any]]:
+    """The time of the correlation and MLE dimensions (one :func:`set_dimensions` call gives
+    both) over that of :func:`mesh_dimension` on the same states, in this process, at each
+    size: the gait of :func:`lowdim.dims.reference.periodic_orbit` (``SPEED_PERIOD`` samples a
+    turn, noise 0.01). Each time is the fastest of ``repeats`` calls after one warm-up call, so
+    the ratio is a property of the code rather than of a noisy machine's slowest moment."""
+    from lowdim.dims import mesh_dimension
+    from lowdim.dims.reference import periodic_orbit
+    from lowdim.dims.scaling import set_dimensions
+
+    rows = []
+    for n in sizes:
+        x = periodic_orbit(int(n), np.random.default_rng(seed), period=SPEED_PERIOD)
+        best = {}
+        for name, fn in (("mesh", mesh_dimension), ("set", set_dimensions)):
+            fn(x)
+            times = []
+            for _ in range(repeats):
+                start = time.perf_counter()
+                fn(x)
+                times.append(time.perf_counter() - start)
+            best[name] = min(times)
+        rows.append(
+            {
+                "n": int(n),
+                "mesh_ms": 1e3 * best["mesh"],
+                "correlation_and_mle_ms": 1e3 * best["set"],
+                "ratio": best["set"] / best["mesh"],
+            }
+        )
+    return rows
