@@ -12,6 +12,9 @@
   level, with the Table 4 interval (seed bootstrap, or a Wilson interval over rollouts when
   there are too few seeds; the caption says which).
 - ``return_vs_lower.png``: return against lower mesh dimension, one point per seed and post.
+- ``policies_<env>.png``: the per-policy analysis (:mod:`~lowdim.report.policies`) as a grid,
+  rows disturbances and columns metrics, failure rate against the metric, one point per
+  policy coloured by arm, degenerate policies hollow.
 
 Each function returns the written path, or None (with a note in ``store.notes``) when the store
 holds nothing to draw; a figure never stops the report.
@@ -27,6 +30,7 @@ import numpy as np
 import pandas as pd
 
 from lowdim._io import atomic_write_bytes
+from lowdim.report.policies import Policies, metric_label
 from lowdim.report.reader import (
     POSTS,
     Store,
@@ -362,3 +366,57 @@ def return_vs_lower(store: Store, path: Path) -> Path | None:
         ax.legend(fontsize=8)
     _suptitle(fig, "Return against lower mesh dimension: one point per seed and post-processor")
     return _save(fig, path)
+
+
+def per_policy(policies: Policies, path: Path) -> Path:
+    """``policies_<env>.png``: rows disturbances, columns metrics; one point per policy
+    (metric on x, failure rate on y) coloured by arm, degenerate policies hollow."""
+    dists, metrics = list(policies.levels), policies.metrics
+    frame, hollow = policies.frame, policies.degenerate
+    plt = _pyplot()
+    fig, axes = plt.subplots(
+        len(dists),
+        len(metrics),
+        figsize=(2.6 * len(metrics), 2.4 * len(dists) + 0.8),
+        squeeze=False,
+        layout="constrained",
+    )
+    for row, dist in enumerate(dists):
+        for col, metric in enumerate(metrics):
+            ax = axes[row][col]
+            for post in dict.fromkeys(frame.index.get_level_values("post")):
+                mine = frame.index.get_level_values("post") == post
+                for empty in (False, True):
+                    pts = frame[mine & (hollow.to_numpy() == empty)]
+                    color = _color(post)
+                    ax.scatter(
+                        pts[metric],
+                        pts[f"fail_{dist}"],
+                        s=18,
+                        facecolors="none" if empty else color,
+                        edgecolors=color,
+                        label=post if not empty and row == col == 0 else None,
+                    )
+            ax.set_ylim(-0.05, 1.05)
+            _spread_x(ax, frame[metric])
+            ax.grid(alpha=0.3)
+            ax.tick_params(labelsize=7)
+            if row == len(dists) - 1:
+                ax.set_xlabel(metric_label(policies, metric), fontsize=8)
+            if col == 0:
+                ax.set_ylabel(f"failure rate, {dist}", fontsize=8)
+    axes[0][0].legend(fontsize=7)
+    _suptitle(
+        fig,
+        f"{policies.env}: failure rate against each undisturbed metric, one point per policy\n"
+        "(hollow: degenerate, it fell or stood still undisturbed)",
+    )
+    return _save(fig, path)
+
+
+def _spread_x(ax, values: pd.Series) -> None:
+    """A log x axis when a few policies sit far above the rest (a madogram of 16 beside ones
+    near 1 would squash every other point against the axis); rho is about ranks either way."""
+    finite = values[np.isfinite(values)]
+    if len(finite) and bool((finite > 0).all()) and finite.max() > 5 * finite.median():
+        ax.set_xscale("log")

@@ -2,7 +2,8 @@
 
 Order of work: read and check the store (:mod:`~lowdim.report.reader`; a bad store stops here
 with a :class:`~lowdim.report.reader.StoreError` before anything is written), build Tables 1-4
-(:mod:`~lowdim.report.tables`), draw the figures (:mod:`~lowdim.report.figures`), render the
+(:mod:`~lowdim.report.tables`), the per-policy analysis (:mod:`~lowdim.report.policies`, when
+the store has robustness rows), draw the figures (:mod:`~lowdim.report.figures`), render the
 rollout overlay if asked and possible (:mod:`~lowdim.report.render`), then write ``index.md``
 last, so an ``index.md`` on disk always belongs to a finished report. Every file is written
 atomically (:mod:`lowdim._io`) and only under ``DIR/report``, a real folder of the store's (a
@@ -10,9 +11,15 @@ link in its place, or in it, is refused before anything is written).
 
 Layout of ``DIR/report/``::
 
-    index.md                 the report: run facts, what the numbers show, Tables 1-4, figures
+    index.md                 the report: run facts, what the numbers show, Tables 1-4, the
+                             per-policy analysis, figures
     table1.csv ... table4.csv one row per cell (tables.CSV_COLUMNS)
+    per_policy.csv           one row per (env, disturbance, metric, subset): Spearman rho of
+                             failure rate with the metric over policies, its bootstrap
+                             interval and p, the partial rho given the return
+                             (policies.CSV_COLUMNS; only with robustness rows)
     learning_curves.png  mesh_sizes.png  failure_rates.png  return_vs_lower.png
+    policies_<env>.png       per-policy scatter grid (failure rate against each metric)
     rollout_<env>.png        rendered overlay (when rendering works)
 """
 
@@ -23,13 +30,14 @@ from pathlib import Path
 
 from lowdim._io import atomic_write_text, safe_dir
 from lowdim._text import markdown_safe
-from lowdim.experiment.store import REPORT_DIR
-from lowdim.report import figures
+from lowdim.experiment.store import REPORT_DIR, env_folder
+from lowdim.report import figures, policies
 from lowdim.report.reader import Store, load_store, run_folders
 from lowdim.report.summary import findings, manifest_facts
 from lowdim.report.tables import Table, all_tables, baseline_post
 
 INDEX_NAME = "index.md"
+PER_POLICY_NAME = "per_policy.csv"
 
 
 @dataclass
@@ -116,6 +124,7 @@ def build_report(out: Path, *, render: bool | None = None) -> ReportResult:
         ),
     ]
     result.figures = [p for _, p in drawn if p is not None]
+    per_policy = _per_policy(store, out, report_dir, result)
 
     rendered: list[Path] = []
     if render is False:
@@ -126,8 +135,26 @@ def build_report(out: Path, *, render: bool | None = None) -> ReportResult:
         result.render_note = f"Rendered rollouts: {note}."
         result.figures += rendered
     result.notes = list(store.notes)
-    atomic_write_text(result.index, _index(store, tables, drawn, rendered, result), root=out)
+    text = _index(store, tables, drawn, rendered, result, per_policy)
+    atomic_write_text(result.index, text, root=out)
     return result
+
+
+def _per_policy(store: Store, out: Path, report_dir: Path, result: ReportResult) -> str:
+    """Write ``per_policy.csv`` and the scatter grids; returns the index section ("" when the
+    store has no robustness rows: then there is nothing to correlate failures with)."""
+    analysis = policies.analyse(store)
+    if analysis is None:
+        return ""
+    path = report_dir / PER_POLICY_NAME
+    atomic_write_text(path, analysis.table.to_csv(index=False), root=out)
+    result.tables.append(path)
+    images: dict[str, str] = {}
+    for task in analysis.policies:
+        image = figures.per_policy(task, report_dir / f"policies_{env_folder(task.env)}.png")
+        result.figures.append(image)
+        images[task.env] = image.name
+    return policies.markdown(analysis, images)
 
 
 def _index(
@@ -136,6 +163,7 @@ def _index(
     drawn: list[tuple[str, Path | None]],
     rendered: list[Path],
     result: ReportResult,
+    per_policy: str = "",
 ) -> str:
     lines = ["# lowdim reproduce: report", ""]
     lines.append(
@@ -175,6 +203,8 @@ def _index(
         lines.append(table.markdown)
         lines.append(f"CSV: [{table.key}.csv]({table.key}.csv)")
         lines.append("")
+    if per_policy:
+        lines += [per_policy, ""]
     lines += ["## Figures", ""]
     for title, path in drawn:
         if path is not None:
