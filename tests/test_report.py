@@ -245,8 +245,9 @@ def test_cli_json_and_no_render(store: Path) -> None:
     assert result.exit_code == 0, result.output
     data = json.loads(result.stdout)
     assert data["index"].endswith("report/index.md")
-    assert [Path(p).name for p in data["tables"]] == list(TABLE_FILES)
-    assert {Path(p).name for p in data["figures"]} == set(FIGURE_FILES)
+    # and the per-policy analysis's CSV (the store has robustness rows)
+    assert [Path(p).name for p in data["tables"]] == [*TABLE_FILES, "per_policy.csv"]
+    assert {Path(p).name for p in data["figures"]} == {*FIGURE_FILES, f"policies_{ENV}.png"}
     assert data["rendered"] is False
 
 
@@ -436,7 +437,7 @@ def test_every_figure_title_fits_inside_its_figure(tmp_path: Path, monkeypatch) 
 
     monkeypatch.setattr(figures, "_save", checking_save)
     write_report(root, render=False)
-    assert set(checked) == set(FIGURE_FILES)
+    assert set(checked) == {*FIGURE_FILES, f"policies_{ENV}.png"}
 
 
 def test_captions_say_how_to_read_each_estimator_and_table6_needs_its_metrics(tmp_path):
