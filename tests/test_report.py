@@ -193,8 +193,20 @@ def test_table_numbers_equal_a_recomputation(store: Path, key: str, disturbance:
             if post == "identity":
                 assert row["test_note"] == "baseline"
             else:
-                p = sp_stats.ttest_ind(per_seed, base_seed, equal_var=False).pvalue
-                assert row["p_value"] == pytest.approx(p, rel=1e-9)
+                # the same seeds in both: the paired t-test (and its interval), undefined
+                # where every seed moves by the same amount (this store's shifts)
+                assert row["test_method"] == "paired t on per-seed differences"
+                d = per_seed - base_seed
+                if np.ptp(d) <= 1e-12 * np.abs(np.r_[per_seed, base_seed]).max():
+                    assert np.isnan(row["p_value"]) and np.isnan(row["diff_ci_low"])
+                    assert row["test_note"] == "n/a (the per-seed differences do not vary)"
+                else:
+                    result = sp_stats.ttest_rel(per_seed, base_seed)
+                    assert row["p_value"] == pytest.approx(result.pvalue, rel=1e-9)
+                    ci = result.confidence_interval()
+                    assert row["diff_ci_low"] == pytest.approx(ci.low, rel=1e-9)
+                    assert row["diff_ci_high"] == pytest.approx(ci.high, rel=1e-9)
+                    assert row["p_holm"] >= row["p_value"]
             cell = paper.paper_cell(
                 paper.TABLE1 if key == "table1" else paper.TABLE2, ENV, post, metric
             )

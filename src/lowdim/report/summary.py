@@ -1,13 +1,15 @@
-"""The report's prose: "what the numbers show", generated from the statistics, and the facts
-of the run from the manifest.
+"""The report's prose: "what the numbers show", generated from the statistics, the method
+paragraph that says how they were computed, and the facts of the run from the manifest.
 
 Each sentence is one comparison the paper makes, stated with the numbers that decide it: the
-direction and size of the change, and whether the seeds resolve it: its 95% bootstrap interval
-over seeds (paired by seed where the runs are) excludes 0 or not, with the Welch test's p-value
-beside it (alone, p < :data:`ALPHA`, where there is no interval: fewer than 3 seeds).
-Nothing here is hand-written about a particular result, so the
-paragraph stays honest when the numbers change; where a comparison cannot be made (a post
-missing, too few seeds) it is left out or says "n/a".
+direction and size of the change, and whether the seeds resolve it, by one procedure
+(:func:`lowdim.report.stats.t_comparison`): the 95% t interval of the difference of seed means
+(paired by seed where the runs are, Welch otherwise) excludes 0 exactly when the same t-test's
+p < :data:`ALPHA`, and the sentence gives that p beside the interval and the p Holm-adjusted over
+the comparisons of the table on the task, saying whether the difference survives it. A
+difference whose interval includes 0 is said to be not resolved. Nothing here is hand-written
+about a particular result, so the paragraph stays honest when the numbers change; where a
+comparison cannot be made (a post missing, too few seeds, no spread) it is left out or says why.
 """
 
 from __future__ import annotations
@@ -18,36 +20,101 @@ from typing import Any
 import pandas as pd
 
 from lowdim._text import markdown_safe
-from lowdim.report.stats import format_p
+from lowdim.report.stats import ALPHA, PAIRED_METHOD, format_p
 from lowdim.report.tables import METRIC_LABELS, Table, fmt_value
 
-ALPHA = 0.05
+METHOD_TITLE = "How the differences are judged"
+
+
+def method_paragraph() -> str:
+    """The report's method paragraph (Markdown, one paragraph): the unit, the interval and the
+    test, the multiplicity adjustment, and why, with references."""
+    return (
+        "**Method.** The unit of replication is the seed: each seed's rollouts are averaged "
+        "into one per-seed mean, and every interval and test is over those means, never over "
+        'the pooled rollouts (Colas et al. 2018, "How many random seeds?", on why the seed '
+        "is the unit and how few seeds resolve how little). Each arm's 95% interval of its "
+        "mean is a percentile bootstrap over seeds and its IQM the mean of the middle half of "
+        'the seeds, as rliable reports them (Agarwal et al. 2021, "Deep RL at the edge of the '
+        'statistical precipice"); they describe an arm. A post-processor is compared with '
+        "its baseline by one procedure that gives both the interval of the difference of seed "
+        "means and its p-value: the paired t interval and paired t-test on the per-seed "
+        "differences when both arms have the same seeds (a mesh post-processor continues "
+        "each seed's baseline policy), Welch's t interval and test otherwise (Welch 1947; "
+        "Welch-Satterthwaite degrees of freedom). The interval therefore excludes 0 exactly "
+        "when p < 0.05. A table makes many such comparisons on a task (every post-processor, "
+        "metric and level), so beside each p-value stands the same p Holm-adjusted over those "
+        "comparisons (Holm 1979), which keeps the chance of any false difference in the table "
+        "at 5%. A difference whose interval includes 0 is not resolved: the seeds neither show "
+        "it nor rule it out. Where a group has fewer than 2 seeds, or no spread, there is no "
+        "interval and no test, and the report says so."
+    )
+
+
+def _reason(note: str) -> str:
+    """``"n/a (needs 2+ seeds in both)"`` -> ``"needs 2+ seeds in both"``."""
+    note = note.strip()
+    if note.startswith("n/a (") and note.endswith(")"):
+        return note[len("n/a (") : -1]
+    return note.removeprefix("n/a").strip() or "undefined"
 
 
 def _verdict(
-    p: float | None, note: str, interval: tuple[float, float] | None = None, metric: str = ""
+    p: float | None,
+    note: str,
+    interval: tuple[float, float] | None = None,
+    metric: str = "",
+    *,
+    p_holm: float | None = None,
+    paired: bool = False,
+    family: int | None = None,
 ) -> str:
-    """Whether the seeds resolve the difference: by its 95% bootstrap interval over seeds when
-    there is one (it excludes 0 or not), with the Welch test's p-value beside it."""
-    if interval is not None:
-        low, high = (fmt_value(metric, v) for v in interval)
-        test = f"Welch {format_p(p, note)}"
-        if interval[0] > 0 or interval[1] < 0:
-            return (
-                f"the seeds' 95% interval of the difference, [{low}, {high}], excludes 0 ({test})"
-            )
-        return (
-            f"the seeds' 95% interval of the difference, [{low}, {high}], includes 0: no "
-            f"difference is resolved ({test})"
-        )
+    """Whether the seeds resolve the difference, by the t interval and the t-test of one
+    procedure (so they agree: the interval excludes 0 exactly when p < ALPHA), with the
+    p-value Holm-adjusted over the ``family`` comparisons of the table on the task."""
+    kind = "paired" if paired else "Welch"
     if p is None:
-        return f"the test is {note or 'n/a'}"
+        return f"no interval or test of the difference can be given: {_reason(note or 'n/a')}"
+    test = f"{kind} {format_p(p)}"
+    over = "the table's comparisons" if family is None else f"the table's {family} comparisons"
+    if interval is None:  # a frame without the interval columns: the test alone
+        if p < ALPHA:
+            return f"the seeds support the difference ({test})"
+        return f"the seeds do not resolve a difference ({test})"
+    low, high = (fmt_value(metric, v) for v in interval)
+    what = f"the 95% {kind} t interval of the difference of seed means, [{low}, {high}]"
+    excludes = interval[0] > 0 or interval[1] < 0
+    if excludes != (p < ALPHA):  # not from one procedure (never so from t_comparison)
+        side = "excludes" if excludes else "includes"
+        return (
+            f"not resolved: {what}, {side} 0 but {test} disagrees, so the seeds are not read "
+            "as settling it"
+        )
     if p < ALPHA:
-        return f"the seeds support the difference ({format_p(p)})"
-    return f"the seeds do not support a difference ({format_p(p)})"
+        text = f"the seeds resolve it: {what}, excludes 0 ({test})"
+        if p_holm is None:
+            return text
+        if p_holm < ALPHA:
+            return f"{text}, and it holds after Holm's adjustment over {over} ({format_p(p_holm)})"
+        return (
+            f"{text}, but not after Holm's adjustment over {over} ({format_p(p_holm)}): "
+            "with this many tests it may be chance"
+        )
+    holm_text = "" if p_holm is None else f"; Holm-adjusted over {over}, {format_p(p_holm)}"
+    return f"no difference is resolved: {what}, includes 0 ({test}{holm_text})"
 
 
-def _sentence(frame: pd.DataFrame, env: str, post: str, metric: str, what: str) -> str | None:
+def _family_size(frame: pd.DataFrame, env: str) -> int:
+    """How many comparisons the Holm adjustment of ``env`` in this table ran over."""
+    rows = frame[frame["env"] == env]
+    return int(rows["p_value"].notna().sum())
+
+
+def _sentence(
+    frame: pd.DataFrame, env: str, post: str, metric: str, what: str, family: int | None = None
+) -> str | None:
+    """One comparison's sentence; ``family``: the Holm family's size (default: the comparisons
+    of ``env`` in ``frame``)."""
     rows = frame[(frame["env"] == env) & (frame["metric"] == metric)]
     cand = rows[rows["post"] == post]
     if cand.empty:
@@ -60,13 +127,29 @@ def _sentence(frame: pd.DataFrame, env: str, post: str, metric: str, what: str) 
     # The numbers the table prints (mean over seeds x rollouts); the test is on seed means.
     b_text, c_text = fmt_value(metric, float(base["mean"])), fmt_value(metric, float(cand["mean"]))
     seeds = f"{int(base['n_seeds'])} and {int(cand['n_seeds'])} seeds"
+    if "test_method" in cand and str(cand["test_method"]) == PAIRED_METHOD:
+        seeds = f"the same {int(cand['n_seeds'])} seeds"
     p = None if pd.isna(cand["p_value"]) else float(cand["p_value"])
     interval = None
     if "diff_ci_low" in cand and not (
         pd.isna(cand["diff_ci_low"]) or pd.isna(cand["diff_ci_high"])
     ):
         interval = (float(cand["diff_ci_low"]), float(cand["diff_ci_high"]))
-    verdict = _verdict(p, str(cand["test_note"]), interval, metric)
+    p_holm = None
+    if "p_holm" in cand and not pd.isna(cand["p_holm"]):
+        p_holm = float(cand["p_holm"])
+    paired = "test_method" in cand and str(cand["test_method"]) == PAIRED_METHOD
+    if family is None:
+        family = _family_size(frame, env)
+    verdict = _verdict(
+        p,
+        str(cand["test_note"]),
+        interval,
+        metric,
+        p_holm=p_holm,
+        paired=paired,
+        family=family,
+    )
     if b_text == c_text:
         return (
             f"{post} leaves {env}'s {what} at {c_text} ({cand['baseline']}: {b_text}; {seeds}); "
@@ -114,7 +197,12 @@ def findings(tables: list[Table]) -> list[str]:
         cal = t4[t4["level_kind"] == "calibrated"]
         for (env, dist), group in cal.groupby(["env", "disturbance"], sort=False):
             s = _sentence(
-                group, str(env), "lower-mesh", "failed", f"failure rate under {dist} disturbance"
+                group,
+                str(env),
+                "lower-mesh",
+                "failed",
+                f"failure rate under {dist} disturbance",
+                _family_size(t4, str(env)),  # Holm ran over every level of the task
             )
             if s:
                 level = float(group["level"].iloc[0])

@@ -8,7 +8,8 @@ task's baseline (:func:`~lowdim.report.stats.compare`) and put the paper's numbe
 every number the Markdown shows and more); the Markdown has two parts per table: the paper's
 layout (``ours (paper ...)`` per cell) and a statistics block (per-seed means, their
 interquartile mean, the seed bootstrap interval, and against the baseline the difference of
-seed means with its bootstrap interval and the Welch test's p-value).
+seed means with its t interval and the p-value of the same t-test, paired by seed or Welch,
+and that p-value Holm-adjusted across the comparisons of the table's task).
 
 - Table 1 (``tab:mesh``, noiseless) and Table 2 (the same under the ``table2`` noise): lower
   and upper mesh dimension and return of each task's baseline and the mesh post-processors.
@@ -20,8 +21,9 @@ seed means with its bootstrap interval and the Welch test's p-value).
   the paper's level where the store has it.
 - Table 5 (beyond the paper; issue 11), from ``DIR/mesh_analysis`` instead of results.csv:
   per task, box size and post-processor (the baseline and lower-mesh), the cells of the
-  reachable mesh under pushes and its MFPT, beside the Monte Carlo MFPT, with a Welch test of
-  "lower-mesh needs fewer cells" and "lower-mesh survives longer" on the per-seed values.
+  reachable mesh under pushes and its MFPT, beside the Monte Carlo MFPT, with a t-test (paired
+  by seed or Welch) of "lower-mesh needs fewer cells" and "lower-mesh survives longer" on the
+  per-seed values.
 """
 
 from __future__ import annotations
@@ -46,7 +48,16 @@ from lowdim.disturbance import paper_level as registered_paper_level
 from lowdim.postprocess import posts_in_table
 from lowdim.report import paper_numbers as paper
 from lowdim.report.reader import POSTS, MeshAnalysisRow, Store, read_mesh_analyses
-from lowdim.report.stats import CellStats, Comparison, cell_stats, compare, format_p
+from lowdim.report.stats import (
+    PAIRED_METHOD,
+    WELCH_METHOD,
+    CellStats,
+    Comparison,
+    cell_stats,
+    compare,
+    format_p,
+    holm,
+)
 
 METRIC_LABELS = {
     "lower": "Lower mesh dim.",
@@ -91,7 +102,12 @@ CSV_COLUMNS = [
     "diff_ci_low",
     "diff_ci_high",
     "iqm",
+    "p_holm",  # p_value Holm-adjusted across the comparisons of the table's env (_with_holm)
+    "test_method",  # stats.WELCH_METHOD or stats.PAIRED_METHOD
+    "t_df",  # the t-test's (and interval's) degrees of freedom
 ]
+HOLM_FAMILY = ("env",)
+"""A Holm family: every comparison of one table on one task (posts x metrics x levels)."""
 
 
 @dataclass
@@ -174,7 +190,32 @@ def _row(
         "diff_ci_low": None if test is None else test.diff_low,
         "diff_ci_high": None if test is None else test.diff_high,
         "iqm": cell.iqm,
+        "p_holm": None,  # filled per family by _with_holm
+        "test_method": "" if test is None else test.method,
+        "t_df": None if test is None else test.df,
     }
+
+
+def _with_holm(
+    frame: pd.DataFrame, pairs: Sequence[tuple[str, str]] = (("p_value", "p_holm"),)
+) -> pd.DataFrame:
+    """``frame`` with each ``(p column, adjusted column)`` pair's Holm-adjusted p-values, one
+    family per :data:`HOLM_FAMILY` group (every comparison of the table on one task; several
+    p columns of one row, as Table 5's cells and MFPT tests, join the same family)."""
+    frame = frame.copy()
+    for column in {adjusted for _, adjusted in pairs}:
+        frame[column] = pd.Series([None] * len(frame), index=frame.index, dtype=object)
+    for _, group in frame.groupby(list(HOLM_FAMILY), sort=False):
+        slots = [(index, p_col, adj) for p_col, adj in pairs for index in group.index]
+        raw = [
+            None if _missing(frame.at[i, p_col]) else float(frame.at[i, p_col])
+            for i, p_col, _ in slots
+        ]
+        for (index, _, adjusted), value in zip(slots, holm(raw), strict=True):
+            frame.at[index, adjusted] = value
+    for column in {adjusted for _, adjusted in pairs}:
+        frame[column] = pd.to_numeric(frame[column])
+    return frame
 
 
 def _cells(rows: pd.DataFrame, metrics: Sequence[str]) -> dict[tuple[str, str, str], CellStats]:
@@ -234,7 +275,7 @@ def _dims_table(
                         paper.paper_cell(paper_table, env, post, metric),
                     )
                 )
-    frame = pd.DataFrame.from_records(records, columns=CSV_COLUMNS)
+    frame = _with_holm(pd.DataFrame.from_records(records, columns=CSV_COLUMNS))
     show_paper = bool(paper_table)
     markdown = _dims_markdown(title, frame, layout, metrics, caption, show_paper)
     return Table(key, title, frame, markdown)
@@ -329,8 +370,10 @@ def _iqm_text(metric: str, r: object) -> str:
 
 
 def _test_text(metric: str, r: object, base: str) -> str:
-    """``-0.20 [-0.33, -0.08], p = 0.070``: the difference of seed means, its 95% bootstrap
-    interval (left out when there is none) and the Welch p-value (or why there is none)."""
+    """``-0.20 [-0.33, -0.08], paired p = 0.070, Holm p = 0.420``: the difference of seed
+    means, its 95% t interval (left out when there is none), the p-value of the same t-test
+    (paired or Welch; or why there is none) and that p-value Holm-adjusted over the table's
+    comparisons on the task."""
     if r.post == base:  # type: ignore[attr-defined]
         return "(baseline)"
     diff = _none(r.diff_vs_baseline)  # type: ignore[attr-defined]
@@ -341,14 +384,22 @@ def _test_text(metric: str, r: object, base: str) -> str:
     if shown and low is not None and high is not None:
         shown += f" [{fmt_value(metric, low)}, {fmt_value(metric, high)}]"
     shown += ", " if shown else ""
-    return shown + format_p(_none(r.p_value), str(r.test_note))  # type: ignore[attr-defined]
+    p = _none(r.p_value)  # type: ignore[attr-defined]
+    if p is None:
+        return shown + format_p(None, str(r.test_note))  # type: ignore[attr-defined]
+    kind = "paired " if getattr(r, "test_method", "") == PAIRED_METHOD else "Welch "
+    shown += kind + format_p(p)
+    adjusted = _none(getattr(r, "p_holm", None))
+    return shown + ("" if adjusted is None else f", Holm {format_p(adjusted)}")
 
 
 STATS_CAPTION = (
     "*IQM*: the interquartile mean of the per-seed means (the mean of their middle half). "
-    "*vs baseline*: the difference of seed means from the baseline's, its 95% bootstrap "
-    "interval (paired by seed when both have the same seeds, the per-seed differences "
-    "resampled; 3+ seeds in both) and the Welch t-test's p-value on the per-seed means."
+    "*vs baseline*: the difference of seed means from the baseline's, its 95% t interval and "
+    "the p-value of the same two-sided t-test (*paired*: on the per-seed differences, when "
+    "both have the same seeds; *Welch*: two independent groups), so the interval excludes 0 "
+    "exactly when p < 0.05; *Holm*: that p-value adjusted (Holm 1979) over every comparison "
+    "of this table on the task."
 )
 
 
@@ -525,7 +576,7 @@ def table4(store: Store) -> Table:
                             paper_level(paper.task_of(env), disturbance),
                         )
                     )
-    frame = pd.DataFrame.from_records(records, columns=CSV_COLUMNS)
+    frame = _with_holm(pd.DataFrame.from_records(records, columns=CSV_COLUMNS))
     return Table(key, title, frame, _robust_markdown(title, frame, store))
 
 
@@ -537,11 +588,13 @@ def _robust_markdown(title: str, frame: pd.DataFrame, store: Store) -> str:
     lines.append(
         "Failure rate ± std over seeds x rollouts; *IQM*: the interquartile mean of the "
         "per-seed rates; the 95% CI is over per-seed rates; *vs baseline*: the difference of "
-        "the mean per-seed rate from the baseline's, its 95% bootstrap interval (paired by seed "
-        "when both have the same seeds; 3+ seeds in both) and the Welch t-test's p-value on "
-        "the per-seed rates. *calibrated*: the level where the baseline "
-        "failed about 20% of the time in this store's robustness study; *paper*: the paper's "
-        "level. The paper's number is its own failure rate at its own (calibrated) level."
+        "the mean per-seed rate from the baseline's, its 95% t interval and the p-value of the "
+        "same t-test on the per-seed rates (*paired* by seed when both have the same seeds, "
+        "else *Welch*): the interval excludes 0 exactly when p < 0.05; *Holm*: that p-value "
+        "adjusted over every disturbance, level and post of the task. *calibrated*: the "
+        "level where the baseline failed about 20% of the time in this store's robustness "
+        "study; *paper*: the paper's level. The paper's number is its own failure rate at its "
+        "own (calibrated) level."
     )
     lines.append("")
     head = [
@@ -625,7 +678,10 @@ TABLE5_COLUMNS = [
     "mfpt_diff_vs_baseline",
     "mfpt_p_value",
     "mfpt_test_note",
+    "cells_p_holm",  # Holm over every cells and MFPT test of the task (_with_holm)
+    "mfpt_p_holm",
 ]
+TABLE5_HOLM = (("cells_p_value", "cells_p_holm"), ("mfpt_p_value", "mfpt_p_holm"))
 MIN_SEEDS_TABLE5 = 3
 """Seeds each group needs before Table 5 tests a difference (as the other tables' intervals)."""
 
@@ -642,12 +698,13 @@ def _seed_test(
     base_seeds: Sequence[int] | None = None,
     cand_seeds: Sequence[int] | None = None,
 ) -> Comparison:
-    """Welch on per-seed values; n/a with fewer than :data:`MIN_SEEDS_TABLE5` seeds or an
-    infinite value (a mesh from which no failure is reachable). ``base_seeds``/``cand_seeds``
-    (the seeds of the values, in order) pair the difference's interval by seed when they are
-    the same; without them the groups are treated as independent."""
+    """:func:`~lowdim.report.stats.compare` on per-seed values; n/a with fewer than
+    :data:`MIN_SEEDS_TABLE5` seeds or an infinite value (a mesh from which no failure is
+    reachable). ``base_seeds``/``cand_seeds`` (the seeds of the values, in order) pair the test
+    and its interval by seed when they are the same; without them the groups are treated as
+    independent (Welch)."""
     difference = float(np.mean(cand) - np.mean(base)) if base and cand else math.nan
-    method = "Welch t-test on per-seed values"
+    method = WELCH_METHOD
     if len(base) < MIN_SEEDS_TABLE5 or len(cand) < MIN_SEEDS_TABLE5:
         return Comparison(None, None, difference, method, "n/a (needs 3+ seeds in both)")
     if not all(math.isfinite(v) for v in base + cand):
@@ -666,15 +723,19 @@ def _seed_test(
     return compare(stats[0], stats[1])
 
 
-def _claim(what: str, test: Comparison, wanted_sign: int) -> str:
-    """ "fewer cells: supported by the seeds (p = ...)" and its variants."""
+def _claim(what: str, test: Comparison, wanted_sign: int, p_holm: float | None = None) -> str:
+    """ "fewer cells: supported by the seeds (paired p = ..., Holm p = ...)" and its
+    variants."""
     if test.p_value is None:
         return f"{what}: {test.note}"
+    kind = "paired" if test.method == PAIRED_METHOD else "Welch"
+    ps = f"{kind} {format_p(test.p_value)}"
+    ps += "" if p_holm is None else f", Holm {format_p(p_holm)}"
     if math.isfinite(test.difference) and np.sign(test.difference) != wanted_sign:
-        return f"{what}: no, the other way ({format_p(test.p_value)})"
+        return f"{what}: no, the other way ({ps})"
     if test.p_value < 0.05:
-        return f"{what}: supported by the seeds ({format_p(test.p_value)})"
-    return f"{what}: not supported by the seeds ({format_p(test.p_value)})"
+        return f"{what}: supported by the seeds ({ps})"
+    return f"{what}: not supported by the seeds ({ps})"
 
 
 def table5(store: Store) -> Table | None:
@@ -773,6 +834,7 @@ def table5(store: Store) -> Table | None:
                     error = markdown_safe(r.error)  # the file's own text
                     notes.append(f"{env} {post} seed {r.seed}: not analysed ({error})")
     frame = pd.DataFrame.from_records(records, columns=[*TABLE5_COLUMNS, "_group", "_tests"])
+    frame = _with_holm(frame, TABLE5_HOLM)
     markdown = _table5_markdown(title, frame, notes)
     return Table("table5", title, frame[TABLE5_COLUMNS], markdown)
 
@@ -850,10 +912,12 @@ def _table5_markdown(title: str, frame: pd.DataFrame, notes: list[str]) -> str:
         cells_test, mfpt_test = r["_tests"]
         if cells_test is None:
             continue
+        cells_claim = _claim("fewer cells", cells_test, -1, _none(r["cells_p_holm"]))
+        mfpt_claim = _claim("longer mesh MFPT", mfpt_test, 1, _none(r["mfpt_p_holm"]))
         claims.append(
             f"- {r['env']}, box size {r['box_size']:g}, {r['post']} against {r['baseline']}: "
-            f"{_claim('fewer cells', cells_test, -1)}; {_claim('longer mesh MFPT', mfpt_test, 1)}"
-            f" (Welch on per-seed values)"
+            f"{cells_claim}; {mfpt_claim} (t-tests on per-seed values; Holm over the task's "
+            "tests)"
         )
     if claims:
         lines += ["", *claims]
