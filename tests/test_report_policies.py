@@ -198,3 +198,11 @@ def test_no_robustness_rows_no_section(tmp_path: Path) -> None:
     build_report(root, render=False)
     assert "Per-policy analysis" not in (root / "report" / "index.md").read_text()
     assert not (root / "report" / "per_policy.csv").exists()
+
+
+def test_one_failing_policy_gives_no_correlation(tmp_path: Path) -> None:
+    policies = _graded()
+    for i, p in enumerate(policies):
+        p["fails"] = _fails(3 if i == 5 else 0)  # 7 policies never fail, one does
+    row = _row(analyse(load_store(make_store(tmp_path / "s", policies))).table, "lower")
+    assert math.isnan(row["rho"]) and math.isnan(row["rho_low"]) and math.isnan(row["partial_rho"])

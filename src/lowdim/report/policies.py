@@ -209,15 +209,29 @@ def _revisiting(undisturbed: pd.DataFrame) -> pd.Series:
     return (scale["value"] > 0).groupby([scale["post"], scale["seed"]]).mean() >= 0.5
 
 
-def _constant(values: np.ndarray) -> bool:
-    return bool(np.ptp(values) == 0)
+MIN_OFF_MODE = 3
+"""A side on which fewer policies than this differ from its most common value (17 policies
+that never fail beside one that does) gives no rank correlation: rho would be that one
+policy's rank, and its bootstrap interval an artefact of whether a resample holds it."""
+
+
+def _usable(*sides: np.ndarray) -> bool:
+    """Enough pairs, and enough spread on every side, for a rank correlation to mean much."""
+    if sides[0].size < MIN_POLICIES:
+        return False
+    for values in sides:
+        _, counts = np.unique(values, return_counts=True)
+        if values.size - counts.max() < MIN_OFF_MODE:
+            return False
+    return True
 
 
 def spearman(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
     """Spearman's rho and its two-sided p-value (``scipy.stats.spearmanr``); NaN for fewer
-    than :data:`MIN_POLICIES` pairs or a constant side (rho is undefined there)."""
+    than :data:`MIN_POLICIES` pairs or a side with under :data:`MIN_OFF_MODE` policies off
+    its most common value."""
     x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
-    if x.size < MIN_POLICIES or _constant(x) or _constant(y):
+    if not _usable(x, y):
         return math.nan, math.nan
     result = sp_stats.spearmanr(x, y)
     return float(result.statistic), float(result.pvalue)
@@ -235,9 +249,9 @@ def bootstrap_rho(
 ) -> tuple[float, float]:
     """95% percentile-bootstrap interval of Spearman's rho over the pairs (the policies),
     from a fixed-seed generator so a report is reproducible. Resamples in which one side is
-    constant have no rho and are left out; NaN when fewer than :data:`MIN_POLICIES` pairs."""
+    constant have no rho and are left out; NaN where :func:`spearman` is."""
     x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
-    if x.size < MIN_POLICIES or _constant(x) or _constant(y):
+    if not _usable(x, y):
         return math.nan, math.nan
     rng = np.random.default_rng(seed)
     pick = rng.integers(0, x.size, size=(n_resamples, x.size))
@@ -252,11 +266,11 @@ def bootstrap_rho(
 
 def partial_spearman(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[float, float]:
     """Spearman correlation of ``x`` and ``y`` with ``z`` partialled out, and its two-sided
-    p-value (t on ``n - 3`` degrees of freedom); NaN where undefined (too few pairs, a
-    constant side, or ``z`` a monotone function of ``x`` or ``y``)."""
+    p-value (t on ``n - 3`` degrees of freedom); NaN where undefined (where :func:`spearman`
+    is, for any pair of the three, or ``z`` a monotone function of ``x`` or ``y``)."""
     x, y, z = (np.asarray(v, dtype=float) for v in (x, y, z))
     n = x.size
-    if n < MIN_POLICIES or any(_constant(v) for v in (x, y, z)):
+    if not _usable(x, y, z):
         return math.nan, math.nan
     rx, ry, rz = (sp_stats.rankdata(v) for v in (x, y, z))
     r = np.corrcoef([rx, ry, rz])
@@ -403,7 +417,7 @@ def _verdict(row: pd.Series) -> str:
     """The answer to "does a lower dimension go with fewer failures?" for one correlation:
     decided by the interval, with the test's p beside it and any disagreement marked."""
     if not math.isfinite(row["rho"]):
-        return "n/a (no spread in failures or in the metric)"
+        return f"n/a (under {MIN_OFF_MODE} policies off the most common failure rate or value)"
     low, high, p = row["rho_low"], row["rho_high"], row["p"]
     above, below = math.isfinite(low) and low > 0, math.isfinite(high) and high < 0
     answer = "yes" if above else "reverse" if below else "unresolved"
@@ -486,7 +500,9 @@ def markdown(analysis: PolicyAnalysis, figures: dict[str, str] | None = None) ->
         "Spearman rho with the return partialled out (its p from a t-test on n - 3 degrees of "
         "freedom). Degenerate policies (fell undisturbed, or a mean `still` share above "
         f"{STILL_LIMIT:g}) read a low dimension because they stopped, not because of their "
-        "gait; the second table leaves them out.",
+        "gait; the second table leaves them out. n/a: fewer than "
+        f"{MIN_OFF_MODE} policies off the most common failure rate (or metric value), where "
+        "rho would be one or two policies' ranks.",
         "",
     ]
     for policies in analysis.policies:
