@@ -368,6 +368,9 @@ def test_verdict_never_says_excludes_zero_beside_a_large_p() -> None:
     # "excludes 0" read as resolved beside p > 0.05
     old = _verdict(0.106, "", (-0.25, -0.04), "failed")
     assert old.startswith("not resolved") and "disagrees" in old
+    # a bound that rounds to 0 is shown with the digits that say which side it is on
+    assert "[-0.20, 0.0031], includes 0" in _verdict(0.053, "", (-0.2, 0.0031), "failed")
+    assert "[-0.20, -0.0031], excludes 0" in _verdict(0.04, "", (-0.2, -0.0031), "failed")
     assert "no interval or test" in _verdict(None, "n/a (the per-seed differences do not vary)")
     assert _verdict(None, "n/a (needs 2+ seeds in both)").endswith("needs 2+ seeds in both")
     assert _verdict(0.01, "") == "the seeds support the difference (Welch p = 0.010)"

@@ -199,7 +199,10 @@ def t_comparison(baseline: np.ndarray, candidate: np.ndarray, *, paired: bool) -
             return undefined("n/a (no spread between seeds)")
         va, vb = float(a.var(ddof=1)) / a.size, float(b.var(ddof=1)) / b.size
         se = math.sqrt(va + vb)
-        df = (va + vb) ** 2 / (va**2 / (a.size - 1) + vb**2 / (b.size - 1))
+        if not se > 0:  # a spread that underflows
+            return undefined("n/a (test undefined)")
+        wa, wb = va / (va + vb), vb / (va + vb)  # Welch-Satterthwaite, scale-free
+        df = 1.0 / (wa**2 / (a.size - 1) + wb**2 / (b.size - 1))
     if not (se > 0 and math.isfinite(se) and math.isfinite(df)):
         return undefined("n/a (test undefined)")
     t = difference / se

@@ -81,7 +81,7 @@ def _verdict(
         if p < ALPHA:
             return f"the seeds support the difference ({test})"
         return f"the seeds do not resolve a difference ({test})"
-    low, high = (fmt_value(metric, v) for v in interval)
+    low, high = (_bound(metric, v) for v in interval)
     what = f"the 95% {kind} t interval of the difference of seed means, [{low}, {high}]"
     excludes = interval[0] > 0 or interval[1] < 0
     if excludes != (p < ALPHA):  # not from one procedure (never so from t_comparison)
@@ -102,6 +102,15 @@ def _verdict(
         )
     holm_text = "" if p_holm is None else f"; Holm-adjusted over {over}, {format_p(p_holm)}"
     return f"no difference is resolved: {what}, includes 0 ({test}{holm_text})"
+
+
+def _bound(metric: str, value: float) -> str:
+    """An interval bound as the table prints it, with more digits where that reads as 0 but is
+    not (``[-0.20, 0.00], includes 0`` would hide which side of 0 the bound is)."""
+    text = fmt_value(metric, value)
+    if value != 0 and text.lstrip("-+").strip("0.") == "":
+        return f"{value:.2g}"
+    return text
 
 
 def _family_size(frame: pd.DataFrame, env: str) -> int:
