@@ -47,6 +47,7 @@ from typing import Any
 import numpy as np
 
 from lowdim._io import SimulationWarnings, simulation_warnings_counted
+from lowdim.envs.physics import DEFAULT_PHYSICS, get_physics
 from lowdim.limits import MAX_EPISODES, MAX_STEPS
 from lowdim.params import ParamError, Rule, check_memory, escape
 from lowdim.policy import DEFAULT_STD_FLOOR, LinearPolicy, Policy
@@ -350,7 +351,7 @@ def evaluate_policy(
     state_mean: np.ndarray | None = None,
     state_std: np.ndarray | None = None,
     push_body: str | None = None,
-    physics: str = "mujoco",
+    physics: str = DEFAULT_PHYSICS,
     device: str = "cpu",
 ) -> Evaluation:
     """Run ``episodes`` rollouts of ``steps`` steps in one batch and measure them (paper
@@ -371,7 +372,7 @@ def evaluate_policy(
     returns wrong, non-finite actions (:func:`~lowdim.envs.rollout.rollout_callable`).
     ``push_body``: the body a ``gym:<id>`` MujocoEnv is pushed on (pushes there need it; a task
     is pushed on its torso, which is the only body it accepts). ``physics``/``device``: the
-    back end that simulates (:mod:`lowdim.envs.warp_physics`; default ``mujoco.batch``).
+    registered back end that simulates (:mod:`lowdim.envs.physics`; default ``mujoco.batch``).
     """
     from lowdim.envs import Push, env_spec
     from lowdim.envs.batch_env import available_cores
@@ -405,10 +406,9 @@ def evaluate_policy(
     )
     # BatchEnv; GymEnv for gym:<id> (pushed on push_body, only when there are pushes)
     body = push_body if push else None
-    if physics == "mujoco" and device == "cpu":
-        batch = make_env(name, episodes, threads, push_body=body)
-    else:
-        batch = make_env(name, episodes, threads, push_body=body, physics=physics, device=device)
+    asked = {"action": action_std, "obs": obs_std, "push": push}
+    get_physics(physics).check_disturbances({kind for kind, on in asked.items() if on})
+    batch = make_env(name, episodes, threads, push_body=body, physics=physics, device=device)
     if linear and (batch.act_dim, batch.obs_dim) != policy.W.shape:
         raise ValueError(
             f"the policy's W has shape {policy.W.shape} but {name} needs "

@@ -247,7 +247,7 @@ def _check_lockstep(configs: list[TrainConfig], outs: list[Any], env_names: bool
         ("environment", lambda c: c.env_id),
         ("rollout steps", lambda c: c.ars.rollout_steps),
         ("training action clipping (profile train_clip_actions)", _clips),
-        ("physics", lambda c: getattr(c, "physics", "mujoco")),
+        ("physics", lambda c: c.physics),
     )
     for what, value in shared:
         values = [value(c) for c in configs]

@@ -50,6 +50,7 @@ from lowdim.ars import (
     epoch_rng,
     prepare_postprocessor,
 )
+from lowdim.envs.physics import DEFAULT_PHYSICS
 from lowdim.policy import LinearPolicy, RunningStats, load_policy
 from lowdim.postprocess import PostProcessor, Variation, make_postprocessor, start_workers
 from lowdim.profile import Profile
@@ -98,14 +99,14 @@ class TrainConfig:
     checkpoint_every: int = CHECKPOINT_EVERY
     # paper or authors (lowdim.profile): step rule, normaliser, clipping, env version, norms
     profile: Profile = field(default_factory=Profile)
-    # the physics back end (lowdim.envs.warp_physics): float32 MuJoCo Warp trains other runs
-    physics: str = "mujoco"
+    # the physics back end (lowdim.envs.physics): float32 MuJoCo Warp trains other runs
+    physics: str = DEFAULT_PHYSICS
 
     def to_dict(self) -> dict[str, Any]:
         out = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in NESTED}
         out["ars"] = self.ars.to_dict()
         out["profile"] = self.profile.to_dict()
-        if self.physics == "mujoco":  # the default: config.json as before the warp back end
+        if self.physics == DEFAULT_PHYSICS:  # config.json as before there were back ends
             del out["physics"]
         return out
 
@@ -144,10 +145,9 @@ class TrainConfig:
             raise ValueError(f"init must be a policy file or run folder, got {self.init!r}")
         if not isinstance(self.profile, Profile):
             raise ValueError(f"profile must be a lowdim.profile.Profile, got {self.profile!r}")
-        from lowdim.envs.warp_physics import PHYSICS
+        from lowdim.envs.physics import get_physics
 
-        if self.physics not in PHYSICS:
-            raise ValueError(f"physics must be one of {', '.join(PHYSICS)}, got {self.physics!r}")
+        backend = get_physics(self.physics)  # ValueError naming the registered back ends
         if not isinstance(self.ars, ARSConfig):
             raise ValueError(f"ars must hold the ARS hyper-parameters, got {self.ars!r}")
         self.ars.validate()
@@ -156,8 +156,7 @@ class TrainConfig:
 
             canonical_env_name(self.env)
             configured_postprocessor(self)
-            if self.physics != "mujoco":
-                check_physics_task(self.env_id, self.physics)
+            backend.check_task(self.env_id)
         return self
 
     @classmethod
@@ -473,29 +472,12 @@ def _default_env_factory(name: str, nsim: int, nthread: int | None) -> Any:
     return make_env(name, nsim, nthread)  # BatchEnv, or GymEnv for gym:<id>
 
 
-def check_physics_task(env_id: str, physics: str) -> None:
-    """``ValueError`` unless ``physics`` can simulate ``env_id`` (the warp back end: lowdim's
-    tasks that read only the state, HalfCheetah, Hopper, Walker2d and Swimmer)."""
-    from lowdim.envs.gym_env import is_gym_name
-    from lowdim.envs.specs import env_spec
-
-    if physics == "mujoco":
-        return
-    if is_gym_name(env_id) or env_spec(env_id).needs_derived:
-        raise ValueError(
-            f"--physics {physics} simulates HalfCheetah, Hopper, Walker2d and Swimmer, not "
-            f"{env_id}; use --physics mujoco for it"
-        )
-
-
 def make_physics_env(config: TrainConfig, nsim: int, threads: int | None, device: str) -> Any:
-    """The run's batch of ``nsim`` simulations on its physics back end (``device``: where the
-    warp back end runs; the default back end runs on CPU threads)."""
-    from lowdim.envs.gym_env import make_env
+    """The run's batch of ``nsim`` simulations on its physics back end
+    (:mod:`lowdim.envs.physics`), on ``device``."""
+    from lowdim.envs.physics import get_physics
 
-    if config.physics == "mujoco" and device == "cpu":
-        return _default_env_factory(config.env_id, nsim, threads)
-    return make_env(config.env_id, nsim, threads, physics=config.physics, device=device)
+    return get_physics(config.physics).make_env(config.env_id, nsim, threads, device=device)
 
 
 def env_dims(env: Any) -> tuple[int, int]:

@@ -238,21 +238,34 @@ def emit(result: Mapping[str, Any], as_json: bool, title: str | None = None) -> 
     stdout.print(table)
 
 
-PHYSICS_HELP = (
-    "Physics back end: mujoco (mujoco.batch, float64, CPU threads) or warp (MuJoCo Warp, "
-    "float32, many worlds on a GPU; pip install 'lowdim[warp]') [mujoco]."
-)
-DEVICE_HELP = "Where --physics warp runs: cpu (Warp's CPU device, slow) or cuda (NVIDIA GPU)."
+def _physics_help() -> str:
+    from lowdim.envs.physics import physics_help
+
+    return physics_help()
 
 
-def check_backend(physics: str, device: str) -> None:
-    """Exit 2 with one line unless ``physics``/``device`` name a back end that can run here
-    (for ``warp``: MuJoCo Warp installed, the ``lowdim[warp]`` extra)."""
-    from lowdim.envs.warp_physics import INSTALL_LINE, check_physics, warp_available
+def _device_help() -> str:
+    from lowdim.envs.physics import device_help
+
+    return device_help()
+
+
+PHYSICS_HELP = _physics_help()
+"""``--physics``'s help, from the back-end registry (:mod:`lowdim.envs.physics`)."""
+DEVICE_HELP = _device_help()
+
+
+def check_backend(physics: str, device: str, *, key: str = "--physics") -> None:
+    """Exit 2 with one line unless ``physics``/``device`` name a registered back end that runs
+    on ``device`` and can run here (its packages installed, e.g. the ``lowdim[warp]`` extra).
+    ``key``: how the back end was named (``--physics``, or a config's key)."""
+    from lowdim.envs.physics import get_physics
 
     try:
-        check_physics(physics, device)
+        backend = get_physics(physics)
+        backend.check_device(device, key=key)
     except ValueError as exc:
         fail(exc)
-    if physics == "warp" and not warp_available():
-        fail(f"--physics warp needs MuJoCo Warp, which is not installed; {INSTALL_LINE}")
+    if not backend.available():
+        how = backend.install or "install what it needs"
+        fail(f"{key} {physics} cannot run here: what it needs is not installed; {how}")

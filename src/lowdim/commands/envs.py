@@ -13,6 +13,7 @@ from lowdim.commands._common import (
     exit_on_signals,
     fail,
 )
+from lowdim.envs.physics import DEFAULT_PHYSICS, get_physics, physics_names
 
 ENV_HELP = env_help()
 
@@ -22,7 +23,7 @@ def bench_rollout(
     env: str = typer.Option("HalfCheetah", "--env", help=ENV_HELP),
     policies: int = typer.Option(100, "--policies", help="Linear policies, one simulation each."),
     steps: int | None = typer.Option(
-        None, "--steps", help="Control steps per rollout [1000; 100 with --physics warp]."
+        None, "--steps", help="Control steps per rollout [1000; 100 with --physics]."
     ),
     threads: int | None = typer.Option(
         None, "--threads", help="mujoco.batch threads (default: all cores)."
@@ -32,18 +33,20 @@ def bench_rollout(
     ),
     repeats: int = typer.Option(1, "--repeats", help="Time each loop this often; keep the best."),
     physics: str = typer.Option(
-        "mujoco",
+        DEFAULT_PHYSICS,
         "--physics",
-        help="warp: sweep --worlds on MuJoCo Warp beside mujoco.batch (--steps default 100).",
+        help=f"Another back end than {DEFAULT_PHYSICS} ({', '.join(physics_names()[1:])}, or "
+        "one a module registers): sweep --worlds on it beside the default (--steps default "
+        "100).",
     ),
     device: str = typer.Option("cpu", "--device", help=DEVICE_HELP),
     worlds: str = typer.Option(
-        "128,1024,4096,16384", "--worlds", help="With --physics warp: world counts to sweep."
+        "128,1024,4096,16384", "--worlds", help="With --physics: world counts to sweep."
     ),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
     """Env-steps/s of (a) lowdim's rollout, (b) raw mujoco.batch stepping, (c) Gymnasium v5;
-    with --physics warp, of (a) on MuJoCo Warp at each world count beside mujoco.batch.
+    with --physics (e.g. warp), of (a) on that back end at each world count beside the default.
 
     Policies: W ~ N(0, 0.1^2) (seed 0), b = 0, mean = 0, std = 1; terminated simulations stop.
     """
@@ -51,8 +54,11 @@ def bench_rollout(
     from lowdim.envs.bench import bench_rollout as run
 
     check_backend(physics, device)
-    if physics == "warp":
-        _bench_warp(env, worlds, 100 if steps is None else steps, threads, device, repeats, as_json)
+    if physics != DEFAULT_PHYSICS:  # the world-count sweep of another back end
+        _bench_sweep(
+            env, physics, worlds, 100 if steps is None else steps, threads, device, repeats,
+            as_json,
+        )  # fmt: skip
         return
     steps = 1000 if steps is None else steps
 
@@ -72,17 +78,23 @@ def bench_rollout(
     emit(result, as_json, title=f"lowdim bench rollout: {name}")
 
 
-def _bench_warp(
-    env: str, worlds: str, steps: int, threads: int | None, device: str, repeats: int, js: bool
+def _bench_sweep(
+    env: str,
+    physics: str,
+    worlds: str,
+    steps: int,
+    threads: int | None,
+    device: str,
+    repeats: int,
+    js: bool,
 ) -> None:
-    """``bench rollout --physics warp``: the world-count sweep (issue 22 item 4)."""
+    """``bench rollout --physics NAME``: the world-count sweep of that back end."""
     from lowdim.envs import canonical_env_name
-    from lowdim.envs.bench import bench_warp
-    from lowdim.run import check_physics_task
+    from lowdim.envs.bench import bench_physics
 
     try:
         name = canonical_env_name(env)
-        check_physics_task(name, "warp")
+        get_physics(physics).check_task(name)
     except ValueError as error:
         fail(error)
     try:
@@ -95,13 +107,14 @@ def _bench_warp(
         if value < 1:
             fail(f"{option} must be >= 1, got {value}")
     with exit_on_signals("benchmark stopped"):
-        result = bench_warp(name, counts, steps, threads, device, repeats)
+        result = bench_physics(name, physics, counts, steps, threads, device, repeats)
     if not js:  # one row per world count: env-steps/s on each back end and their ratio
         shown = {k: v for k, v in result.items() if k != "sweep"}
+        ref = DEFAULT_PHYSICS
         for row in result["sweep"]:
             n = row["worlds"]
-            shown[f"{n} worlds: warp steps/s"] = row["warp_steps_per_s"]
-            shown[f"{n} worlds: mujoco steps/s"] = row["mujoco_steps_per_s"]
-            shown[f"{n} worlds: warp / mujoco"] = row["warp_over_mujoco"]
+            shown[f"{n} worlds: {physics} steps/s"] = row[f"{physics}_steps_per_s"]
+            shown[f"{n} worlds: {ref} steps/s"] = row[f"{ref}_steps_per_s"]
+            shown[f"{n} worlds: {physics} / {ref}"] = row[f"{physics}_over_{ref}"]
         result = shown
-    emit(result, js, title=f"lowdim bench rollout --physics warp: {name}")
+    emit(result, js, title=f"lowdim bench rollout --physics {physics}: {name}")

@@ -29,6 +29,7 @@ from lowdim.commands._common import (
     one_of,
     stderr,
 )
+from lowdim.envs.physics import DEFAULT_PHYSICS
 from lowdim.postprocess import postprocessor_names
 
 
@@ -147,7 +148,7 @@ def train(
     from lowdim.run import RunFolder, TrainConfig, TrainingInterrupted
     from lowdim.run import train as run_training
 
-    check_backend(physics or "mujoco", device)
+    check_backend(physics or DEFAULT_PHYSICS, device)
     folder = RunFolder(out)
     try:
         check_writable_folder(out, "--out")
@@ -214,7 +215,7 @@ def train(
             init=init,
             ars=ars,
             profile=chosen,
-            physics=physics or "mujoco",
+            physics=physics or DEFAULT_PHYSICS,
         )
         if checkpoint_every is not None:
             config = replace(config, checkpoint_every=checkpoint_every)
@@ -339,7 +340,7 @@ def evaluate(
         None, help="First box size of the mesh dimensions [1e-2; 1e-6 with --profile authors]."
     ),
     threads: int | None = typer.Option(None, help="Simulation threads [all cores]."),
-    physics: str = typer.Option("mujoco", show_default=False, help=PHYSICS_HELP),
+    physics: str = typer.Option(DEFAULT_PHYSICS, show_default=False, help=PHYSICS_HELP),
     device: str = typer.Option("cpu", help=DEVICE_HELP),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
@@ -373,9 +374,9 @@ def evaluate(
     loaded, name = _load_for_eval(policy, env)
     try:
         check_evaluation_options(**options, n_obs=loaded.n_obs, env=chosen.env_id(name))
-        from lowdim.run import check_physics_task
+        from lowdim.envs.physics import get_physics
 
-        check_physics_task(chosen.env_id(name), physics)
+        get_physics(physics).check_task(chosen.env_id(name))
     except ValueError as exc:
         fail(exc)
     push = None

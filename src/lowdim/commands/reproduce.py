@@ -15,6 +15,7 @@ import typer
 
 from lowdim._text import plain_text, terminal_safe
 from lowdim.commands._common import (
+    DEVICE_HELP,
     app,
     check_backend,
     emit,
@@ -100,8 +101,7 @@ def reproduce(
     ),
     device: str = typer.Option(
         "cpu",
-        help='Where training simulates when [train] physics = "warp": cpu (Warp\'s CPU device) '
-        "or cuda (an NVIDIA GPU).",
+        help=DEVICE_HELP.replace("--physics", "train.physics ="),
     ),
     progress: bool = typer.Option(True, help="Show the progress display on stderr."),
     report: bool = typer.Option(True, help="Write the report (lowdim report) at the end."),
@@ -130,10 +130,7 @@ def reproduce(
     for name, value in (("--jobs", jobs), ("--threads", threads), ("--cpus-per-run", cpus_per_run)):
         if value is not None and value < 1:
             fail(f"{name} must be >= 1, got {value}")
-    if experiment.train.physics == "warp":
-        check_backend("warp", device)
-    elif device != "cpu":
-        fail(f'--device {device} needs physics = "warp" in the config\'s [train] section')
+    check_backend(experiment.train.physics, device, key="train.physics =")
     if backend == "ray" and device != "cpu":
         fail("--device is a --backend local option")
     if backend == "local" and (address is not None or cpus_per_run is not None):

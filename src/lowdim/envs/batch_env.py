@@ -47,8 +47,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from lowdim.envs.physics import DEFAULT_PHYSICS, get_physics
 from lowdim.envs.specs import EnvSpec, env_spec, load_model
-from lowdim.envs.warp_physics import check_physics
 
 # observation extras: the rows of each field that Gymnasium leaves out (the world body; the free
 # joint's six dofs)
@@ -79,13 +79,16 @@ class BatchEnv:
         nsim: int,
         nthread: int | None = None,
         *,
-        physics: str = "mujoco",
+        physics: str = DEFAULT_PHYSICS,
         device: str = "cpu",
     ) -> None:
         spec = env_spec(name)
         nsim = _positive_int(nsim, "nsim")
         nthread = _positive_int(available_cores() if nthread is None else nthread, "nthread")
-        self.physics, self.device = check_physics(physics, device)
+        backend = get_physics(physics)  # lowdim.envs.physics: the registered back ends
+        backend.check_device(device)
+        backend.check_task(spec.name)
+        self.physics, self.device, self._backend = physics, device, backend
         model = load_model(spec)
         self.spec: EnvSpec = spec
         self.model = model
@@ -138,22 +141,11 @@ class BatchEnv:
         self._observe()
 
     def _make_batch(self, nsim: int, nthread: int):
-        """The physics: a ``mujoco.batch.Batch`` (Ant, Humanoid: one MjData per simulation, for
-        ``cfrc_ext``; module docstring) or, with ``physics="warp"``, a
-        :class:`~lowdim.envs.warp_physics.WarpBatch` on ``device`` (``nthread`` unused)."""
+        """The physics: the back end's batch (:mod:`lowdim.envs.physics`; on ``mujoco``, a
+        ``mujoco.batch.Batch``, for Ant and Humanoid one MjData per simulation, for
+        ``cfrc_ext``: module docstring) on ``device``."""
         spec = self.spec
-        if self.physics == "warp":
-            if spec.needs_derived:
-                raise ValueError(
-                    f"{spec.name} reads MuJoCo's derived fields, which the warp back end does "
-                    "not compute yet; use --physics mujoco for it"
-                )
-            from lowdim.envs.warp_physics import WarpBatch
-
-            return WarpBatch(self.model, nsim, self.device)
-        from mujoco.batch import Batch
-
-        return Batch(self.model, nsim, nthread, persistent=spec.needs_cfrc_ext)
+        return self._backend.make_batch(self.model, nsim, nthread, self.device, spec.needs_cfrc_ext)
 
     def _init_derived(self, at: int) -> None:
         """Buffers and bound outputs of what Ant and Humanoid read beyond the state (the
@@ -222,7 +214,7 @@ class BatchEnv:
         self.batch.reset(stage=mjtStage.mjSTAGE_NONE)  # mj_resetData: zero ctrl, forces, warm start
         self._qpos[...] = qpos
         self._qvel[...] = qvel
-        if self.physics == "warp":  # the state as the device holds it, float32
+        if self._backend.float_type != "float64":  # the state as the device holds it
             self.batch.round_state()
         if self.spec.needs_derived:  # Gymnasium's set_state: mj_forward (derived fields)
             self.batch.forward()

@@ -172,31 +172,37 @@ def bench_rollout(
     }
 
 
-WARP_WORLDS = (128, 1024, 4096, 16384)
-"""``lowdim bench rollout --physics warp``'s default sweep of world counts (issue 22 item 4)."""
+SWEPT_WORLDS = (128, 1024, 4096, 16384)
+"""``lowdim bench rollout --physics NAME``'s default sweep of world counts."""
 
 
-def bench_warp(
+def bench_physics(
     env_name: str,
-    worlds: tuple[int, ...] = WARP_WORLDS,
+    physics: str,
+    worlds: tuple[int, ...] = SWEPT_WORLDS,
     steps: int = 100,
     threads: int | None = None,
     device: str = "cpu",
     repeats: int = 1,
 ) -> dict[str, Any]:
-    """(a) on MuJoCo Warp at each world count, beside (a) on ``mujoco.batch`` with the same
-    simulations on this machine's cores (``threads``); best of ``repeats`` each. Warp's kernels
-    are compiled (or loaded from its cache) by an untimed one-step rollout first."""
+    """(a) on the back end ``physics`` (:mod:`lowdim.envs.physics`, e.g. MuJoCo Warp) at
+    each world count, beside (a) on the default back end (``mujoco.batch``) with the same
+    simulations on this machine's cores (``threads``); best of ``repeats`` each. A back end's
+    own compilation (Warp's kernels, compiled or loaded from its cache) is done by an untimed
+    one-step rollout first. Keys ``<physics>_steps_per_s``, ``<default>_steps_per_s``,
+    ``<physics>_over_<default>``."""
+    from lowdim.envs.physics import DEFAULT_PHYSICS
+
     spec = env_spec(env_name)
     load_before = os.getloadavg()[0]
     rows = []
     for n in worlds:
         policy = benchmark_policies(spec, n)
-        warp_env = BatchEnv(spec.name, n, threads, physics="warp", device=device)
-        rollout(warp_env, *policy, steps=1, rng=np.random.default_rng(1))  # compile, untimed
-        cpu_env = BatchEnv(spec.name, n, threads)
+        swept = BatchEnv(spec.name, n, threads, physics=physics, device=device)
+        rollout(swept, *policy, steps=1, rng=np.random.default_rng(1))  # compile, untimed
+        reference = BatchEnv(spec.name, n, threads, physics=DEFAULT_PHYSICS)
         best: dict[str, float] = {}
-        for label, env in (("warp", warp_env), ("mujoco", cpu_env)):
+        for label, env in ((physics, swept), (DEFAULT_PHYSICS, reference)):
             for _ in range(repeats):
                 timer, result = time_rollout(env, policy, steps)
                 rate = result.steps_taken / timer.wall
@@ -204,14 +210,14 @@ def bench_warp(
         rows.append(
             {
                 "worlds": n,
-                "warp_steps_per_s": best["warp"],
-                "mujoco_steps_per_s": best["mujoco"],
-                "warp_over_mujoco": best["warp"] / best["mujoco"],
+                f"{physics}_steps_per_s": best[physics],
+                f"{DEFAULT_PHYSICS}_steps_per_s": best[DEFAULT_PHYSICS],
+                f"{physics}_over_{DEFAULT_PHYSICS}": best[physics] / best[DEFAULT_PHYSICS],
             }
         )
     return {
         "env": spec.name,
-        "physics": "warp",
+        "physics": physics,
         "device": device,
         "steps": steps,
         "threads": BatchEnv(spec.name, 1, threads).nthread,

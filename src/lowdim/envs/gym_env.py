@@ -47,6 +47,8 @@ from typing import Any
 
 import numpy as np
 
+from lowdim.envs.physics import DEFAULT_PHYSICS, get_physics
+
 GYM_PREFIX = "gym:"
 """The prefix of an environment name on the general path: ``gym:<Gymnasium id>``."""
 SEED_HIGH = 2**63
@@ -379,27 +381,14 @@ def make_env(
     nthread: int | None = None,
     *,
     push_body: str | None = None,
-    physics: str = "mujoco",
+    physics: str = DEFAULT_PHYSICS,
     device: str = "cpu",
 ) -> Any:
     """The batch of ``nsim`` simulations of ``name``: a :class:`GymEnv` for ``gym:<id>`` (its
     ``push_body``: the body pushes act on), else the fast path's :class:`~lowdim.envs.BatchEnv`
-    (every registered task; pushes act on its torso, ``push_body`` must be that or None) on
-    ``physics`` (``"mujoco"``, or ``"warp"`` on ``device``: :mod:`lowdim.envs.warp_physics`)."""
-    if is_gym_name(name):
-        if physics != "mujoco":
-            raise ValueError(
-                f"{name} runs on Gymnasium's own MuJoCo; --physics {physics} is for lowdim's "
-                "tasks (HalfCheetah, Hopper, Walker2d, Swimmer)"
-            )
-        return GymEnv(name, nsim, nthread, push_body=push_body)
-    if push_body is not None:
-        check_task_push_body(name, push_body)
-    from lowdim.envs import BatchEnv  # the package's name, which tests replace to catch runs
-
-    if physics == "mujoco" and device == "cpu":  # as before (test doubles take no physics)
-        return BatchEnv(name, nsim, nthread=nthread)
-    return BatchEnv(name, nsim, nthread=nthread, physics=physics, device=device)
+    (every registered task; pushes act on its torso, ``push_body`` must be that or None) on the
+    registered back end ``physics`` (:mod:`lowdim.envs.physics`), on ``device``."""
+    return get_physics(physics).make_env(name, nsim, nthread, push_body=push_body, device=device)
 
 
 def check_task_push_body(name: str, body: str) -> None:

@@ -50,6 +50,7 @@ import numpy as np
 
 from lowdim.envs.batch_env import BatchEnv, _generator, _positive_int
 from lowdim.envs.disturbances import Push, Pusher, add_gaussian
+from lowdim.envs.physics import env_physics
 
 
 @dataclass
@@ -122,10 +123,9 @@ def rollout(
     std = _policy_part(std, (P, n_obs), "std")
     if not (std > 0).all():
         raise ValueError("std must be > 0 everywhere (it divides the observation)")
-    if getattr(env, "physics", "mujoco") == "warp":  # wholly on the device, every option
-        from lowdim.envs.warp_rollout import device_rollout
-
-        return device_rollout(
+    whole = env_physics(env).rollout  # a back end that runs the rollout itself (on its device)
+    if whole is not None:
+        return whole(
             env, W, b, mean, std, steps=steps, rng=rng, record_states=record_states,
             action_std=action_std, obs_std=obs_std, push=push,
             continue_after_termination=continue_after_termination, return_steps=return_steps,

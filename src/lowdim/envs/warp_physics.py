@@ -33,22 +33,8 @@ from __future__ import annotations
 
 import numpy as np
 
-PHYSICS = ("mujoco", "warp")
-DEVICES = ("cpu", "cuda")
 INSTALL_LINE = "pip install 'lowdim[warp]'  (mujoco-warp and warp-lang)"
 _MAXVAL = 1e10  # mjMAXVAL: MuJoCo's bound on a finite state
-
-
-def check_physics(physics: str, device: str) -> tuple[str, str]:
-    """``(physics, device)`` validated: a known back end and device, and ``device`` only
-    ``"cpu"`` for ``mujoco`` (whose batches run on CPU threads)."""
-    if physics not in PHYSICS:
-        raise ValueError(f"physics must be one of {', '.join(PHYSICS)}, got {physics!r}")
-    if device not in DEVICES:
-        raise ValueError(f"device must be one of {', '.join(DEVICES)}, got {device!r}")
-    if physics == "mujoco" and device != "cpu":
-        raise ValueError("--device cuda needs --physics warp (mujoco.batch runs on CPU threads)")
-    return physics, device
 
 
 def warp_available() -> bool:

@@ -56,12 +56,6 @@ from typing import Any
 import numpy as np
 
 
-def device_rollout_supported(env: Any) -> bool:
-    """Whether :func:`lowdim.envs.rollout` runs on the device here: a warp env (every option
-    of a linear policy's rollout is computed there)."""
-    return getattr(env, "physics", "mujoco") == "warp"
-
-
 @cache
 def _kernels():
     """The structs and two kernels, compiled once per process (Warp caches them on disk)."""

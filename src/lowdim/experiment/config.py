@@ -131,9 +131,9 @@ from typing import Any
 from lowdim.ars import ARSConfig
 from lowdim.disturbance import PAPER_DISTURBANCES
 from lowdim.envs.disturbances import PUSH_MAGNITUDE, PUSH_RATE
+from lowdim.envs.physics import DEFAULT_PHYSICS, get_physics, physics_names
 from lowdim.envs.specs import ENV_NAMES
 from lowdim.envs.tasks import task_names, v4_task_names
-from lowdim.envs.warp_physics import PHYSICS as PHYSICS_BACKENDS
 from lowdim.evaluate import EPISODES, RETURN_STEPS, STEPS, TRANSIENT
 from lowdim.limits import CHECKPOINT_EVERY, EPOCHS, MAX_CONFIG_KEY_PARTS, SEED
 from lowdim.params import ParamError, Rule, check_field, ruled
@@ -180,8 +180,8 @@ LOCKSTEP = Rule(
 PHYSICS = Rule(
     "physics",
     str,
-    choices=PHYSICS_BACKENDS,
-    meaning="the training runs' physics back end: mujoco, or warp (float32 MuJoCo Warp)",
+    choices=physics_names,
+    meaning="the training runs' physics back end: a registered one (lowdim.envs.physics)",
 )
 _METASTABILITY = "lowdim.analysis.metastability"  # imports scipy: its rules are read on use
 _MESH = "lowdim.analysis.mesh"
@@ -220,13 +220,13 @@ class TrainSettings:
     shipped_identity: bool = setting(False, SHIPPED_IDENTITY)
     checkpoint_every: int = setting(10, CHECKPOINT_EVERY)
     lockstep: bool = setting(False, LOCKSTEP)
-    physics: str = setting("mujoco", PHYSICS)
+    physics: str = setting(DEFAULT_PHYSICS, PHYSICS)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data; ``lockstep`` and ``physics`` are left out at their defaults (so stores
         made before they existed still match)."""
         out = asdict(self)
-        for key, default in (("lockstep", False), ("physics", "mujoco")):
+        for key, default in (("lockstep", False), ("physics", DEFAULT_PHYSICS)):
             if out[key] == default:
                 del out[key]
         return out
@@ -649,20 +649,16 @@ def _check_training_backend(config: ExperimentConfig) -> None:
     tasks (a Gymnasium environment cannot start at given states with its reset noise)."""
     from lowdim.envs.gym_env import is_gym_name
 
-    physics = config.train.physics
-    if physics != "mujoco":
-        from lowdim.envs.specs import env_spec
-        from lowdim.run import check_physics_task
-
-        for env in config.envs:
-            try:
-                check_physics_task(config.profile.env_id(env), physics)
-            except ValueError:
-                able = [n for n in task_names() if not env_spec(n).needs_derived]
-                raise ConfigError(
-                    f"train.physics = {physics!r} simulates {', '.join(able)} (lowdim's tasks "
-                    f'that read only the state), not {env}; set train.physics = "mujoco"'
-                ) from None
+    backend = get_physics(config.train.physics)
+    for env in config.envs:
+        env_id = config.profile.env_id(env)
+        if not backend.simulates(env_id):
+            able = [n for n in task_names() if backend.simulates(n)]
+            others = [f'"{n}"' for n in physics_names() if get_physics(n).simulates(env_id)]
+            raise ConfigError(
+                f"train.physics = {backend.name!r} simulates {', '.join(able)}, not {env}; set "
+                f"train.physics = {' or '.join(others) or repr(DEFAULT_PHYSICS)}"
+            )
     if config.train.lockstep:
         for env in config.envs:
             if is_gym_name(env):

@@ -287,16 +287,11 @@ def run_local(
 ) -> Summary:
     """Run the grid of ``config`` into the store ``out`` on this machine
     (:func:`lowdim.experiment.scheduler.run_grid` with a :class:`LocalExecutor`). ``device``:
-    where the training runs of ``train.physics = "warp"`` simulate (``"cuda"``: the GPU)."""
-    from lowdim.envs.warp_physics import DEVICES
+    where the training runs simulate, on a ``train.physics`` that runs there (``"cuda"``: the
+    GPU, for MuJoCo Warp)."""
+    from lowdim.envs.physics import get_physics
 
-    if device not in DEVICES:
-        raise ValueError(f"device must be one of {', '.join(DEVICES)}, got {device!r}")
-    if device != "cpu" and config.train.physics != "warp":
-        raise ValueError(
-            f'device {device!r} needs train.physics = "warp" (the mujoco back end runs on '
-            "CPU threads)"
-        )
+    get_physics(config.train.physics).check_device(device, key="train.physics =")
     lockstep = config.train.lockstep
     return run_grid(
         config,
