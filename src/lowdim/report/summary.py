@@ -23,8 +23,6 @@ from lowdim._text import markdown_safe
 from lowdim.report.stats import ALPHA, PAIRED_METHOD, format_p
 from lowdim.report.tables import METRIC_LABELS, Table, fmt_value
 
-METHOD_TITLE = "How the differences are judged"
-
 
 def method_paragraph() -> str:
     """The report's method paragraph (Markdown, one paragraph): the unit, the interval and the
