@@ -33,7 +33,7 @@ from lowdim._text import markdown_safe
 from lowdim.experiment.store import REPORT_DIR, env_folder
 from lowdim.report import figures, policies
 from lowdim.report.reader import Store, load_store, run_folders
-from lowdim.report.summary import findings, manifest_facts
+from lowdim.report.summary import findings, manifest_facts, method_paragraph
 from lowdim.report.tables import Table, all_tables, baseline_post
 
 INDEX_NAME = "index.md"
@@ -172,8 +172,8 @@ def _index(
         "them, with the paper's number beside it (the paper ran Gym's -v2 models). Below each "
         "table: the per-seed means, their interquartile mean (IQM), a 95% bootstrap CI over "
         "seeds, and each post-processor's difference from the baseline (identity; Hopper: "
-        "madogram, as the paper) with its 95% bootstrap interval (paired by seed where both "
-        "have the same seeds) and a two-sided Welch t-test on the per-seed means."
+        "madogram, as the paper) with the t interval and the t-test of one procedure (Method, "
+        "below)."
     )
     lines += ["", "## The run", ""]
     lines += [f"- {fact}" for fact in manifest_facts(store.manifest)]
@@ -189,16 +189,7 @@ def _index(
             "No comparison between a post-processor and its baseline can be made from "
             "this store (a post-processor or its baseline is missing)."
         )
-    lines += [
-        "",
-        "Read a difference by its interval: one that excludes 0 is a difference the seeds "
-        "support, and its width is how well they pin it down. A p-value says the same less "
-        "fully; with few seeds a real difference can go unsupported, and with many tests one "
-        "in twenty small p-values is expected by chance.",
-        "",
-        "## Tables",
-        "",
-    ]
+    lines += ["", method_paragraph(), "", "## Tables", ""]
     for table in tables:
         lines.append(table.markdown)
         lines.append(f"CSV: [{table.key}.csv]({table.key}.csv)")
