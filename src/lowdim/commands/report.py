@@ -58,3 +58,35 @@ def report(
     typer.echo(terminal_safe(result.render_note))
     for note in result.notes:
         typer.echo(f"note: {terminal_safe(note)}", err=True)
+
+
+@app.command()
+def findings(
+    directories: list[Path] = typer.Argument(
+        ..., metavar="DIR...", help="Results stores (or committed docs/results/<env> folders)."
+    ),
+    out: Path = typer.Option(
+        ...,
+        "--out",
+        help="The Markdown page to write (replaced atomically), e.g. docs/findings.md.",
+    ),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object: out, tasks."),
+) -> None:
+    """Write the study's answer on one page: each arm's failure rate against the baseline
+    with t intervals and Holm's adjustment, the per-policy rank correlations with and without
+    degenerate policies, the paper's claim beside them, and the seeds a next study needs."""
+    from lowdim._io import WriteError, atomic_write_text
+    from lowdim.report import StoreError
+    from lowdim.report.findings import findings_markdown
+
+    if out.suffix.lower() != ".md" or out.is_dir() or not out.parent.resolve().is_dir():
+        fail(f"--out {str(out)!r}: name a .md file in an existing folder")
+    try:
+        page = findings_markdown(directories)
+        atomic_write_text(out, page)
+    except (StoreError, WriteError, OSError) as exc:
+        fail(str(exc))
+    if as_json:
+        emit({"out": str(out), "stores": [str(d) for d in directories]}, as_json=True)
+        return
+    typer.echo(f"findings: {terminal_safe(out)}")
