@@ -1,10 +1,10 @@
-# Two commands on a fresh machine: `make demo` and `make test`.
+# Two commands on a fresh machine: `make demo` and `make test` (`make test-all` for every test).
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: demo study test test-jitter lint clean
+.PHONY: demo study test test-slow test-jitter test-all coverage lint clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/lowdim reproduce --preset demo --out demo-output
 
-# The 10-seed study (presets/study.toml): each env in its own store under study-output/ (resumed
+# The 10-seed study (src/lowdim/experiment/presets/study.toml): each env in its own store under study-output/ (resumed
 # where a pass was stopped), then its report, results.csv and manifest.json copied into
 # docs/results/<env>/.
 STUDY_ENVS ?= HalfCheetah Hopper Walker2d
@@ -34,8 +34,14 @@ study: $(STAMP)
 # with a costly module fixture, kept on one worker (tests/conftest.py, ONE_WORKER_MODULES).
 TEST_ARGS := -q -n logical --dist loadgroup
 
+# The fast tier: every test not marked slow, every module (at most two minutes on two cores).
 test: $(STAMP)
-	$(BIN)/python -m pytest $(TEST_ARGS)
+	$(BIN)/python -m pytest $(TEST_ARGS) -m "not slow"
+
+# The slow tier: real reproduce passes, long simulations, Ray clusters, MuJoCo Warp, a signal
+# sent to the demo (tests marked slow).
+test-slow: $(STAMP)
+	$(BIN)/python -m pytest $(TEST_ARGS) -m slow
 
 # The simulation-level tests again, every initial state ~1e-12 off (tests/conftest.py): a test
 # that fails here pins an outcome that rounding decides, and would fail on another CPU.
@@ -43,9 +49,21 @@ test-jitter: $(STAMP)
 	$(BIN)/python -m pytest $(TEST_ARGS) -m simulation --fp-jitter --fp-jitter-pattern 0xA5A
 	$(BIN)/python -m pytest $(TEST_ARGS) -m simulation --fp-jitter --fp-jitter-pattern 0x123
 
+# Every test: the fast tier, the slow tier, then the jitter pass (.ci/run runs these three).
+test-all: test test-slow test-jitter
+
+# Line coverage of lowdim (coverage.py through pytest-cov; child processes too, not Ray's
+# workers): of both tiers together, then of the fast tier alone.
+COV_ARGS := --cov=lowdim --cov-report=term:skip-covered
+coverage: $(STAMP)
+	COVERAGE_FILE=.coverage.all $(BIN)/python -m pytest $(TEST_ARGS) $(COV_ARGS)
+	COVERAGE_FILE=.coverage.fast $(BIN)/python -m pytest $(TEST_ARGS) -m "not slow" $(COV_ARGS)
+	@echo "line coverage, both tiers: $$(COVERAGE_FILE=.coverage.all $(BIN)/python -m coverage report --format=total)%"
+	@echo "line coverage, make test alone: $$(COVERAGE_FILE=.coverage.fast $(BIN)/python -m coverage report --format=total)%"
+
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
 clean:
-	rm -rf $(VENV) demo-output study-output build src/*.egg-info
+	rm -rf $(VENV) demo-output study-output build src/*.egg-info .coverage*

@@ -76,12 +76,7 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line(
-        "markers", "simulation: runs simulations (run again under --fp-jitter by .ci/run)"
-    )
-    config.addinivalue_line(
-        "markers",
-        "fp_exact: compares two ways of starting the simulator bit for bit; not perturbed "
-        "under --fp-jitter",
+        "markers", "simulation: runs simulations (run again under --fp-jitter by make test-all)"
     )
     if config.getoption("--fp-jitter"):
         os.environ["LOWDIM_TEST_FP_JITTER_PATTERN"] = config.getoption("--fp-jitter-pattern")

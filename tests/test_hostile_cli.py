@@ -4,10 +4,16 @@ Every refusal must be one line ``lowdim: error: ...`` on stderr with exit status
 divergence, 128 + signal for SIGINT/SIGTERM), never a traceback, and must leave the disk as it
 found it: no half-made run folder, no user file removed, no payload run. The hostile files are
 built here, in ``tmp_path``; none is committed.
+
+The commands run in this process (:func:`lowdim`, Typer's runner: an exception that escapes the
+command reads as a traceback on its stderr); the few whose point is the process itself (a signal,
+warnings that C code or numpy write to the real stderr, MuJoCo's log file) run as a child
+(:func:`lowdim_process`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import io
 import json
@@ -17,13 +23,17 @@ import signal
 import subprocess
 import sys
 import time
+import traceback
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
 from lowdim._io import WriteError, atomic_write_text
+from lowdim.cli import app
 from lowdim.experiment.store import MARKER_NAME as MARKER
 from lowdim.policy import LinearPolicy
 from lowdim.run import RunFolder
@@ -31,7 +41,29 @@ from lowdim.run import RunFolder
 TINY = ["--directions", "2", "--top", "1", "--rollout-steps", "50", "--no-progress"]
 
 
-def lowdim(*args: object, cwd: Path) -> subprocess.CompletedProcess[str]:
+@dataclass(frozen=True)
+class Ran:
+    """What a command did: its exit status and what it wrote (subprocess.CompletedProcess's
+    names, so :func:`assert_refused` reads either)."""
+
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+def lowdim(*args: object, cwd: Path) -> Ran:
+    """``lowdim *args`` run in ``cwd``, in this process. An exception that escapes the command
+    (a child process would print its traceback and exit 1) is appended to stderr as one."""
+    with contextlib.chdir(cwd):
+        r = CliRunner().invoke(app, [str(a) for a in args])
+    stderr = r.stderr
+    if r.exception is not None and not isinstance(r.exception, SystemExit):
+        stderr += "".join(traceback.format_exception(r.exception))
+    return Ran(r.exit_code, r.stdout, stderr)
+
+
+def lowdim_process(*args: object, cwd: Path) -> subprocess.CompletedProcess[str]:
+    """``lowdim *args`` in a child process (``python -m lowdim.cli``)."""
     return subprocess.run(
         [sys.executable, "-m", "lowdim.cli", *map(str, args)],
         cwd=cwd,
@@ -41,7 +73,9 @@ def lowdim(*args: object, cwd: Path) -> subprocess.CompletedProcess[str]:
     )
 
 
-def assert_refused(r: subprocess.CompletedProcess[str], *fragments: str, code: int = 2) -> None:
+def assert_refused(
+    r: Ran | subprocess.CompletedProcess[str], *fragments: str, code: int = 2
+) -> None:
     """Exit ``code`` with exactly one stderr line, ``lowdim: error: ...``, naming ``fragments``."""
     lines = r.stderr.splitlines()
     assert r.returncode == code, r.stderr
@@ -341,16 +375,19 @@ def test_bad_evaluate_options_exit_2(tmp_path, zero_policy, args, fragment):
 def test_a_disturbance_that_blows_up_the_simulation_is_an_error_not_null_results(
     tmp_path, zero_policy
 ):
-    # Was exit 0 with return_mean null, and numpy/MuJoCo warnings on stderr.
-    r = lowdim("evaluate", zero_policy, "--steps", 250, "--episodes", 2, "--obs-std", "1e308",
-               "--json", cwd=tmp_path)  # fmt: skip
+    # Was exit 0 with return_mean null, and numpy/MuJoCo warnings on stderr (a child: the
+    # warnings would reach the real stderr, which this process's runner does not capture).
+    r = lowdim_process("evaluate", zero_policy, "--steps", 250, "--episodes", 2,
+                       "--obs-std", "1e308", "--json", cwd=tmp_path)  # fmt: skip
     assert_refused(r, "NaN or infinity", "--obs-std")
 
 
 def test_an_unstable_simulation_is_one_note_not_a_warning_per_step(tmp_path):
     LinearPolicy.zeros(11, 3, "Hopper").save(tmp_path / "hopper.npz")
-    r = lowdim("evaluate", "hopper.npz", "--steps", 250, "--episodes", 2, "--push-magnitude",
-               "1e300", "--push-rate", 1, "--json", cwd=tmp_path)  # fmt: skip
+    # a child: MuJoCo's warning handler and log file belong to the process
+    r = lowdim_process("evaluate", "hopper.npz", "--steps", 250, "--episodes", 2,
+                       "--push-magnitude", "1e300", "--push-rate", 1, "--json",
+                       cwd=tmp_path)  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert len(r.stderr.splitlines()) == 1 and r.stderr.startswith("lowdim: note: MuJoCo")
     assert json.loads(r.stdout)["unstable_warnings"] > 0
@@ -403,6 +440,7 @@ def test_demo_refuses_an_out_that_is_a_file(tmp_path):
     assert snapshot(tmp_path) == {"file": b"mine"}
 
 
+@pytest.mark.slow  # a real process, trained until its first epoch, twice
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
 def test_a_signal_during_demo_is_one_line_and_leaves_whole_files(tmp_path, signum):
     out = tmp_path / "demo"

@@ -24,6 +24,8 @@ from lowdim.experiment.grid import build_grid
 from test_ray_backend import _assert_same_store, fault_runtime_env
 from test_reproduce import _command
 
+pytestmark = pytest.mark.slow  # a cluster of Ray nodes, reproduce passes killed and resumed
+
 WAIT_S = 300.0
 """At most this long for anything the tests wait for (only so that a fault cannot hang the
 suite; nothing is asserted about time)."""

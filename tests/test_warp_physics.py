@@ -21,9 +21,10 @@ import pytest
 from lowdim.envs import BatchEnv, Push, rollout
 from lowdim.envs.warp_physics import warp_available
 
-pytestmark = pytest.mark.skipif(
-    not warp_available(), reason="the lowdim[warp] extra is not installed"
-)
+pytestmark = [
+    pytest.mark.skipif(not warp_available(), reason="the lowdim[warp] extra is not installed"),
+    pytest.mark.slow,  # MuJoCo Warp's kernels compile or load once per process
+]
 # control steps of the statistical rollouts
 TASKS = {"HalfCheetah": 20, "Hopper": 12, "Walker2d": 12}
 WORLDS = 96
