@@ -335,3 +335,36 @@ def test_the_stage_defaults_are_mesh_analysis_defaults():
     assert parsed.refine_rounds == 2 and parsed.to_dict()["refine_rounds"] == 2
     with pytest.raises(cfg.ConfigError, match="refine_rounds"):
         cfg.parse_config(TINY.replace("refine_rounds = 2", "refine_rounds = -1"))
+
+
+def test_the_report_draws_mesh_convergence_and_flags_uninformative_meshes(tiny, tmp_path):
+    """Meshes at two box sizes give the convergence figure; a mesh of under 10 cells is marked
+    uninformative in Table 5 (its MFPT restates Monte Carlo by construction)."""
+    import shutil
+
+    from lowdim.analysis.metastability import MIN_INFORMATIVE_CELLS
+
+    _, out, _ = tiny
+    copy = tmp_path / "store"
+    shutil.copytree(out, copy)
+    for path in (copy / store.MESH_ANALYSIS_DIR).rglob("seed*.json"):
+        content = json.loads(path.read_text())
+        coarse = dict(content["meshes"][0], box_size=2.8, cells=1, capped=False)
+        content["meshes"].append(coarse)
+        path.write_text(json.dumps(content))
+    result = build_report(copy, render=False)
+    assert copy / "report" / "mesh_convergence.png" in result.figures
+    assert (copy / "report" / "mesh_convergence.png").read_bytes()[:4] == b"\x89PNG"
+    frame = pd.read_csv(copy / "report" / "table5.csv", keep_default_na=False)
+    coarse_rows = frame[frame["box_size"] == 2.8]
+    assert not coarse_rows.empty
+    assert all(r == "0 1" for r in coarse_rows["uninformative_seeds"])
+    fine = frame[frame["box_size"] == 1.4]
+    cells = {str(s) for s in fine["cells_per_seed"]}
+    flagged = any(int(c) < MIN_INFORMATIVE_CELLS for text in cells for c in text.split())
+    assert (fine["uninformative_seeds"] != "").any() == flagged
+    assert "uninformative mesh" in (copy / "report" / "index.md").read_text()
+    # one box size: no convergence figure, a note instead
+    assert (
+        build_report(out, render=False).figures.count(out / "report" / "mesh_convergence.png") == 0
+    )

@@ -23,6 +23,7 @@ holds nothing to draw; a figure never stops the report.
 from __future__ import annotations
 
 import io
+import math
 import re
 from pathlib import Path
 
@@ -33,7 +34,9 @@ from lowdim._io import atomic_write_bytes
 from lowdim.report.policies import Policies, metric_label
 from lowdim.report.reader import (
     POSTS,
+    MeshAnalysisRow,
     Store,
+    read_mesh_analyses,
     read_mesh_curves,
     read_metrics,
     run_folders,
@@ -420,3 +423,71 @@ def _spread_x(ax, values: pd.Series) -> None:
     finite = values[np.isfinite(values)]
     if len(finite) and bool((finite > 0).all()) and finite.max() > 5 * finite.median():
         ax.set_xscale("log")
+
+
+def _analysed(store: Store) -> list[MeshAnalysisRow]:
+    """The store's mesh analyses with numbers (read again here: its notes are kept once)."""
+    before = list(store.notes)
+    rows = read_mesh_analyses(store) or []
+    store.notes[:] = list(dict.fromkeys([*before, *store.notes]))
+    return [r for r in rows if r.error is None and r.box_size and r.cells is not None]
+
+
+def _convergence_panel(ax, rows: list[MeshAnalysisRow], post: str, key: str) -> None:
+    """One arm's ``key`` (cells or mesh MFPT) against box size: each seed faint, the median
+    over seeds bold, boxes of a median under MIN_INFORMATIVE_CELLS cells hollow."""
+    from lowdim.analysis.metastability import MIN_INFORMATIVE_CELLS
+
+    mine = [r for r in rows if r.post == post and math.isfinite(float(getattr(r, key)))]
+    for seed in sorted({r.seed for r in mine}):
+        line = sorted((r for r in mine if r.seed == seed), key=lambda r: r.box_size)
+        x, y = [r.box_size for r in line], [getattr(r, key) for r in line]
+        ax.plot(x, y, color=_color(post), alpha=0.2, lw=0.8)
+    boxes = sorted({r.box_size for r in mine})
+    at = [[r for r in mine if r.box_size == b] for b in boxes]
+    medians = [float(np.median([getattr(r, key) for r in group])) for group in at]
+    ax.plot(boxes, medians, color=_color(post), marker="o", label=post)
+    for box, median, group in zip(boxes, medians, at, strict=True):
+        if np.median([r.cells for r in group]) < MIN_INFORMATIVE_CELLS:
+            ax.scatter([box], [median], s=70, facecolors="white", edgecolors=_color(post), zorder=3)
+
+
+def mesh_convergence(store: Store, path: Path) -> Path | None:
+    """Cells and mesh MFPT against box size, one line per arm, one column per task: a mesh
+    MFPT that stays put while the cells grow is converged; one read from a mesh of under
+    ``MIN_INFORMATIVE_CELLS`` cells (hollow points) only restates Monte Carlo. None (with a
+    note) when no task has analyses at two box sizes."""
+    from lowdim.analysis.metastability import MIN_INFORMATIVE_CELLS
+
+    rows = _analysed(store)
+    sizes = {env: {r.box_size for r in rows if r.env == env} for env in {r.env for r in rows}}
+    envs = [env for env in dict.fromkeys(r.env for r in rows) if len(sizes[env]) > 1]
+    if not envs:
+        store.notes.append(
+            "mesh convergence: no task has mesh analyses at two box sizes "
+            "([mesh_analysis] box_sizes = [4.0, 2.0, 1.0] draws the curve)"
+        )
+        return None
+    plt = _pyplot()
+    fig, axes = plt.subplots(
+        2, len(envs), figsize=(5 * len(envs), 6.5), squeeze=False, layout="constrained"
+    )
+    for column, env in enumerate(envs):
+        mine = [r for r in rows if r.env == env]
+        for row, (key, label) in enumerate((("cells", "cells"), ("mfpt_mesh", "mesh MFPT"))):
+            ax = axes[row][column]
+            for post in [p for p in POSTS if any(r.post == p for r in mine)]:
+                _convergence_panel(ax, mine, post, key)
+            ax.set_xscale("log", base=2)
+            ax.set_yscale("log")
+            ax.set_xlabel("box size (normalised units)")
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
+        axes[0][column].set_title(env)
+        axes[0][column].legend(fontsize=8)
+    _suptitle(
+        fig,
+        "Mesh convergence: cells and mesh MFPT against box size (median over seeds; hollow: "
+        f"under {MIN_INFORMATIVE_CELLS} cells, uninformative)",
+    )
+    return _save(fig, path)

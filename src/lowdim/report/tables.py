@@ -36,6 +36,7 @@ import numpy as np
 import pandas as pd
 
 from lowdim._text import markdown_safe
+from lowdim.analysis.metastability import MIN_INFORMATIVE_CELLS
 from lowdim.disturbance import (
     DISTURBANCE_REGISTRY,
     PAPER_PUSH_RATE,
@@ -666,6 +667,7 @@ TABLE5_COLUMNS = [
     "cells_per_seed",
     "capped_seeds",
     "unresolved_seeds",
+    "uninformative_seeds",  # fewer than MIN_INFORMATIVE_CELLS cells
     "mfpt_mesh_mean",
     "mfpt_mesh_per_seed",
     "mfpt_mc_mean",
@@ -807,6 +809,9 @@ def table5(store: Store) -> Table | None:
                         "cells_per_seed": " ".join(str(r.cells) for r in group),
                         "capped_seeds": " ".join(str(r.seed) for r in group if r.capped),
                         "unresolved_seeds": " ".join(str(r.seed) for r in group if not r.resolved),
+                        "uninformative_seeds": " ".join(
+                            str(r.seed) for r in group if (r.cells or 0) < MIN_INFORMATIVE_CELLS
+                        ),
                         "mfpt_mesh_mean": float(np.mean(mfpt)) if mfpt else None,
                         "mfpt_mesh_per_seed": " ".join(repr(v) for v in mfpt),
                         "mfpt_mc_mean": float(np.mean(mc)) if mc else None,
@@ -869,7 +874,10 @@ def _table5_markdown(title: str, frame: pd.DataFrame, notes: list[str]) -> str:
         "transitions over the MFPT) within max_transitions (a policy that long-lived needs "
         "about min_failures x MFPT section steps), so its MFPT is a guess, mostly too long. "
         "Fewer cells at the same box size is the low-dimensional policy's promise; a mesh "
-        "MFPT far above Monte Carlo says the boxes are still too coarse."
+        "MFPT far above Monte Carlo says the boxes are still too coarse. ¹: fewer than "
+        f"{MIN_INFORMATIVE_CELLS} cells, an uninformative mesh: with one cell its MFPT is a "
+        "geometric survival time that agrees with Monte Carlo by construction (a smaller box "
+        "size gives the mesh structure)."
     )
     lines.append("")
     head = [
@@ -887,7 +895,11 @@ def _table5_markdown(title: str, frame: pd.DataFrame, notes: list[str]) -> str:
         group: list[MeshAnalysisRow] = r["_group"]
         capped = any(g.capped for g in group)
         mark = "≥" if capped else ""
-        cells = ", ".join(f"s{g.seed}: {'≥' if g.capped else ''}{g.cells}" for g in group)
+        cells = ", ".join(
+            f"s{g.seed}: {'≥' if g.capped else ''}{g.cells}"
+            f"{'¹' if (g.cells or 0) < MIN_INFORMATIVE_CELLS else ''}"
+            for g in group
+        )
         mfpts = ", ".join(
             f"s{g.seed}: {'≥' if g.capped else ''}{_fmt_steps(g.mfpt_mesh)}"
             f"{'' if g.resolved else '?'}"

@@ -19,6 +19,7 @@ Layout of ``DIR/report/``::
                              interval and p, the partial rho given the return
                              (policies.CSV_COLUMNS; only with robustness rows)
     learning_curves.png  mesh_sizes.png  failure_rates.png  return_vs_lower.png
+    mesh_convergence.png     cells and mesh MFPT over box size (mesh analysis at 2+ sizes)
     policies_<env>.png       per-policy scatter grid (failure rate against each metric)
     rollout_<env>.png        rendered overlay (when rendering works)
 """
@@ -121,6 +122,10 @@ def build_report(out: Path, *, render: bool | None = None) -> ReportResult:
         (
             "Return against lower mesh dimension",
             figures.return_vs_lower(store, report_dir / "return_vs_lower.png"),
+        ),
+        (
+            "Mesh convergence",
+            figures.mesh_convergence(store, report_dir / "mesh_convergence.png"),
         ),
     ]
     result.figures = [p for _, p in drawn if p is not None]
