@@ -165,8 +165,9 @@ def test_by_default_each_episode_is_normalised_by_its_own_states():
     for i in range(3):
         states = three.states[i, 100:]  # it kept stepping after a termination (the default)
         z = (states - states.mean(axis=0)) / np.maximum(states.std(axis=0), 1e-8)
-        assert (three.lower[i], three.upper[i], three.madogram[i], three.variogram[i]) == (
-            trajectory_dimensions(z)
+        measured = trajectory_dimensions(z)
+        assert (three.lower[i], three.upper[i], three.madogram[i], three.variogram[i]) == tuple(
+            measured[name] for name in ("lower", "upper", "madogram", "variogram")
         )
     # An episode's result is its own: undisturbed, the first two of three episodes are those of
     # an evaluation of two (reset noise is drawn simulation by simulation), as for a linear policy.

@@ -104,6 +104,15 @@ class Evaluation:
     # (episodes,): the share of each episode's steps (after the transient) that move the
     # normalised state by at most STILL_STEP: near 1 for a policy that stands or lies still
     still: np.ndarray | None = None
+    # (episodes,) per estimator registered beyond the built-ins (lowdim.dims.registry), by name
+    extra_dimensions: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def dimension(self, name: str) -> np.ndarray | None:
+        """The per-episode values of the estimator called ``name`` (None: not measured)."""
+        if name in self.extra_dimensions:
+            return self.extra_dimensions[name]
+        value = getattr(self, name, None) if name in _BUILTIN_FIELDS else None
+        return None if value is None else np.asarray(value)
 
     @property
     def unstable_mask(self) -> np.ndarray:
@@ -279,6 +288,9 @@ def check_evaluation_options(
         )
 
 
+_BUILTIN_FIELDS = ("lower", "upper", "madogram", "variogram", "correlation", "mle")
+"""The built-in estimators (lowdim.dims.registry.BUILTINS) held as fields of an Evaluation."""
+
 STILL_STEP = 1e-3
 """A step that moves the normalised state (about unit spread per coordinate) by at most this
 (Euclidean) is standing still: a gait's steps are hundreds of times longer."""
@@ -301,30 +313,24 @@ def trajectory_dimensions(
     d0: float = 1e-2,
     variation_norm: str = "euclidean",
     set_dimensions: bool = False,
-) -> tuple[float, ...]:
-    """(lower, upper, madogram, variogram) of one normalised trajectory, then (correlation,
-    mle, revisit scale) with ``set_dimensions`` (:func:`lowdim.dims.set_dimensions`, one
-    call for the three); NaN if too short.
+) -> dict[str, float]:
+    """Every registered estimator's value on one normalised trajectory
+    (:mod:`lowdim.dims.registry`, name -> value; NaN if too short): the mesh and variation
+    ones always, the set ones (correlation, MLE and any plugin's) and ``revisit_scale`` with
+    ``set_dimensions``.
 
     ``d0`` starts Algorithm 2's box sizes (the authors' mesh tables used 1e-6);
     ``variation_norm`` is ``"euclidean"`` (the paper) or ``"authors"`` (their code)."""
-    from lowdim.dims import madogram, mesh_dimension, variogram
-    from lowdim.dims import set_dimensions as read_set_dimensions
+    from lowdim.dims.registry import estimators, measure
 
-    count = 7 if set_dimensions else 4
+    names = tuple(name for name, e in estimators().items() if set_dimensions or e.group != "set")
     if len(states) < 3 or not np.all(np.isfinite(states)):
-        return (float("nan"),) * count
-    mesh = mesh_dimension(states, d0=d0)
-    variant = {"norm": variation_norm}
-    values = (
-        float(mesh.lower),
-        float(mesh.upper),
-        float(madogram(states, **variant)),
-        float(variogram(states, **variant)),
-    )
+        nothing = dict.fromkeys(names, float("nan"))
+        return {**nothing, "revisit_scale": float("nan")} if set_dimensions else nothing
+    values, shared = measure(states, {"d0": d0, "variation_norm": variation_norm}, names)
     if set_dimensions:
-        found = read_set_dimensions(states)
-        values += (found.correlation, found.mle, found.revisit_scale)
+        found = next((r for r in shared.values() if hasattr(r, "revisit_scale")), None)
+        values["revisit_scale"] = float("nan") if found is None else float(found.revisit_scale)
     return values
 
 
@@ -448,19 +454,18 @@ def evaluate_policy(
         trajectories = [_standardized(states) for states in trajectories]
     workers = max(1, min(episodes, threads or available_cores()))
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        dims = np.array(
-            list(
-                pool.map(
-                    lambda s: trajectory_dimensions(
-                        s,
-                        d0=float(d0),
-                        variation_norm=profile.variation_norm,
-                        set_dimensions=set_dimensions,
-                    ),
-                    trajectories,
-                )
+        measured = list(
+            pool.map(
+                lambda s: trajectory_dimensions(
+                    s,
+                    d0=float(d0),
+                    variation_norm=profile.variation_norm,
+                    set_dimensions=set_dimensions,
+                ),
+                trajectories,
             )
         )
+    dims = {name: np.array([m[name] for m in measured]) for name in measured[0]}
     failed_authors = reference_x = None
     # the authors' rule reads the torso's final x, which only a MuJoCo environment has
     has_x = not is_gym_name(name) or bool(env_spec(name).mujoco)
@@ -479,13 +484,14 @@ def evaluate_policy(
         lengths=np.asarray(result.lengths),
         terminated=np.asarray(result.terminated, dtype=bool),
         final_x=np.asarray(result.final_x, dtype=np.float64),
-        lower=dims[:, 0],
-        upper=dims[:, 1],
-        madogram=dims[:, 2],
-        variogram=dims[:, 3],
-        correlation=dims[:, 4] if set_dimensions else None,
-        mle=dims[:, 5] if set_dimensions else None,
-        revisit_scale=dims[:, 6] if set_dimensions else None,
+        lower=dims.pop("lower"),
+        upper=dims.pop("upper"),
+        madogram=dims.pop("madogram"),
+        variogram=dims.pop("variogram"),
+        correlation=dims.pop("correlation", None),
+        mle=dims.pop("mle", None),
+        revisit_scale=dims.pop("revisit_scale", None),
+        extra_dimensions=dims,  # a plugin's estimators, by name
         still=np.array([still_share(states) for states in trajectories]),
         disturbed=disturbed,
         failed_authors=failed_authors,

@@ -420,6 +420,48 @@ for _cls in (
     register(_cls)
 
 
+class EstimatorPost(SetDimension):
+    """``D`` = a registered estimator's value (:mod:`lowdim.dims.registry`), clipped like the
+    mesh ones; one subclass per estimator that names a post not registered otherwise."""
+
+    estimator_name: ClassVar[str] = ""
+
+    def measure(self, states: np.ndarray) -> float:
+        from lowdim.dims.registry import measure
+
+        return measure(states, names=(self.estimator_name,))[0][self.estimator_name]
+
+    def __reduce__(self):  # a worker process rebuilds it by name (the class is made at run time)
+        return (_rebuild_post, (self.name, self.transient))
+
+
+def _rebuild_post(name: str, transient: int) -> PostProcessor:
+    return POSTPROCESSORS[name](transient)
+
+
+def _estimator_post(estimator) -> None:
+    """Register the post of a registered estimator that names a post not registered yet: an
+    :class:`EstimatorPost`, continued from the baseline and compared in Table 6, like
+    ``correlation`` and ``mle``."""
+    if estimator.post is None or estimator.post in POSTPROCESSORS:
+        return
+    attributes = {
+        "name": estimator.post,
+        "estimator_name": estimator.name,
+        "__doc__": f"D = the {estimator.name!r} estimator of lowdim.dims.registry.",
+    }
+    register(type(f"EstimatorPost[{estimator.post}]", (EstimatorPost,), attributes))
+
+
+def _follow_estimators() -> None:
+    from lowdim.dims.registry import on_register
+
+    on_register(_estimator_post)
+
+
+_follow_estimators()
+
+
 def postprocessor_names() -> tuple[str, ...]:
     """Every registered post-processor, in the report's order."""
     return tuple(POSTPROCESSORS)

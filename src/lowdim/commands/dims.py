@@ -185,7 +185,8 @@ def dim_command(
     trajectory file."""
     import math
 
-    from lowdim.dims import as_trajectory, madogram, mesh_dimension, set_dimensions, variogram
+    from lowdim.dims import MeshDimension, SetDimensions, as_trajectory
+    from lowdim.dims.registry import measure
     from lowdim.profile import Profile
 
     if skip < 0:
@@ -206,17 +207,13 @@ def dim_command(
             fail(f"{file} has {states.shape[0]} states after --skip {skip}; need at least 3")
         if normalize:
             states = zscore(states)
-        mesh = mesh_dimension(states, d0=d0)
-        found = set_dimensions(states)
+        values, shared = measure(states, {"d0": d0, "variation_norm": variation_norm})
+        mesh = next(r for r in shared.values() if isinstance(r, MeshDimension))
+        found = next(r for r in shared.values() if isinstance(r, SetDimensions))
         result: dict[str, Any] = {
             "n_states": int(states.shape[0]),
             "n_dims": int(states.shape[1]),
-            "lower": mesh.lower,
-            "upper": mesh.upper,
-            "madogram": madogram(states, norm=variation_norm),
-            "variogram": variogram(states, norm=variation_norm),
-            "correlation": found.correlation,
-            "mle": found.mle,
+            **values,  # every registered estimator, by name (lowdim.dims.registry)
             # whether the trajectory comes back to its own states, and within what distance:
             # a converged gait, whose mesh boxes (down to 1e-9) fall below that scale
             "revisits": found.revisits,

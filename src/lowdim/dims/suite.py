@@ -63,9 +63,8 @@ from typing import Any
 
 import numpy as np
 
-from lowdim.dims.meshdim import mesh_dimension
 from lowdim.dims.reference import SYSTEMS, add_noise
-from lowdim.dims.variation import madogram, variogram
+from lowdim.dims.registry import TARGETS
 
 __all__ = [
     "FULL",
@@ -83,12 +82,6 @@ __all__ = [
     "run_suite",
 ]
 
-TARGETS = {
-    "box": "box-counting dimension of the set",
-    "correlation": "correlation dimension of the natural measure",
-    "graph": "dimension of the graph of the time series",
-}
-
 
 @dataclass(frozen=True)
 class Estimator:
@@ -98,14 +91,6 @@ class Estimator:
     fn: Callable[[np.ndarray], float]
     target: str  # a key of TARGETS
     description: str
-
-
-def _lower_mesh(x: np.ndarray) -> float:
-    return mesh_dimension(x).lower
-
-
-def _upper_mesh(x: np.ndarray) -> float:
-    return mesh_dimension(x).upper
 
 
 PEERS = ("skdim-corrint", "skdim-mle", "skdim-twonn", "skdim-mom", "nolds-corr-dim")
@@ -209,44 +194,29 @@ def peer_estimators() -> dict[str, Estimator]:
 
 
 def estimators(peers: bool = False) -> dict[str, Estimator]:
-    """The estimator table, name -> :class:`Estimator`, in display order; ``correlation`` and
-    ``mle`` only when their modules import; ``peers=True`` adds :func:`peer_estimators` (an
+    """The estimator table, name -> :class:`Estimator`, in display order: every registered
+    estimator (:mod:`lowdim.dims.registry`; named as its post where it has one, so the lower
+    mesh dimension is ``lower-mesh``); ``peers=True`` adds :func:`peer_estimators` (an
     ``ImportError`` when their packages are missing)."""
-    table = {
-        "lower-mesh": Estimator(
-            "lower-mesh", _lower_mesh, "box", "lower box-mesh dimension (Algorithm 2)"
-        ),
-        "upper-mesh": Estimator(
-            "upper-mesh", _upper_mesh, "box", "upper box-mesh dimension (Algorithm 2)"
-        ),
-    }
-    try:
-        from lowdim.dims.correlation import correlation_dimension
-    except ImportError:
-        pass
-    else:
-        table["correlation"] = Estimator(
-            "correlation",
-            correlation_dimension,
-            "correlation",
-            "Grassberger-Procaccia correlation dimension with a Theiler window",
-        )
-    try:
-        from lowdim.dims.mle import mle_dimension
-    except ImportError:
-        pass
-    else:
-        table["mle"] = Estimator(
-            "mle",
-            mle_dimension,
-            "correlation",
-            "Levina-Bickel MLE with the MacKay-Ghahramani correction",
-        )
-    table["madogram"] = Estimator("madogram", madogram, "graph", "variation estimator, order 1")
-    table["variogram"] = Estimator("variogram", variogram, "graph", "variation estimator, order 2")
+    from functools import partial
+
+    from lowdim.dims.registry import estimators as registered
+
+    table = {}
+    for entry in registered().values():
+        name = entry.post or entry.name
+        table[name] = Estimator(name, partial(_registered, entry.name), entry.target,
+                                entry.description or entry.label or entry.name)  # fmt: skip
     if peers:
         table.update(peer_estimators())
     return table
+
+
+def _registered(name: str, x: np.ndarray) -> float:
+    from lowdim.dims.registry import get_estimator
+
+    entry = get_estimator(name)
+    return entry.value(entry.compute(x, {}))
 
 
 def noises_for(system: str, noises: Iterable[float]) -> tuple[float, ...]:

@@ -135,7 +135,23 @@ MANIFEST_KEYS = (
 
 
 DIMENSION_METRICS = ("lower", "upper", "madogram", "variogram", "correlation", "mle")
-"""The dimension metrics of an evaluation, in the order its rows list them (after ``return``)."""
+"""The built-in dimension metrics of an evaluation, in the order its rows list them (after
+``return``); an estimator a plugin registers (:mod:`lowdim.dims.registry`) follows them."""
+
+
+class _KnownMetrics(tuple):
+    """:data:`METRICS` and every estimator registered since (read at each use)."""
+
+    def __contains__(self, name: object) -> bool:
+        from lowdim.dims.registry import estimator_names
+
+        return tuple.__contains__(self, name) or name in estimator_names()
+
+    def __iter__(self):
+        from lowdim.dims.registry import estimator_names
+
+        names = tuple.__iter__(self)
+        return iter([*names, *(n for n in estimator_names() if not tuple.__contains__(self, n))])
 
 
 @dataclass(frozen=True)
@@ -531,7 +547,7 @@ def rows_are_valid(rows: list, expected: dict[str, object] | None = None) -> boo
         env, post, seed, episode, disturbance, level, metric, value = row
         if not (isinstance(env, str) and post in posts and disturbance in DISTURBANCES):
             return False
-        if metric not in METRICS:
+        if metric not in KNOWN_METRICS:
             return False
         for count in (seed, episode):
             if isinstance(count, bool) or not isinstance(count, int) or not 0 <= count <= MAX_SEED:
@@ -800,3 +816,7 @@ def write_manifest(out, manifest: dict) -> None:
     if missing:
         raise ValueError(f"manifest lacks {missing}")
     atomic_write_json(Path(out) / MANIFEST_NAME, manifest, root=out)
+
+
+KNOWN_METRICS = _KnownMetrics(METRICS)
+"""The metrics a row may name: :data:`METRICS` and the registered estimators' names."""

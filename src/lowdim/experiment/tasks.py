@@ -318,6 +318,7 @@ class EvalTask:
     def run(self, store: Store, threads: int | None = None) -> dict[str, Any]:
         """Evaluate the run's policy (paper Section 3.4: undisturbed, or under Table 2's noise)
         and write its rows and, undisturbed, its mesh curves."""
+        from lowdim.dims.registry import estimator_names
         from lowdim.evaluate import evaluate_policy
 
         started = time.perf_counter()
@@ -348,7 +349,7 @@ class EvalTask:
         level = TABLE2_ACTION_STD if self.kind == "table2" else 0.0
         metrics = {
             "return": result.returns,
-            **{name: getattr(result, name) for name in layout.DIMENSION_METRICS},
+            **{name: result.dimension(name) for name in estimator_names()},
             "failed": np.asarray(result.failed, dtype=np.float64),  # an unstable one failed
             "revisit_scale": result.revisit_scale,
             "still": result.still,

@@ -219,7 +219,7 @@ def _policy_table(task: TaskFindings) -> list[str]:
         + " |",
         "|---|" + "---|" * (2 * len(DISTURBANCES)),
     ]
-    for metric in per_policy.ESTIMATORS:
+    for metric in per_policy.estimator_metrics():
         mine = table[table["metric"] == metric]
         if mine.empty:
             continue

@@ -8,7 +8,7 @@ read from the results store alone:
 
 - per policy, the failure rate under each robustness disturbance at the level Table 4 shows
   first (the manifest's calibrated level; :func:`lowdim.report.tables._levels`), and the mean
-  over its undisturbed episodes of every metric the store has (:data:`METRICS`), plus the
+  over its undisturbed episodes of every metric the store has (:func:`metrics`), plus the
   mesh-analysis cells and MFPT (:func:`~lowdim.report.reader.read_mesh_analyses`) where the
   store has that stage;
 - per ``(env, disturbance, metric)``: Spearman's rank correlation rho of failure rate with the
@@ -58,14 +58,31 @@ from lowdim._text import markdown_safe
 from lowdim.report.reader import POSTS, Store, read_mesh_analyses
 from lowdim.report.tables import METRIC_LABELS, ROBUSTNESS_DISTURBANCES, _levels
 
-METRICS = ("lower", "upper", "correlation", "mle", "madogram", "variogram", "return")
-"""The undisturbed per-episode metrics correlated with failure, in the report's row order."""
 MESH_METRICS = ("mesh_cells", "mesh_mfpt")
 """From the mesh-analysis files: cells of the reachable mesh and its MFPT (one box size)."""
-ESTIMATORS = ("lower", "upper", "correlation", "mle", "madogram", "variogram")
-"""The dimension estimators the report's "does a lower dimension go with fewer failures?"
-sentences are about."""
-LABELS = {**METRIC_LABELS, "mesh_cells": "Mesh cells", "mesh_mfpt": "Mesh MFPT"}
+_ORDER = ("lower", "upper", "correlation", "mle", "madogram", "variogram")
+
+
+def estimator_metrics() -> tuple[str, ...]:
+    """The dimension estimators the report's "does a lower dimension go with fewer failures?"
+    sentences are about: every registered one (:mod:`lowdim.dims.registry`), the built-ins in
+    the report's row order, a plugin's after them."""
+    from lowdim.dims.registry import estimator_names
+
+    names = estimator_names()
+    return (*(n for n in _ORDER if n in names), *(n for n in names if n not in _ORDER))
+
+
+def metrics() -> tuple[str, ...]:
+    """The undisturbed per-episode metrics correlated with failure, in the report's order."""
+    return (*estimator_metrics(), "return")
+
+
+def _label(metric: str) -> str:
+    own = {"mesh_cells": "Mesh cells", "mesh_mfpt": "Mesh MFPT"}
+    return own.get(metric) or METRIC_LABELS.get(metric, metric)
+
+
 STILL_LIMIT = 0.5
 """A policy whose mean ``still`` share exceeds this stands or lies still more than it moves."""
 N_RESAMPLES = 2000
@@ -83,7 +100,7 @@ CSV_COLUMNS = [
 @dataclass
 class Policies:
     """One task's policies: ``frame`` is indexed by ``(post, seed)`` and holds the metric
-    means (:data:`METRICS`, :data:`MESH_METRICS` where present), ``fail_<disturbance>`` per
+    means (:func:`metrics`, :data:`MESH_METRICS` where present), ``fail_<disturbance>`` per
     disturbance analysed, ``still`` and ``revisiting`` where the store has them, and
     ``degenerate`` (``""``, ``"fell"``, ``"still"`` or ``"fell, still"``)."""
 
@@ -184,12 +201,12 @@ def task_policies(store: Store, env: str) -> Policies | None:
     if rates.empty or undisturbed.empty:
         return None
     means = _means(undisturbed)
-    metrics = [m for m in METRICS if m in means and means[m].notna().any()]
-    frame = means[metrics].join(rates, how="inner")
+    present = [m for m in metrics() if m in means and means[m].notna().any()]
+    frame = means[present].join(rates, how="inner")
     mesh, box = _mesh_columns(store, env)
     if mesh is not None:
         frame = frame.join(mesh, how="left")
-        metrics += [m for m in MESH_METRICS if frame[m].notna().any()]
+        present += [m for m in MESH_METRICS if frame[m].notna().any()]
     has_still = "still" in means
     has_revisit = "revisit_scale" in means
     if has_still:
@@ -199,7 +216,7 @@ def task_policies(store: Store, env: str) -> Policies | None:
     frame["degenerate"] = degenerate_reasons(undisturbed).reindex(frame.index).fillna("")
     order = {p: i for i, p in enumerate(POSTS)}
     frame = frame.sort_index(key=lambda ix: ix.map(order) if ix.name == "post" else ix)
-    return Policies(env, frame, levels, metrics, box, has_still, has_revisit)
+    return Policies(env, frame, levels, present, box, has_still, has_revisit)
 
 
 def _revisiting(undisturbed: pd.DataFrame) -> pd.Series:
@@ -400,7 +417,7 @@ def _grid(policies: Policies, table: pd.DataFrame, subset: str) -> list[str]:
 
 def metric_label(policies: Policies, metric: str) -> str:
     """The report's name of ``metric`` (mesh metrics with their box size)."""
-    label = LABELS.get(metric, metric)
+    label = _label(metric)
     if metric in MESH_METRICS and policies.mesh_box is not None:
         label += f" (box {policies.mesh_box:g})"
     return label
@@ -428,7 +445,7 @@ def _verdict(row: pd.Series) -> str:
 def _sentences(policies: Policies, table: pd.DataFrame) -> list[str]:
     mine = table[table["env"] == policies.env]
     lines = []
-    for metric in (m for m in ESTIMATORS if m in policies.metrics):
+    for metric in (m for m in estimator_metrics() if m in policies.metrics):
         parts = []
         for dist in policies.levels:
             pick = mine[(mine["metric"] == metric) & (mine["disturbance"] == dist)]
@@ -438,7 +455,7 @@ def _sentences(policies: Policies, table: pd.DataFrame) -> list[str]:
                 f"{dist}: {_verdict(every)}, non-degenerate {_verdict(kept)}, "
                 f"return partialled out {_num(every['partial_rho'])} ({_p(every['partial_p'])})"
             )
-        lines.append(f"- **{LABELS.get(metric, metric)}**: " + "; ".join(parts) + ".")
+        lines.append(f"- **{_label(metric)}**: " + "; ".join(parts) + ".")
     return lines
 
 

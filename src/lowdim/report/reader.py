@@ -42,10 +42,10 @@ from lowdim.envs.tasks import store_env_names, task_names, v4_task_names
 from lowdim.experiment.store import (
     DISTURBANCES,
     EVALS_DIR,
+    KNOWN_METRICS,
     MANIFEST_NAME,
     MESH_ANALYSIS_DIR,
     MESH_CURVES_NAME,
-    METRICS,
     REPORT_DIR,
     RESULT_COLUMNS,
     RESULTS_NAME,
@@ -125,7 +125,7 @@ _FLOAT_COLUMNS = ("level", "value")
 _TEXT_CHOICES = {
     "post": POSTS,
     "disturbance": DISTURBANCES,
-    "metric": METRICS,
+    "metric": KNOWN_METRICS,  # and the estimators a plugin registers
 }
 
 

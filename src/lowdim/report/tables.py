@@ -29,7 +29,7 @@ and that p-value Holm-adjusted across the comparisons of the table's task).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -60,16 +60,28 @@ from lowdim.report.stats import (
     holm,
 )
 
-METRIC_LABELS = {
-    "lower": "Lower mesh dim.",
-    "upper": "Upper mesh dim.",
-    "return": "Return",
-    "variogram": "Variogram",
-    "madogram": "Madogram",
-    "correlation": "Correlation dim.",
-    "mle": "MLE dim.",
-    "failed": "Failure rate",
-}
+
+class _MetricLabels(Mapping[str, str]):
+    """Each metric's label: the return's, the failure rate's and every registered estimator's
+    (:mod:`lowdim.dims.registry`, read at each use so a plugin's estimator has its label)."""
+
+    def _all(self) -> dict[str, str]:
+        from lowdim.dims.registry import estimators
+
+        found = {name: e.label or name for name, e in estimators().items()}
+        return {**found, "return": "Return", "failed": "Failure rate"}
+
+    def __getitem__(self, name: str) -> str:
+        return self._all()[name]
+
+    def __iter__(self):
+        return iter(self._all())
+
+    def __len__(self) -> int:
+        return len(self._all())
+
+
+METRIC_LABELS: Mapping[str, str] = _MetricLabels()
 DISTURBANCE_LABELS = ByDisturbance("label")
 """Table 4's label of each registered disturbance's level (:mod:`lowdim.disturbance`)."""
 ROBUSTNESS_DISTURBANCES = REGISTERED_DISTURBANCES
@@ -476,14 +488,17 @@ def table6(store: Store) -> Table | None:
     """Beyond the paper: the correlation and maximum-likelihood dimensions (closer to the
     truth at these lengths than the mesh dimensions, docs/estimators.md) of the baseline and
     the set-dimension posts; None for a store written before those metrics existed."""
-    if not store.results["metric"].isin(["correlation", "mle"]).any():
+    from lowdim.dims.registry import estimators
+
+    set_metrics = [name for name, e in estimators().items() if e.group == "set"]
+    if not store.results["metric"].isin(set_metrics).any():
         return None
     return _dims_table(
         store,
         "table6",
         "Table 6 (beyond the paper): correlation and maximum-likelihood dimensions (noiseless)",
         "none",
-        ("correlation", "mle", "lower", "return"),
+        (*set_metrics, "lower", "return"),
         {},
         lambda env, present: (baseline_post(env, present), list(posts_in_table("set"))),
         SET_CAPTION,
