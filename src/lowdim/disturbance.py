@@ -1,4 +1,4 @@
-"""The registry of the robustness study's disturbances (issue 21): one entry per disturbance.
+"""The registry of the robustness study's disturbances: one entry per disturbance.
 
 An entry (:class:`Disturbance`) holds everything lowdim knows about one disturbance: its
 ``name``, what its level means (``label``) and its ``unit`` (messages, tables, help), how it is

@@ -19,7 +19,7 @@ The paper's protocol (Section 3.4, DESIGN.md): every episode of an evaluation ru
   and reset it, :mod:`lowdim.envs.batch_env`) failed, under either rule: it stops there, and
   its reset state is no survival.
 
-Any policy, from Python (issue 21): the policy is a :class:`~lowdim.policy.LinearPolicy` (the
+Any policy, from Python: the policy is a :class:`~lowdim.policy.LinearPolicy` (the
 batched ``einsum`` of :func:`lowdim.envs.rollout.rollout`) or any callable ``act(obs) ->
 actions`` (:data:`lowdim.policy.Act`, run by :func:`lowdim.envs.rollout.rollout_callable`), so a
 Stable-Baselines3 or PyTorch policy is measured with the same protocol, seeds and disturbances.
@@ -30,7 +30,7 @@ with ``state_mean``/``state_std`` when given (e.g. a ``VecNormalize``'s), else e
 states with their own per-coordinate mean and std (floored at 1e-8): a result of that episode
 alone, like the linear path's. ``state_mean``/``state_std`` also replace a linear policy's own.
 
-Any environment (issue 21 item 3): ``env`` may be ``gym:<id>``, any Gymnasium environment with
+Any environment: ``env`` may be ``gym:<id>``, any Gymnasium environment with
 1-D Box spaces (:mod:`lowdim.envs.gym_env`), measured the same way on its observations. Pushes
 on it need ``push_body`` (``--push-body``), a body of a ``MujocoEnv``'s model, pushed as a task's
 torso is; initial states are for lowdim's tasks; outside MuJoCo there is no final x, so the
@@ -139,7 +139,7 @@ class Evaluation:
 
     @property
     def failure_rate(self) -> float:
-        """The profile's failure (issue 8 item 7): early termination (paper), or under a
+        """The profile's failure: early termination (paper), or under a
         disturbance the authors' final-x rule (``failure_rate_authors``); instability counts
         as failure under both."""
         return float(np.mean(self.failed))

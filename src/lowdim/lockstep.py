@@ -116,7 +116,7 @@ def train_lockstep(
     SIGINT/SIGTERM abandon the epoch in flight, checkpoint every run still going and raise
     :class:`~lowdim.run.TrainingInterrupted`. ``on_epoch(i, state, row)`` after each run's epoch.
     The default env is on the runs' ``physics`` (for ``warp``: on ``device``), where a GPU
-    sees all the runs' worlds at once (issue 22).
+    sees all the runs' worlds at once.
     """
     configs, outs = list(configs), list(outs)
     default_env = env_factory is _default_env_factory

@@ -209,7 +209,7 @@ class LinearPolicy:
 
 
 Act = Callable[[np.ndarray], Any]
-"""Any policy as a function (issue 21): ``act(obs) -> actions``, observations ``(n, n_obs)``
+"""Any policy as a function: ``act(obs) -> actions``, observations ``(n, n_obs)``
 float64 as the environment gives them (not normalised) to actions ``(n, n_act)``; e.g. a
 Stable-Baselines3 model's ``lambda obs: model.predict(obs, deterministic=True)[0]``. See
 :func:`lowdim.envs.rollout.rollout_callable` for what lowdim checks and does with them."""

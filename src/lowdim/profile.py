@@ -57,7 +57,7 @@ profiles: it is the protocol."""
 
 @dataclass(frozen=True)
 class Profile:
-    """The switches where the paper's text and the authors' code differ (issue 8, one each).
+    """The switches where the paper's text and the authors' code differ (one switch each).
 
     ``Profile("paper")`` and ``Profile("authors")`` are the presets; a switch given by keyword
     overrides its preset's value for an ablation (``Profile("paper", push_hold=True)``), and

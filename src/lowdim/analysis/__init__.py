@@ -1,4 +1,4 @@
-"""Beyond the paper: mesh-based metastability analysis of a policy (issue 11).
+"""Beyond the paper: mesh-based metastability analysis of a policy.
 
 The paper argues (Sections 1-2) that low-dimensional closed-loop dynamics make mesh-based tools
 feasible: mesh the states a disturbed walker reaches on a Poincare section, build the Markov

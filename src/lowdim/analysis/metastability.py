@@ -116,7 +116,7 @@ def mesh_defaults(env: str) -> MeshDefaults:
 DEFAULT_PUSHES = 8
 MIN_INFORMATIVE_CELLS = 10
 """A mesh of fewer cells is uninformative: with one cell its MFPT is a geometric survival time,
-equal to Monte Carlo's by construction whatever the dynamics (issue 32's Hopper case: one cell
+equal to Monte Carlo's by construction whatever the dynamics (Hopper case: one cell
 at box size 4, 17 at 1.0, 27 at 0.5, all agreeing with Monte Carlo)."""
 MAX_BOX_HALVINGS = 3
 """With the default box size, a mesh of fewer than :data:`MIN_INFORMATIVE_CELLS` cells is grown

@@ -1,4 +1,4 @@
-"""Sets of known fractional dimension, sampled like the project's rollouts (issue 18).
+"""Sets of known fractional dimension, sampled like the project's rollouts.
 
 Every generator is ``f(n, rng, *, noise=0.01, ...) -> np.ndarray`` of shape ``(n, d)``: ``n``
 consecutive states drawn with ``rng`` (a :class:`numpy.random.Generator`; the same generator
@@ -51,7 +51,7 @@ How the time series are made, so they look like a 20 Hz rollout of a ~0.4 s gait
   Euclidean increments still scale like ``lag**H``, so the variation estimators' target is
   unchanged.
 
-Gaits (issue 31), the sets a rollout of a trained walker gives, on which an estimator must read
+Gaits, the sets a rollout of a trained walker gives, on which an estimator must read
 1 however exactly the samples of the closed curve repeat and 0 for a trajectory standing still
 (``family="gait"`` in :data:`SYSTEMS`):
 
@@ -430,7 +430,7 @@ def fbm_series(
     return _finish(fbm(n, rng, hurst, columns), rng, noise, None)
 
 
-# --- gaits (issue 31) ----------------------------------------------------------------------
+# --- gaits ----------------------------------------------------------------------
 
 
 def periodic_orbit(
@@ -519,7 +519,7 @@ class ReferenceSystem:
     ``known`` maps a kind of dimension (``"box"``: box-counting/Hausdorff of the set;
     ``"correlation"``: correlation dimension of its natural measure; ``"graph"``: dimension of
     the graph of the time series) to its value; a kind that does not apply is absent.
-    ``family`` tells the gaits from the sets of issue 18; ``takes_noise`` is False for a set
+    ``family`` tells the gaits from the other reference sets; ``takes_noise`` is False for a set
     whose own jitter is its noise (the fixed points: added noise would make another set).
     """
 
@@ -530,7 +530,7 @@ class ReferenceSystem:
     description: str
     kind: str  # "flow", "map", "process" or "point" (a fixed point: not z-scored)
     notes: dict[str, str] = field(default_factory=dict)
-    family: str = "reference"  # "reference" (issue 18) or "gait" (issue 31)
+    family: str = "reference"  # "reference" or "gait"
     takes_noise: bool = True  # False: the suite runs it without added noise only
 
     def __call__(self, n: int, rng: np.random.Generator, *, noise: float = NOISE) -> np.ndarray:

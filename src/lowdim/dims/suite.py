@@ -1,4 +1,4 @@
-"""The estimator validation suite (issue 18): every estimator on sets of known dimension.
+"""The estimator validation suite: every estimator on sets of known dimension.
 
 For each reference system (:data:`lowdim.dims.reference.SYSTEMS`) x size ``n`` x noise level x
 realisation, one set is drawn and every applicable estimator is run on it; the summary per
@@ -22,7 +22,7 @@ rough), the maps (Henon, Sierpinski) have no graph dimension, so no variation es
 The correlation and MLE estimators are in the table when their modules
 (:mod:`lowdim.dims.correlation`, :mod:`lowdim.dims.mle`) can be imported.
 
-The gaits (issue 31: exactly and nearly periodic closed curves, the van der Pol limit cycle,
+The gaits (exactly and nearly periodic closed curves, the van der Pol limit cycle,
 fixed points with jitter; ``family="gait"`` in :data:`~lowdim.dims.reference.SYSTEMS`) run like
 the other systems; the fixed points, whose jitter is their noise (``takes_noise=False``), run at
 noise 0 only.
@@ -250,7 +250,7 @@ class SuiteConfig:
 
 
 FULL = SuiteConfig()
-"""The suite of issues 18 and 31: every system (the 10 of issue 18 and 7 gaits) x n in (800,
+"""The whole suite: every system (the 10 reference sets and the 7 gaits) x n in (800,
 2000, 10000) x noise in (0, 0.01) x 30 realisations."""
 QUICK = SuiteConfig(sizes=(800,), realisations=2)
 """A small version for tests and a first look: n = 800 (the paper's), 2 realisations."""

@@ -13,7 +13,7 @@ states included), and simulations that terminate stop stepping unless
 ``continue_after_termination``.
 
 :func:`rollout_callable` runs the same loop with any policy given as a function ``act(obs) ->
-actions`` (issue 21: a Stable-Baselines3 or PyTorch policy measured with the paper's protocol,
+actions`` (a Stable-Baselines3 or PyTorch policy measured with the paper's protocol,
 Sections 3.4 and 4). Once per control step ``act`` gets a fresh copy of every simulation's
 (noisy, under observation noise) observation, ``(nsim, obs_dim)`` float64, unnormalised, and
 returns ``(nsim, act_dim)`` real finite actions, checked every step; they then take the place of
@@ -21,7 +21,7 @@ returns ``(nsim, act_dim)`` real finite actions, checked every step; they then t
 by it: the same operations on the same buffers, the same random numbers.
 
 Three switches reproduce what the paper's authors' released code did where it differs from the
-expression above (issue 8, items 3 to 5); each defaults to lowdim's behaviour:
+expression above; each defaults to lowdim's behaviour:
 
 - ``clip_actions=False`` (item 3): step with the unclipped ``W z + b``. MuJoCo still clamps the
   control to its range (the actuators are ``ctrllimited``), so the motion is the same, but the
@@ -100,7 +100,7 @@ def rollout(
     first termination (its step included) within the first ``return_steps`` (default
     ``steps``) steps. ``states[:, t]`` is the noise-free
     observation the policy acted on at step ``t`` (with ``record_noisy_obs``: that observation
-    plus its noise, as the policy saw it; the authors' code, issue 8 item 5); rows after
+    plus its noise, as the policy saw it; the authors' code); rows after
     termination are NaN unless ``continue_after_termination``, with which terminated
     simulations keep stepping (the authors' long rollouts did).
 
@@ -163,7 +163,7 @@ def rollout(
 
 def rollout_callable(env: BatchEnv, act: Callable[[np.ndarray], Any], **options: Any) -> Rollout:
     """:func:`rollout` with the policy ``act(obs) -> actions`` driving every simulation (any
-    policy measured by the paper's protocol, Sections 3.4 and 4; issue 21).
+    policy measured by the paper's protocol, Sections 3.4 and 4).
 
     ``options`` are :func:`rollout`'s keyword arguments (``steps``, ``rng`` (required),
     ``action_std``, ``obs_std``, ``push``, ...), with the same meaning, random numbers and

@@ -49,7 +49,7 @@ actuators a control range of ``[-1, 1]`` but Humanoid's, which is ``[-0.4, 0.4]`
 
 Two versions. The plain name (``"Hopper"``, or ``"Hopper-v5"``) is v5, lowdim's default;
 ``"Hopper-v4"`` is v4, the semantics of the v2-era models the paper's authors trained on
-(``--profile authors``, issue 8 item 10), offered for the paper's three tasks only. v4 differs
+(``--profile authors``), offered for the paper's three tasks only. v4 differs
 from v5 in exactly two ways here:
 
 - the healthy reward of Hopper and Walker2d is paid on every step, the terminating one included

@@ -250,7 +250,7 @@ REGISTERED_TASKS: Sequence[str] = _LiveNames(task_names, "REGISTERED_TASKS")
 
 # ------------------------------------------------------------------------- the built-in tasks
 
-# Mesh defaults, chosen by experiment on this project's 2-core machine (issue 19), so that Monte
+# Mesh defaults, chosen by experiment on this project's 2-core machine, so that Monte
 # Carlo fails in tens of section steps (seconds to measure) and the default mesh, refined from
 # its own occupation measure, comes within 1.3x of it in a minute or a few:
 # HalfCheetah (shipped identity seeds 0-3): 150 N for one control step. At 100 N seed 3 lasted

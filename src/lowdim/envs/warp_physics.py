@@ -25,7 +25,7 @@ control step; the rollout stops such a simulation either way).
 
 Worlds are stepped with every determinism feature of MuJoCo Warp on (stable contact order,
 canonical constraint rows, invariant atomic sums), so a world's trajectory does not depend on
-the other worlds of its batch (lockstep runs, issue 22 item 2). Tasks that read MuJoCo's derived
+the other worlds of its batch (lockstep runs). Tasks that read MuJoCo's derived
 fields (Ant, Humanoid) are not offered on this back end yet.
 """
 

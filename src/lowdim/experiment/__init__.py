@@ -1,4 +1,4 @@
-"""The paper's experiment as one grid (issue 9): a TOML config, its tasks, a results store.
+"""The paper's experiment as one grid: a TOML config, its tasks, a results store.
 
 ``lowdim reproduce`` reads a config (:mod:`lowdim.experiment.config`), expands it into tasks with
 their dependencies (:mod:`lowdim.experiment.grid`; each task, :mod:`lowdim.experiment.tasks`,

@@ -64,7 +64,7 @@ here and the paper preset (``presets/paper.toml``) are tested against the datacl
     paper_levels = true            # also measure at the paper's Table 4 levels
     max_probes = 12                # the search stops after this many levels
 
-    [mesh_analysis]                # beyond the paper (issue 11): lowdim.analysis.mesh_mfpt
+    [mesh_analysis]                # beyond the paper: lowdim.analysis.mesh_mfpt
     enabled = false                # (these settings, not its defaults) of each baseline
     box_sizes = [4.0]              # (identity; Hopper: madogram) and lower-mesh policy:
                                    # reachable-mesh cells and MFPT at each box size
@@ -90,7 +90,7 @@ table has the same :meth:`ExperimentConfig.to_dict` (and so the same store marke
 the table existed. Likewise ``train.lockstep`` and ``train.physics`` are in
 :meth:`ExperimentConfig.to_dict` only when not their defaults.
 
-``train.lockstep`` (issue 22 item 2) changes how the runs are scheduled, never what they
+``train.lockstep`` changes how the runs are scheduled, never what they
 produce: the local back end trains every run of an env whose deps are done in one child
 process, with :func:`lowdim.lockstep.train_lockstep` (one rollout of all their perturbed
 policies per epoch, so a GPU back end sees thousands of worlds), and each run's policy and
@@ -98,7 +98,7 @@ metrics are bit for bit those of training it alone. ``train.physics = "warp"`` t
 Warp (float32: other policies than ``"mujoco"``'s, and another run ``config.json``); shipped
 runs stay the mujoco runs that made them, and evaluations and robustness simulate on MuJoCo.
 
-An env may be ``gym:<id>`` (issue 21 item 3: any Gymnasium environment with 1-D Box spaces, on
+An env may be ``gym:<id>`` (any Gymnasium environment with 1-D Box spaces, on
 the general path, :mod:`lowdim.envs.gym_env`). Its baseline post is ``identity``, no policy
 ships for it (``train.shipped_identity`` trains it from scratch), the paper has no numbers for
 it, and its store folder is ``gym.<escaped id>`` (:func:`lowdim.experiment.store.env_folder`).

@@ -11,7 +11,7 @@ runs that do not depend on each other run at once, ``jobs`` of them with ``threa
 threads each (default: as many runs as the widest stage has, up to the cores, and the cores
 shared between them); a run's result does not depend on how many ran at once.
 
-**Lockstep** (``train.lockstep``, issue 22 item 2). Instead of one child per run, one child per
+**Lockstep** (``train.lockstep``). Instead of one child per run, one child per
 env trains every run of that env whose deps are done (a *group*: at first the runs from scratch,
 then, once they finished, the runs that continue them), ``jobs`` groups at once with ``threads``
 threads each (default: one group per env, the cores shared between them). The child rolls out

@@ -1,4 +1,4 @@
-"""The results store of one ``lowdim reproduce --out DIR`` (DESIGN.md, issue 9 item 4).
+"""The results store of one ``lowdim reproduce --out DIR`` (DESIGN.md).
 
 Everything ``lowdim report`` reads lives here, so a report is regenerated without re-running
 anything. The layout (the names below are the contract between reproduce and report)::
@@ -19,7 +19,7 @@ anything. The layout (the names below are the contract between reproduce and rep
                                             every post, seed and episode at the calibrated level
                                             and the paper's) and its ``calibration``
     DIR/mesh_analysis/<env>/<post>/seed<k>.json
-                                            the optional mesh-analysis stage (issue 11): cells
+                                            the optional mesh-analysis stage: cells
                                             and MFPT of one policy's reachable mesh per box size,
                                             and its Monte Carlo MFPT (see MESH_ANALYSIS_KEYS)
     <env> above is the environment's folder (:func:`env_folder`): a registered task's name

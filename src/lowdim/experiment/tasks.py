@@ -533,7 +533,7 @@ class RobustnessTask:
 
 @dataclass(frozen=True)
 class MeshAnalysisTask:
-    """One policy's mesh analysis (issue 11): what ``lowdim mesh-analysis`` measures, at the
+    """One policy's mesh analysis: what ``lowdim mesh-analysis`` measures, at the
     config's box sizes, written to ``DIR/mesh_analysis/<env>/<post>/seed<k>.json``
     (:data:`lowdim.experiment.store.MESH_ANALYSIS_KEYS`)."""
 

@@ -19,7 +19,7 @@ and that p-value Holm-adjusted across the comparisons of the table's task).
 - Table 4 (``tab:robust``): failure rates under action noise, observation noise and pushes at
   the level the manifest's robustness study calibrated (baseline near 20% failures), and at
   the paper's level where the store has it.
-- Table 5 (beyond the paper; issue 11), from ``DIR/mesh_analysis`` instead of results.csv:
+- Table 5 (beyond the paper), from ``DIR/mesh_analysis`` instead of results.csv:
   per task, box size and post-processor (the baseline and lower-mesh), the cells of the
   reachable mesh under pushes and its MFPT, beside the Monte Carlo MFPT, with a t-test (paired
   by seed or Welch) of "lower-mesh needs fewer cells" and "lower-mesh survives longer" on the
