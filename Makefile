@@ -3,17 +3,27 @@ PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
+# make demo installs lowdim alone (its core dependencies, no test/ray/warp extras): a fresh clone
+# runs the demo in minutes. The full install (make test and the rest) also satisfies the demo.
+DEMO_STAMP := $(VENV)/.demo-stamp
 
 .PHONY: demo study test test-slow test-jitter test-all coverage lint clean
 
-$(STAMP): pyproject.toml
+$(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
+
+$(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test,ray,warp]'
-	touch $(STAMP)
+	touch $(STAMP) $(DEMO_STAMP)
 
-demo: $(STAMP)
-	$(BIN)/lowdim reproduce --preset demo --out demo-output
+$(DEMO_STAMP): pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet -e .
+	touch $(DEMO_STAMP)
+
+# lowdim demo = lowdim reproduce --preset demo, then the report's path and the one-line result
+demo: $(DEMO_STAMP)
+	$(BIN)/lowdim demo --out demo-output
 
 # The 10-seed study (src/lowdim/experiment/presets/study.toml): each env in its own store under study-output/ (resumed
 # where a pass was stopped), then its report, results.csv and manifest.json copied into

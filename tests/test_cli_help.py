@@ -96,3 +96,31 @@ def test_mesh_analysis_help_states_each_tasks_defaults():
     for field in ("box_size", "magnitude", "samples_per_cell"):
         stated = ", ".join(f"{task} {getattr(d, field):g}" for task, d in ENV_DEFAULTS.items())
         assert f"[{stated}" in shown, f"--help does not state {field} as [{stated}...]"
+
+
+def test_lowdim_alone_shows_the_first_five_commands_and_the_docs():
+    result = runner.invoke(app, [])
+    assert result.exit_code == 0, result.output
+    lines = result.output.splitlines()
+    for name in ("demo", "dim", "train", "evaluate", "reproduce"):
+        assert any(line.split()[:1] == [name] for line in lines), f"{name} not listed"
+        assert any(line.strip().startswith(f"lowdim {name}") for line in lines), name
+    assert "docs/index.md" in result.output
+    assert "Usage:" not in result.output  # the guide, not Typer's whole --help
+
+
+@pytest.mark.parametrize(
+    "path,command", COMMANDS, ids=[" ".join(p) or "lowdim" for p, _ in COMMANDS]
+)
+def test_every_help_ends_with_one_example(path, command):
+    result = runner.invoke(app, [*path, "--help"], env={"COLUMNS": "200", "TERMINAL_WIDTH": "200"})
+    assert result.exit_code == 0, result.output
+    lines = [_words(line) for line in result.output.splitlines()]
+    lines = [line for line in lines if line]
+    examples = [i for i, line in enumerate(lines) if line.startswith("Example")]
+    assert len(examples) == 1, f"lowdim {' '.join(path)} --help: {len(examples)} examples"
+    after = lines[examples[0] + 1 :]
+    assert after and after[0].startswith("lowdim "), after
+    assert len(after) == 1, f"the example is not last: {after}"
+    # the example runs the command it documents
+    assert after[0].split()[1 : 1 + len(path)] == list(path) or not path, after[0]

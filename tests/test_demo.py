@@ -11,6 +11,7 @@ from lowdim.experiment.config import load_preset
 from lowdim.policy import load_policy
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize("seed", DEMO_SEEDS)
 def test_shipped_identity_policies_are_working_halfcheetah_policies(seed):
     policy = load_policy(embedded_policy_path(seed), env=DEMO_ENV)
@@ -56,3 +57,29 @@ def test_demo_passes_every_reproduce_option_a_value():
     ]
     assert required == []
     assert "out" in inspect.signature(demo).parameters
+
+
+def test_the_demo_ends_with_the_report_and_the_main_effect_from_the_store(tmp_path):
+    """The closing lines come from the store's Table 1 comparison (here the committed study's
+    HalfCheetah store): the seed means, the paired t interval and p, the seeds."""
+    import shutil
+    from pathlib import Path
+
+    from lowdim.commands.demo import closing_lines
+    from lowdim.report.reader import load_store
+    from lowdim.report.tables import table1
+
+    study = Path(__file__).resolve().parents[1] / "docs" / "results" / "HalfCheetah"
+    for name in ("results.csv", "manifest.json"):
+        shutil.copy(study / name, tmp_path / name)
+    (tmp_path / "report").mkdir()
+    (tmp_path / "report" / "index.md").write_text("# report\n")
+    frame = table1(load_store(tmp_path)).frame
+    row = frame[(frame.post == "lower-mesh") & (frame.metric == "lower")].iloc[0]
+    lines = closing_lines(tmp_path)
+    assert lines[0] == f"report: {tmp_path / 'report' / 'index.md'}"
+    effect = lines[1]
+    assert effect.startswith("lower-mesh lowered the HalfCheetah policies' lower mesh dimension")
+    assert f"95% CI [{row.diff_ci_low:.2f}, {row.diff_ci_high:.2f}]" in effect
+    assert f"paired p = {row.p_value:.3f}" in effect and "on 10 seeds" in effect
+    assert "docs/findings.md" in lines[-1]

@@ -24,9 +24,59 @@ from rich.text import Text
 from lowdim._text import terminal_safe
 from lowdim.params import ParamError
 
+DOCS = "docs/index.md in the repository (the site: `make docs` builds it into site/)"
+"""Where the documentation is, as ``lowdim`` with no arguments and ``lowdim --help`` say."""
+
+FIRST_COMMANDS = (
+    ("demo", "lowdim demo", "the paper's main effect on HalfCheetah and its report, in minutes"),
+    (
+        "dim",
+        "lowdim dim states.npy",
+        "the dimensions of a trajectory (.npy or .csv, a state a row)",
+    ),
+    (
+        "train",
+        "lowdim train --env HalfCheetah --post lower-mesh --out runs/hc",
+        "train a policy with a dimension post-processor",
+    ),
+    ("evaluate", "lowdim evaluate runs/hc", "returns, dimensions and failures of a policy"),
+    (
+        "reproduce",
+        "lowdim reproduce --preset smoke --out store",
+        "the paper's experiment (train, evaluate, robustness) and its report",
+    ),
+)
+"""The five commands a newcomer needs first: name, an example, what it does."""
+
+
+def example(command: str, what: str = "") -> str:
+    """A command's ``epilog=``: one example, shown last in its ``--help`` (Markdown: the
+    command on its own line as code)."""
+    return f"**Example**{f' ({what})' if what else ''}:\n\n    {command}"
+
+
+def guide() -> str:
+    """What ``lowdim`` with no arguments prints: the first five commands and the docs."""
+    width = max(len(name) for name, _, _ in FIRST_COMMANDS) + 2
+    lines = [
+        "lowdim trains RL policies whose trajectories have a low fractional dimension,",
+        "measures that dimension, and shows what it buys (Gillen & Byl, CoRL 2020).",
+        "",
+        "Start here:",
+    ]
+    for name, line, what in FIRST_COMMANDS:
+        lines += [f"  {name:<{width}}{what}", f"  {'':<{width}}{line}"]
+    lines += [
+        "",
+        "Every command and option: lowdim --help; one command's: lowdim COMMAND --help.",
+        f"Documentation: {DOCS}.",
+    ]
+    return "\n".join(lines)
+
+
 app = typer.Typer(
     name="lowdim",
-    no_args_is_help=True,
+    no_args_is_help=False,  # no arguments: guide() (the callback), not the whole --help
     add_completion=False,
     pretty_exceptions_enable=False,
     # Markdown, not Rich markup: help texts state defaults as "[100]", which Rich markup would
@@ -36,6 +86,7 @@ app = typer.Typer(
 bench_app = typer.Typer(
     help="Benchmarks: each times the project's code against a baseline in the same process.",
     no_args_is_help=True,
+    epilog=example("lowdim bench meshdim", "the mesh dimension against a per-point dict"),
 )
 app.add_typer(bench_app, name="bench")
 
@@ -51,8 +102,12 @@ def _print_version(value: bool) -> None:
         raise typer.Exit()
 
 
-@app.callback()
+@app.callback(
+    invoke_without_command=True,
+    epilog=f"Documentation: {DOCS}.\n\n" + example("lowdim demo", "the paper's main effect"),
+)
 def _main(
+    ctx: typer.Context,
     show_version: bool = typer.Option(
         False,
         "--version",
@@ -72,6 +127,9 @@ def _main(
 ) -> None:
     """Train reinforcement-learning policies whose trajectories have a low fractional
     dimension, measure that dimension, and show what it buys (Gillen & Byl, CoRL 2020)."""
+    if ctx.invoked_subcommand is None:
+        typer.echo(guide())
+        raise typer.Exit()
     if imports:
         from lowdim.plugins import PluginError, import_modules
 

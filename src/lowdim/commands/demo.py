@@ -2,24 +2,28 @@
 
 ``lowdim demo --out DIR`` is ``lowdim reproduce --preset demo --out DIR`` (what ``make demo``
 runs; the preset is ``lowdim/experiment/presets/demo.toml``, printed by ``lowdim reproduce
---show-config --preset demo``). The preset is the paper's mesh protocol in miniature on
-HalfCheetah (Section 3.4: the mesh post-processors continue from working identity policies):
+--show-config --preset demo``), then the lines that say where the report is and what the seeds
+show. The preset is the paper's mesh protocol in miniature on HalfCheetah (Section 3.4: the mesh
+post-processors continue from working identity policies):
 
-1. four seeds start from the identity policies shipped with the package,
+1. ten seeds start from the identity policies shipped with the package,
    ``data/halfcheetah-identity-seed<k>.npz``, each made by ``lowdim train --env HalfCheetah
    --post identity --epochs 100 --seed k`` (plain ARS, the paper's hyper-parameters). Training is
    deterministic on one machine and library build; on another CPU the same command gives another
    policy (floating point differs in the last bits and the locomotion tasks amplify it), so the
    files are shipped rather than retrained;
-2. each continues with the lower-mesh-dimension post-processor (Section 3.1);
+2. each continues with the lower-mesh-dimension post-processor (Section 3.1), 60 epochs of N = 8;
 3. both groups are evaluated on long rollouts (returns, mesh and variation dimensions, also under
-   Table 2's noise) and their robustness compared at a disturbance level calibrated on the
+   Table 2's noise) and their robustness to pushes compared at a level calibrated on the
    identity policies (Section 4, Table 4);
 4. ``DIR/report/index.md`` holds the tables with seed-level confidence intervals and tests, and
-   the figures.
+   the figures; the last lines printed give the lower-mesh post's change of the lower mesh
+   dimension with its 95% interval and paired p over the ten seeds
+   (:func:`lowdim.report.summary.main_effect`).
 
-Four seeds and a few dozen epochs of N = 16 make this a demonstration, not the paper's
-statistics (10 seeds, 250 epochs, N = 50): ``lowdim reproduce --preset paper`` is the real thing.
+Ten seeds of 60 short epochs make this a demonstration of the main effect, not the paper's
+statistics (250 epochs of N = 50, three tasks, three disturbances): ``lowdim reproduce --preset
+study`` and ``--preset paper`` are the real thing.
 """
 
 from __future__ import annotations
@@ -28,10 +32,11 @@ from pathlib import Path
 
 import typer
 
-from lowdim.commands._common import app
+from lowdim._text import terminal_safe
+from lowdim.commands._common import app, example
 
 DEMO_ENV = "HalfCheetah"
-DEMO_SEEDS = (0, 1, 2, 3)
+DEMO_SEEDS = tuple(range(10))
 
 
 def embedded_policy_path(seed: int = 0) -> Path:
@@ -41,13 +46,14 @@ def embedded_policy_path(seed: int = 0) -> Path:
     return Path(str(files("lowdim") / "data" / f"halfcheetah-identity-seed{seed}.npz"))
 
 
-@app.command()
+@app.command(epilog=example("lowdim demo --out demo-output"))
 def demo(
     out: Path = typer.Option(Path("demo-output"), help="The results store and its report."),
     progress: bool = typer.Option(True, help="Show the progress display on stderr."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
-    """Run the demo experiment (lowdim reproduce --preset demo) and write its report."""
+    """Run the demo experiment (lowdim reproduce --preset demo), write its report and say what
+    its seeds show."""
     import inspect
 
     from lowdim.commands.reproduce import reproduce
@@ -60,3 +66,28 @@ def demo(
     }
     options.update(preset="demo", out=out, progress=progress, as_json=as_json)
     reproduce(**options)
+    if not as_json:
+        for line in closing_lines(out):
+            typer.echo(line)
+
+
+def closing_lines(out: Path) -> list[str]:
+    """The demo's last lines: where the report is, what its seeds show (the lower-mesh post's
+    change of the lower mesh dimension, with its 95% interval and paired p, from the store:
+    :func:`lowdim.report.summary.main_effect`) and what they do not."""
+    from lowdim.report.summary import main_effect
+
+    index = out / "report" / "index.md"
+    lines = [f"report: {terminal_safe(index)}" if index.is_file() else f"no report in {out}"]
+    try:
+        effect = main_effect(out)
+    except Exception as exc:  # the results are kept whatever the summary does
+        reason = terminal_safe(" ".join(str(exc).split()) or type(exc).__name__)
+        return [*lines, f"no result line ({reason}); the report has the tables"]
+    lines += effect
+    lines.append(
+        "Not settled by a demo: whether lower-mesh makes policies more robust (the report's "
+        "Table 4 has these seeds' failure rates), whether other dimension estimators see the "
+        "change, other tasks; the study (docs/findings.md) has the rest."
+    )
+    return lines

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import typer
 
-from lowdim.commands._common import app, bench_app, emit, fail
+from lowdim.commands._common import app, bench_app, emit, example, fail
 
 _VARIATION_NORMS = ("euclidean", "authors")
 
@@ -155,7 +155,7 @@ def zscore(states: np.ndarray) -> np.ndarray:
 _TINY = float(np.finfo(np.float64).tiny)
 
 
-@app.command("dim")
+@app.command("dim", epilog=example("lowdim dim states.npy --skip 200 --json"))
 def dim_command(
     file: Path = typer.Argument(..., help="Trajectory: .npy or .csv, one state per row."),
     skip: int = typer.Option(0, "--skip", help="Drop the first N states (a transient)."),
@@ -316,7 +316,7 @@ def _best_ms(fn: Callable[[], Any], repeats: int) -> float:
     return best * 1e3
 
 
-@bench_app.command("meshdim")
+@bench_app.command("meshdim", epilog=example("lowdim bench meshdim --json"))
 def bench_meshdim(
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
     repeats: int = typer.Option(5, "--repeats", help="Timing repeats (best is reported)."),
@@ -417,7 +417,7 @@ def _print_speed(as_json: bool) -> None:
         )
 
 
-@bench_app.command("estimators")
+@bench_app.command("estimators", epilog=example("lowdim bench estimators --quick"))
 def bench_estimators(
     realisations: int | None = typer.Option(
         None,

@@ -10,6 +10,7 @@ from lowdim.commands._common import (
     check_backend,
     emit,
     env_help,
+    example,
     exit_on_signals,
     fail,
 )
@@ -18,7 +19,7 @@ from lowdim.envs.physics import DEFAULT_PHYSICS, get_physics, physics_names
 ENV_HELP = env_help()
 
 
-@bench_app.command("rollout")
+@bench_app.command("rollout", epilog=example("lowdim bench rollout --env Hopper --json"))
 def bench_rollout(
     env: str = typer.Option("HalfCheetah", "--env", help=ENV_HELP),
     policies: int = typer.Option(100, "--policies", help="Linear policies, one simulation each."),

@@ -24,6 +24,7 @@ from lowdim.commands._common import (
     check_backend,
     emit,
     env_help,
+    example,
     exit_on_signals,
     fail,
     one_of,
@@ -109,7 +110,13 @@ class _EpochProgress:
         )
 
 
-@app.command()
+@app.command(
+    epilog=example(
+        "lowdim train --env HalfCheetah --post lower-mesh --epochs 100 --seed 0 "
+        "--init runs/hc-identity --out runs/hc-lower-mesh",
+        "continue an identity run with the lower-mesh post-processor",
+    )
+)
 def train(
     env: str | None = typer.Option(None, help=env_help(gym=True)),
     post: str | None = typer.Option(
@@ -309,7 +316,12 @@ def _load_for_eval(policy_path: Path, env: str | None):
         fail(exc)
 
 
-@app.command()
+@app.command(
+    epilog=example(
+        "lowdim evaluate runs/hc-lower-mesh --episodes 5 --steps 10000 --action-std 0.01",
+        "under action noise",
+    )
+)
 def evaluate(
     policy: Path = typer.Argument(..., help="Policy .npz, lin_policy_plus.npz or run folder."),
     env: str | None = typer.Option(None, help=env_help("the one saved with the policy", gym=True)),
@@ -423,7 +435,9 @@ def evaluate(
     emit(result.summary(), as_json, title=f"lowdim evaluate {policy}")
 
 
-@bench_app.command("learn")
+@bench_app.command(
+    "learn", epilog=example("lowdim bench learn --env HalfCheetah --epochs 5 --seeds 2")
+)
 def bench_learn(
     env: str = typer.Option("HalfCheetah", help=env_help()),
     epochs: int = typer.Option(100, help="Training epochs per seed."),

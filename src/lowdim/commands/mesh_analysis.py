@@ -14,7 +14,7 @@ from pathlib import Path
 
 import typer
 
-from lowdim.commands._common import app, emit, env_help, exit_on_signals, fail, stderr
+from lowdim.commands._common import app, emit, env_help, example, exit_on_signals, fail, stderr
 
 PLOT_SUFFIXES = (".png", ".pdf", ".svg")
 
@@ -63,7 +63,9 @@ def _plot_sizes(text: str, d: float) -> list[float]:
     return sorted({f * d for f in factors})
 
 
-@app.command("mesh-analysis")
+@app.command(
+    "mesh-analysis", epilog=example("lowdim mesh-analysis runs/hc-lower-mesh --plot mfpt.png")
+)
 def mesh_analysis(
     policy: Path = typer.Argument(..., help="Policy .npz, lin_policy_plus.npz or run folder."),
     env: str | None = typer.Option(None, help=env_help("the one saved with the policy")),

@@ -13,10 +13,10 @@ from pathlib import Path
 import typer
 
 from lowdim._text import terminal_safe
-from lowdim.commands._common import app, emit, fail
+from lowdim.commands._common import app, emit, example, fail
 
 
-@app.command()
+@app.command(epilog=example("lowdim report demo-output"))
 def report(
     directory: Path = typer.Argument(
         ..., metavar="DIR", help="The --out folder of a lowdim reproduce (its results store)."
@@ -60,10 +60,15 @@ def report(
         typer.echo(f"note: {terminal_safe(note)}", err=True)
 
 
-@app.command()
+@app.command(
+    epilog=example(
+        "lowdim findings study-output/HalfCheetah study-output/Hopper study-output/Walker2d "
+        "--out docs/findings.md"
+    )
+)
 def findings(
     directories: list[Path] = typer.Argument(
-        ..., metavar="DIR...", help="Results stores (or committed docs/results/<env> folders)."
+        ..., metavar="DIR...", help="Results stores (or committed docs/results/ENV folders)."
     ),
     out: Path = typer.Option(
         ...,

@@ -19,6 +19,7 @@ from lowdim.commands._common import (
     app,
     check_backend,
     emit,
+    example,
     exit_on_signals,
     fail,
     print_note,
@@ -63,7 +64,12 @@ def _report(out: Path) -> str | None:
     return str(path) if path is not None else str(out / "report")
 
 
-@app.command()
+@app.command(
+    epilog=example(
+        "lowdim reproduce --preset paper --backend ray --out paper-output",
+        "the paper's size on a Ray cluster; the same command again continues it",
+    )
+)
 def reproduce(
     preset: str | None = typer.Option(
         None,

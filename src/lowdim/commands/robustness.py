@@ -15,7 +15,16 @@ from typing import Any
 import typer
 from typer.core import TyperCommand
 
-from lowdim.commands._common import app, emit, env_help, exit_on_signals, fail, stderr, stdout
+from lowdim.commands._common import (
+    app,
+    emit,
+    env_help,
+    example,
+    exit_on_signals,
+    fail,
+    stderr,
+    stdout,
+)
 
 LIST_OPTIONS = ("--baseline", "--candidate")
 
@@ -74,7 +83,13 @@ def _fmt_interval(interval: Any) -> str:
     return f"[{interval[0]:.2f}, {interval[1]:.2f}]"
 
 
-@app.command(cls=ListOptionsCommand)
+@app.command(
+    cls=ListOptionsCommand,
+    epilog=example(
+        "lowdim robustness --env HalfCheetah --baseline runs/id0 runs/id1 runs/id2 "
+        "--candidate runs/lm0 runs/lm1 runs/lm2 --disturbance push"
+    ),
+)
 def robustness(
     env: str = typer.Option(..., help=env_help(gym=True)),
     baseline: list[Path] = typer.Option(

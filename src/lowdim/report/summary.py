@@ -19,7 +19,7 @@ from typing import Any
 
 import pandas as pd
 
-from lowdim._text import markdown_safe
+from lowdim._text import markdown_safe, terminal_safe
 from lowdim.report.stats import ALPHA, PAIRED_METHOD, format_p
 from lowdim.report.tables import METRIC_LABELS, Table, fmt_value
 
@@ -278,3 +278,61 @@ def manifest_facts(manifest: dict[str, Any]) -> list[str]:
     elif complete is True:
         lines.append("every stage finished")
     return lines
+
+
+def main_effect(root: Any, *, post: str = "lower-mesh", metric: str = "lower") -> list[str]:
+    """One line per task of the store at ``root``: what ``post`` did to ``metric`` against the
+    task's baseline (Table 1's comparison, noiseless evaluation), as the seed means' change,
+    its 95% t interval and p (:func:`lowdim.report.stats.compare`), and whether the seeds
+    resolve it (the interval excludes 0). ``lowdim demo`` ends with these lines; a task
+    without ``post`` or without a test (too few seeds) has no line or says why."""
+    from lowdim.report.reader import load_store
+    from lowdim.report.tables import table1
+
+    frame = table1(load_store(root)).frame
+    label = METRIC_LABELS[metric].lower().replace("dim.", "dimension")
+    lines = []
+    for env, rows in frame[frame["metric"] == metric].groupby("env", sort=False):
+        found = rows[rows["post"] == post]
+        if found.empty:
+            continue
+        row = found.iloc[0]
+        base = rows[rows["post"] == row["baseline"]]
+        if base.empty:
+            continue
+        before = _seed_mean(base.iloc[0]["per_seed"])
+        after = _seed_mean(row["per_seed"])
+        seeds = int(row["n_seeds"])
+
+        def what(verb: str, env: object = env) -> str:
+            return terminal_safe(f"{post} {verb} the {env} policies' {label}")
+
+        p = row["p_value"]
+        if pd.isna(p) or pd.isna(row["diff_ci_low"]):
+            lines.append(
+                what("changed")
+                + f" from {fmt_value(metric, before)} to {fmt_value(metric, after)} on {seeds} "
+                + terminal_safe(f"seeds, with no interval ({row['test_note']})")
+            )
+            continue
+        diff, low, high = float(row["diff_vs_baseline"]), row["diff_ci_low"], row["diff_ci_high"]
+        kind = "paired " if row["test_method"] == PAIRED_METHOD else ""
+        numbers = (
+            f"from {fmt_value(metric, before)} to {fmt_value(metric, after)} (difference "
+            f"{diff:+.2f}, 95% CI [{low:.2f}, {high:.2f}], {kind}{format_p(float(p))}) on "
+            f"{seeds} seeds"
+        )
+        if float(p) < ALPHA:
+            verb = "lowered" if diff < 0 else "raised"
+            lines.append(f"{what(verb)} {numbers}")
+        else:
+            lines.append(
+                f"{what('changed')} {numbers}; the interval includes 0: these "
+                "seeds do not resolve it"
+            )
+    return lines
+
+
+def _seed_mean(per_seed: object) -> float:
+    values = [float(v) for v in str(per_seed).split()]
+    return math.fsum(values) / len(values) if values else math.nan
