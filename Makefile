@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed-stamp
 # runs the demo in minutes. The full install (make test and the rest) also satisfies the demo.
 DEMO_STAMP := $(VENV)/.demo-stamp
 
-.PHONY: demo study test test-slow test-jitter test-all coverage lint clean
+.PHONY: demo study findings docs test test-slow test-jitter test-all coverage lint clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -71,9 +71,20 @@ coverage: $(STAMP)
 	@echo "line coverage, both tiers: $$(COVERAGE_FILE=.coverage.all $(BIN)/python -m coverage report --format=total)%"
 	@echo "line coverage, make test alone: $$(COVERAGE_FILE=.coverage.fast $(BIN)/python -m coverage report --format=total)%"
 
+# The study's answer (docs/findings.md) from the committed stores under docs/results/.
+findings: $(STAMP)
+	$(BIN)/lowdim findings docs/results/HalfCheetah docs/results/Hopper docs/results/Walker2d \
+	  --out docs/findings.md
+
+# The documentation site (mkdocs.yml) into site/; --strict: a broken link or reference fails.
+docs: $(STAMP)
+	$(BIN)/python -c 'import mkdocs, material, mkdocstrings' 2>/dev/null || \
+	  $(BIN)/python -m pip install --quiet -e '.[docs]'
+	NO_MKDOCS_2_WARNING=1 $(BIN)/python -m mkdocs build --strict --site-dir site
+
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
 clean:
-	rm -rf $(VENV) demo-output study-output build src/*.egg-info .coverage*
+	rm -rf $(VENV) demo-output study-output build site src/*.egg-info .coverage*
