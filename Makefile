@@ -53,11 +53,12 @@ test: $(STAMP)
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest $(TEST_ARGS) -m slow
 
-# The simulation-level tests again, every initial state ~1e-12 off (tests/conftest.py): a test
-# that fails here pins an outcome that rounding decides, and would fail on another CPU.
+# The tests marked jitter (they simulate and read what was simulated) again, every initial state
+# ~1e-12 off (tests/conftest.py): a test that fails here pins an outcome that rounding decides,
+# and would fail on another CPU.
 test-jitter: $(STAMP)
-	$(BIN)/python -m pytest $(TEST_ARGS) -m simulation --fp-jitter --fp-jitter-pattern 0xA5A
-	$(BIN)/python -m pytest $(TEST_ARGS) -m simulation --fp-jitter --fp-jitter-pattern 0x123
+	$(BIN)/python -m pytest $(TEST_ARGS) -m jitter --fp-jitter --fp-jitter-pattern 0xA5A
+	$(BIN)/python -m pytest $(TEST_ARGS) -m jitter --fp-jitter --fp-jitter-pattern 0x123
 
 # Every test: the fast tier, the slow tier, then the jitter pass (.ci/run runs these three).
 test-all: test test-slow test-jitter

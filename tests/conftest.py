@@ -1,13 +1,20 @@
-"""Shared fixtures and the ``--fp-jitter`` option.
+"""Shared fixtures, the test tiers and the ``--fp-jitter`` option.
+
+Tiers (Makefile): ``make test`` runs every test not marked ``slow`` (at most two minutes on two
+cores); ``make test-all`` runs the slow ones too (real reproduce passes, long simulations, Ray
+clusters, MuJoCo Warp, the demo under a signal) and then the jitter pass.
 
 ``pytest --fp-jitter`` starts every simulation about 1e-12 (relative) away from its asked-for
 state (see ``tests/fp_jitter/sitecustomize.py``): a test that fails under it pins an outcome
-that floating-point rounding decides, and would fail on another CPU. ``.ci/run`` runs the
-simulation-level tests (marker ``simulation``: every module but :data:`PURE_MODULES`)
-again under it. A test whose point is that two
-paths through the simulator agree bit for bit from one state in one process (a resumed run
-against an uninterrupted one is fine: both are perturbed alike) but whose two sides start the
-simulator differently opts out with ``@pytest.mark.fp_exact``.
+that floating-point rounding decides, and would fail on another CPU. ``make test-all`` runs the
+tests marked ``jitter`` (those that simulate and read what was simulated) again under it. A
+test that starts lowdim's or Gymnasium's simulator in the test process and is marked none of
+``jitter``, ``fp_exact``, ``float32`` fails (:func:`_simulations_are_jittered`), so a new
+simulating test cannot drop out of the jitter pass unnoticed; a test that reads what a wide
+fixture or a child process simulated marks itself (the guard sees neither). A test whose point
+is that two paths through the simulator agree bit for bit from one state in one process (a
+resumed run against an uninterrupted one is fine: both are perturbed alike) but whose two sides
+start the simulator differently opts out with ``@pytest.mark.fp_exact``.
 """
 
 from __future__ import annotations
@@ -24,31 +31,10 @@ import pytest
 TESTS = Path(__file__).resolve().parent
 JITTER_SITE = TESTS / "fp_jitter"
 
-
-PURE_MODULES = frozenset(
-    {
-        "test_analysis_markov",  # Markov chains of given matrices, no simulator
-        "test_mesh_failures",  # meshes of a noisy linear map, no simulator
-        "test_ars_fakes",
-        "test_cli_dim",
-        "test_cli_help",
-        "test_dims_blockcount",
-        "test_dims_boxmesh",
-        "test_dims_correlation_mle",
-        "test_dims_suite",  # reference sets of known dimension and the estimator suite
-        "test_layers",  # the import structure, read from the sources
-        "test_params",  # parameter rules; its CLI cases refuse before any simulation
-        "test_report_stats",  # statistics of given numbers
-        "test_dims_meshdim",
-        "test_dims_properties",
-        "test_dims_validation",
-        "test_dims_variation",
-        "test_policy",
-        "test_profile",
-    }
-)
-"""Test modules that run no simulation; every other test is marked ``simulation`` (so a new
-module is jittered by .ci/run unless it is listed here)."""
+RECORD_VAR = "LOWDIM_TEST_RECORD_SIMULATIONS"
+"""Set to a file name, :func:`_simulations_are_jittered` appends the node id of each unmarked
+test that simulates to it instead of failing the test, and so do the child processes the test
+starts (how the ``jitter`` marks were placed: ``LOWDIM_TEST_RECORD_SIMULATIONS=FILE pytest``)."""
 
 
 def _jitter_module():
@@ -75,9 +61,10 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    config.addinivalue_line(
-        "markers", "simulation: runs simulations (run again under --fp-jitter by make test-all)"
-    )
+    if os.environ.get(RECORD_VAR) and not config.getoption("--fp-jitter"):
+        # child processes record too (tests/fp_jitter/sitecustomize.py, without the jitter)
+        path = os.environ.get("PYTHONPATH")
+        os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(JITTER_SITE), path]))
     if config.getoption("--fp-jitter"):
         os.environ["LOWDIM_TEST_FP_JITTER_PATTERN"] = config.getoption("--fp-jitter-pattern")
         jitter = _jitter_module()
@@ -87,9 +74,8 @@ def pytest_configure(config: pytest.Config) -> None:
         config._fp_jitter = jitter  # type: ignore[attr-defined]
 
 
-FLOAT32_MODULES = frozenset({"test_warp_physics"})
-"""Modules that simulate on MuJoCo Warp (float32): its state rounds a 1e-12 perturbation away,
-so --fp-jitter would run them again unchanged; they are not marked ``simulation``."""
+JITTER_ELSEWHERE = frozenset({"tests/test_report.py::test_rendered_overlay_of_a_relative_store"})
+"""Tests marked ``jitter`` from here, until their module carries the mark itself."""
 
 ONE_WORKER_MODULES = frozenset(
     {"test_ray_backend", "test_ray_multinode", "test_reproduce_mesh_analysis", "test_warp_physics"}
@@ -103,10 +89,55 @@ fixture is made once; every other test goes to whichever worker is free."""
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
         module = Path(str(item.fspath)).stem
-        if module not in PURE_MODULES | FLOAT32_MODULES:
-            item.add_marker(pytest.mark.simulation)
+        if item.nodeid.split("[")[0] in JITTER_ELSEWHERE:
+            item.add_marker(pytest.mark.jitter)
         if module in ONE_WORKER_MODULES:
             item.add_marker(pytest.mark.xdist_group(module))
+
+
+@pytest.fixture(autouse=True)
+def _simulations_are_jittered(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch):
+    """Fail a test that starts a simulation in this process (lowdim's ``BatchEnv._start``,
+    Gymnasium's ``MujocoEnv.set_state``) but is marked none of ``jitter``, ``fp_exact``,
+    ``float32`` (MuJoCo Warp): the jitter pass would miss it. Off under --fp-jitter (that pass
+    perturbs instead)."""
+    marked = any(request.node.get_closest_marker(m) for m in ("jitter", "fp_exact", "float32"))
+    if marked or getattr(request.config, "_fp_jitter", None) is not None:
+        yield
+        return
+    from lowdim.envs.batch_env import BatchEnv
+
+    started = []
+
+    def spy(cls, name):
+        method = getattr(cls, name)
+
+        def recorded(self, *args, **kwargs):
+            started.append(name)
+            return method(self, *args, **kwargs)
+
+        monkeypatch.setattr(cls, name, recorded)
+
+    spy(BatchEnv, "_start")
+    try:
+        from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
+
+        spy(MujocoEnv, "set_state")
+    except ImportError:
+        pass
+    yield
+    if not started:
+        return
+    record = os.environ.get(RECORD_VAR)
+    if record:
+        with open(record, "a") as f:
+            f.write(request.node.nodeid + "\n")
+        return
+    pytest.fail(
+        f"{request.node.nodeid} simulates ({started[0]}) but is not marked jitter: add "
+        "@pytest.mark.jitter (or fp_exact) so that make test-all runs it under --fp-jitter",
+        pytrace=False,
+    )
 
 
 @pytest.fixture(autouse=True)

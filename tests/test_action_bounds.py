@@ -24,6 +24,7 @@ def test_bounds_of_each_task():
     assert np.all(low == -0.4) and np.all(high == 0.4) and low.shape == (17,)
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize("threads", [1, 2])
 def test_humanoid_saturated_policy_equals_gymnasium_with_its_action_space(threads):
     """W large enough that most actions saturate: lowdim's returns equal a Gymnasium loop that

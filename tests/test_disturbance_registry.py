@@ -115,6 +115,7 @@ def test_register_disturbance_refuses_bad_entries():
     assert "toy-ok" not in DISTURBANCE_REGISTRY and tuple(rb.DISTURBANCES) == PAPER_DISTURBANCES
 
 
+@pytest.mark.jitter
 def test_a_registered_disturbance_is_validated_applied_and_bit_for_bit(plugin_dir, monkeypatch):
     with pytest.raises(ConfigError, match="action2"):
         parse_config(TOY_CONFIG)
@@ -152,6 +153,7 @@ def test_a_registered_disturbance_is_validated_applied_and_bit_for_bit(plugin_di
     assert "action2" not in rb.DISTURBANCES
 
 
+@pytest.mark.slow
 def test_a_registered_disturbance_reproduces_and_reports(tmp_path, plugin_dir):
     out, results = reproduce_through_import(tmp_path, plugin_dir, PLUGIN, TOY_CONFIG, "action2")
     robust = results[results["disturbance"] == "action2"]

@@ -64,6 +64,7 @@ def gym_one_step(action: np.ndarray) -> tuple[float, np.ndarray]:
 
 
 # ----------------------------------------------------------- item 3: control cost unclipped
+@pytest.mark.jitter
 def test_unclipped_actions_by_hand_same_motion_control_cost_on_the_raw_action():
     clipped, obs_clipped = one_step(B_OUT)
     raw, obs_raw = one_step(B_OUT, clip_actions=False)
@@ -75,6 +76,7 @@ def test_unclipped_actions_by_hand_same_motion_control_cost_on_the_raw_action():
     assert raw == g_reward and np.array_equal(obs_raw, g_obs)
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize("env_id", ["HalfCheetah", "Hopper", "Walker2d-v4"])
 def test_unclipped_rollout_equals_gymnasium_stepped_with_the_unclipped_actions(env_id):
     """rollout(clip_actions=False) == Gymnasium stepped with the raw W z + b, step for step;
@@ -118,6 +120,7 @@ def test_unclipped_rollout_equals_gymnasium_stepped_with_the_unclipped_actions(e
 
 
 # ------------------------------------------------------------- item 4: action noise order
+@pytest.mark.jitter
 def test_action_noise_before_clip_by_hand():
     """With W = 0 the action is b; the noise is default_rng(5)'s first draw (no reset draws)."""
     std = 0.3
@@ -144,6 +147,7 @@ def test_action_noise_before_clip_by_hand():
 
 
 # ----------------------------------------------------------- item 5: noisy recorded states
+@pytest.mark.jitter
 def test_recorded_states_are_the_noisy_observations_the_policy_saw():
     name, steps, obs_std = "Hopper", 30, 0.05
     spec = env_spec(name)
@@ -182,6 +186,7 @@ def test_recorded_states_are_the_noisy_observations_the_policy_saw():
         assert np.array_equal(obs, clean[t + 1]), t
 
 
+@pytest.mark.jitter
 def test_switches_draw_the_same_random_numbers():
     """No switch changes which numbers are drawn: the generator ends in the same state."""
     ends = []
@@ -226,6 +231,7 @@ def expected_torso_forces(
     return np.array(forces), np.array(pushes)
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize("hold", [True, False])
 def test_a_held_push_stays_in_xfrc_applied_until_the_next_push_replaces_it(hold):
     """After a rollout of T steps, the torso's xfrc_applied holds the force of its last step:
@@ -258,6 +264,7 @@ def test_a_held_push_stays_in_xfrc_applied_until_the_next_push_replaces_it(hold)
         assert np.array_equal(force_on, pushed)
 
 
+@pytest.mark.jitter
 def test_held_push_rollout_equals_gymnasium_with_the_force_held_in_xfrc_applied():
     """The held force acts on the physics at every following step: Gymnasium stepped with the
     expected torso force written to data.xfrc_applied gives the rollout's states bit for bit."""
@@ -312,6 +319,7 @@ def test_pusher_by_hand_a_held_force_stays_and_only_a_new_push_replaces_it():
 
 
 # --------------------------------------------------------------------------- the defaults
+@pytest.mark.jitter
 def test_default_rollout_equals_lowdims_documented_loop():
     """Defaults (clip_actions, noise after the clip, true states, one-step pushes) equal a
     plain loop over BatchEnv.step written from the documentation, bit for bit."""

@@ -12,6 +12,8 @@ from lowdim.envs import ENV_NAMES, BatchEnv, env_spec, rollout
 from lowdim.envs.bench import raw_observation
 from lowdim.envs.specs import known_mujoco_warnings_dropped
 
+pytestmark = pytest.mark.jitter
+
 TOL = 1e-10
 STEPS = 300
 

@@ -68,6 +68,7 @@ def test_v4_of_a_new_task_is_refused(name):
     assert bad.exit_code == 2 and "v5 only" in bad.stderr
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize("name", NEW)
 def test_spec_matches_gymnasium(name):
     """Every constant of the spec is the installed Gymnasium v5 default."""
@@ -103,6 +104,7 @@ def test_spec_matches_gymnasium(name):
     assert np.array_equal(raw, batch.obs[:, : raw.shape[1]])
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize("nthread", [1, 2])
 def test_reset_equals_gymnasium_resets_with_the_same_generator(nthread):
     for name in NEW:
@@ -115,6 +117,7 @@ def test_reset_equals_gymnasium_resets_with_the_same_generator(nthread):
             assert np.array_equal(obs[i], env._get_obs()), name
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize("nthread", [1, 2])
 @pytest.mark.parametrize("name", NEW)
 def test_random_actions_equal_gymnasium(name, nthread):
@@ -144,6 +147,7 @@ def test_random_actions_equal_gymnasium(name, nthread):
     assert (contact > 0) == spec.needs_cfrc_ext
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize("nthread", [1, 2])
 @pytest.mark.parametrize("name", NEW)
 def test_linear_policies_equal_gymnasium(name, nthread):
@@ -191,6 +195,7 @@ HEALTH_CASES = {
 }
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize("name", list(HEALTH_CASES))
 def test_health_checks_terminate_as_in_gymnasium(name):
     cases = HEALTH_CASES[name]
@@ -211,6 +216,7 @@ def test_health_checks_terminate_as_in_gymnasium(name):
     assert np.array_equal(batch.active, ~terminated)
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize("name", NEW)
 def test_bench_rollout_command(name):
     args = ["bench", "rollout", "--env", name, "--policies", "2", "--steps", "10"]

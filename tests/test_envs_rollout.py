@@ -43,6 +43,7 @@ def same(a, b) -> bool:
 
 
 # ------------------------------------------------------------------------------ pushes
+@pytest.mark.jitter
 @pytest.mark.parametrize("name", ["HalfCheetah", "Hopper"])
 def test_a_push_of_no_force_is_undisturbed_and_a_push_changes_the_trajectory(name):
     # (a rate of 0 is no push at all, push=None: Push refuses it, lowdim.envs.disturbances)
@@ -90,6 +91,7 @@ def test_pusher_writes_a_force_of_the_magnitude_in_the_xz_plane_on_the_torso():
     assert 0.4 < (np.linalg.norm(after, axis=1) > 0).mean() < 0.6  # 1 - 0.7^2 = 0.51
 
 
+@pytest.mark.jitter
 def test_push_matches_gymnasium_with_the_same_force_on_the_torso():
     """A pushed rollout == Gymnasium episodes with that force in xfrc_applied for the step."""
     name, n, steps = "Hopper", 2, 80
@@ -134,6 +136,7 @@ def test_push_matches_gymnasium_with_the_same_force_on_the_torso():
 
 
 # ----------------------------------------------------------------------- noise, determinism
+@pytest.mark.jitter
 def test_noise_changes_actions_or_observations_not_the_recorded_truth():
     plain = run("HalfCheetah")
     noisy_obs = run("HalfCheetah", obs_std=0.1)
@@ -145,6 +148,7 @@ def test_noise_changes_actions_or_observations_not_the_recorded_truth():
     assert same(plain, run("HalfCheetah", obs_std=0.0, action_std=0.0))
 
 
+@pytest.mark.jitter
 def test_same_seed_same_result_at_any_thread_count_with_all_disturbances():
     kwargs = dict(obs_std=0.05, action_std=0.1, push=Push(magnitude=100.0, rate=0.1))
     one = run("Walker2d", nthread=1, **kwargs)
@@ -154,6 +158,7 @@ def test_same_seed_same_result_at_any_thread_count_with_all_disturbances():
     assert one.terminated.any()  # the active mask changed during the run
 
 
+@pytest.mark.jitter
 def test_return_steps_and_broadcast_policies():
     full = run("HalfCheetah", steps=100)
     first = run("HalfCheetah", steps=100, return_steps=40)
@@ -177,6 +182,7 @@ def test_return_steps_and_broadcast_policies():
 
 
 # ---------------------------------------------------------------------------- bad input
+@pytest.mark.jitter
 def test_bad_actions_raise_value_errors_naming_the_problem():
     env = BatchEnv("Hopper", 2, 1)
     env.reset(np.random.default_rng(0))
@@ -228,6 +234,7 @@ def test_unknown_environment_lists_the_valid_names():
 
 
 # ---------------------------------------------------------------------------------- CLI
+@pytest.mark.jitter
 def test_bench_rollout_command():
     runner = CliRunner()
     args = ["bench", "rollout", "--env", "hopper-v5", "--policies", "4", "--steps", "30"]
@@ -250,6 +257,7 @@ def test_default_threads_are_the_cores_this_process_may_use(monkeypatch):
     assert BatchEnv("Hopper", 2, nthread=3).nthread == 3
 
 
+@pytest.mark.jitter
 def test_step_freezes_terminated_sims_until_reset():
     env = BatchEnv("Hopper", 3, 2)
     env.reset(np.random.default_rng(0))

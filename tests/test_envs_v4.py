@@ -78,6 +78,7 @@ def test_walker2d_v4_is_the_v2_era_model():
         assert env_spec(f"{name}-v4").xml_file == env_spec(name).xml_file
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize("env_id", V4)
 def test_v4_random_actions_equal_gymnasium_v4_bit_for_bit(env_id):
     """Same initial states, same actions (some outside [-1, 1]): obs, reward and termination equal
@@ -101,6 +102,7 @@ def test_v4_random_actions_equal_gymnasium_v4_bit_for_bit(env_id):
     assert (n_terminated > 0) == env_spec(env_id).terminates  # the v4 healthy rule was exercised
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize("env_id", V4)
 def test_v4_linear_policy_rollout_equals_gymnasium_v4(env_id):
     """rollout on a v4 env == Gymnasium v4 episodes driven by the same linear policies."""
@@ -136,6 +138,7 @@ def test_v4_linear_policy_rollout_equals_gymnasium_v4(env_id):
         assert res.final_x[i] == env.data.qpos[0]
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize("name", ["Hopper", "Walker2d"])
 def test_v4_pays_the_healthy_reward_on_the_terminating_step_and_v5_does_not(name):
     """A state that falls in one zero-action step (no control cost): its reward less the forward
@@ -157,6 +160,7 @@ def test_v4_pays_the_healthy_reward_on_the_terminating_step_and_v5_does_not(name
         assert reward[0] - forward_reward == pytest.approx(healthy_reward, abs=1e-9)
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize("env_id", V4)
 def test_v4_reset_equals_gymnasium_v4_resets_with_the_same_generator(env_id):
     batch = BatchEnv(env_id, 3, 1)

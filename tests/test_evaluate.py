@@ -48,6 +48,7 @@ def gymnasium_episode(gym_env, policy, qpos, qvel):
     return total, terminated, np.array(states)
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize(("env", "n_act", "n_obs"), [("Hopper", 3, 11), ("HalfCheetah", 6, 17)])
 def test_returns_equal_gymnasium_and_dimensions_equal_lowdim_dims(env, n_act, n_obs):
     policy = hand_built_policy(n_act, n_obs, env)
@@ -97,6 +98,7 @@ def test_returns_equal_gymnasium_and_dimensions_equal_lowdim_dims(env, n_act, n_
     assert summary["failure_rate_authors"] is None  # undisturbed
 
 
+@pytest.mark.jitter
 def test_authors_failure_criterion_under_pushes():
     policy = hand_built_policy(6, 17, "HalfCheetah", seed=3)
     policy.b[:] = 0.5  # pushes the cheetah along so final x is well away from 0
@@ -111,6 +113,7 @@ def test_authors_failure_criterion_under_pushes():
     assert not np.array_equal(pushed.final_x, plain.final_x)
 
 
+@pytest.mark.jitter
 def test_cli_json_keys_and_policy_formats(tmp_path):
     policy = hand_built_policy(3, 11, "Hopper")
     policy.save(tmp_path / "policy.npz")

@@ -117,6 +117,7 @@ def test_results_do_not_depend_on_how_many_simulations_step_together():
     np.testing.assert_array_equal(three.lower, eight.lower[:3])
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize("keep_stepping", [False, True], ids=["stop", "keep-stepping"])
 def test_general_path_equals_the_fast_path_on_hopper(keep_stepping):
     # Measured: bit for bit. gym:Hopper-v5 steps Gymnasium's own Hopper-v5 and the fast path

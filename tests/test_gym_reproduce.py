@@ -85,6 +85,7 @@ def _every_path(root: Path) -> list[Path]:
 # ---------------------------------------------------------------------- the tiny grid
 
 
+@pytest.mark.slow
 def test_tiny_pendulum_grid_reproduces_and_reports(tmp_path):
     config, out = tmp_path / "tiny.toml", tmp_path / "store"
     config.write_text(TINY_GYM)
@@ -283,6 +284,7 @@ def _gym_hopper_policy() -> LinearPolicy:
     return dataclasses.replace(policy, env="gym:Hopper-v5")
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize("hold", [False, True], ids=["one-step", "held"])
 def test_push_body_equals_the_fast_paths_pushes_on_hopper(hold):
     # Measured: bit for bit, as test_gym_env's noise test, pushes included: from the gym path's
@@ -309,6 +311,7 @@ def test_push_body_equals_the_fast_paths_pushes_on_hopper(hold):
     assert not np.array_equal(general.returns, quiet.returns)  # the pushes did something
 
 
+@pytest.mark.jitter
 def test_evaluate_push_body_on_gym_hopper(cli, tmp_path):
     path = tmp_path / "hopper.npz"
     _gym_hopper_policy().save(path)
@@ -346,6 +349,7 @@ def test_bad_pushes_are_refused_in_one_line(cli, tmp_path, no_simulation, env, e
     assert sorted(p.name for p in tmp_path.iterdir()) == ["p.npz"]  # nothing written
 
 
+@pytest.mark.jitter
 def test_robustness_pushes_a_gym_mujoco_env_on_its_push_body(cli, tmp_path):
     from lowdim.robustness import failures
 

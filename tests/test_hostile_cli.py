@@ -107,6 +107,7 @@ def run_copy(run_folder, tmp_path) -> Path:
 # --- train: refused starts create nothing ---------------------------------------------------
 
 
+@pytest.mark.jitter
 def test_a_refused_start_creates_no_folder_and_the_retry_works(tmp_path):
     r = lowdim("train", "--env", "HalfCheetah", "--seed", -1, "--out", "r", *TINY, cwd=tmp_path)
     assert_refused(r, "--seed", "-1")
@@ -304,6 +305,7 @@ def test_resume_with_a_damaged_checkpoint_is_refused(run_copy, tmp_path, how, fr
     assert snapshot(run_copy) == before
 
 
+@pytest.mark.jitter
 def test_resume_removes_only_its_own_stale_temporaries(run_copy):
     stale = [".checkpoint.npz.ab_9XYZ1.tmp", ".metrics.csv.k2j3h4g5.tmp"]  # mkstemp's pattern
     kept = [".checkpoint.npz.mine.tmp", ".notes.txt.abcdefgh.tmp", "notes.txt"]
@@ -328,6 +330,7 @@ def test_a_write_error_during_training_is_one_line(tmp_path):
 # --- divergence ------------------------------------------------------------------------------
 
 
+@pytest.mark.jitter
 def test_an_absurd_step_size_diverges_and_keeps_the_last_good_checkpoint(tmp_path):
     r = lowdim("train", "--env", "HalfCheetah", "--epochs", 3, "--step-size", "1e300",
                "--out", "r", *TINY, cwd=tmp_path)  # fmt: skip
@@ -372,6 +375,7 @@ def test_bad_evaluate_options_exit_2(tmp_path, zero_policy, args, fragment):
     assert_refused(r, fragment)
 
 
+@pytest.mark.jitter
 def test_a_disturbance_that_blows_up_the_simulation_is_an_error_not_null_results(
     tmp_path, zero_policy
 ):
@@ -382,6 +386,7 @@ def test_a_disturbance_that_blows_up_the_simulation_is_an_error_not_null_results
     assert_refused(r, "NaN or infinity", "--obs-std")
 
 
+@pytest.mark.jitter
 def test_an_unstable_simulation_is_one_note_not_a_warning_per_step(tmp_path):
     LinearPolicy.zeros(11, 3, "Hopper").save(tmp_path / "hopper.npz")
     # a child: MuJoCo's warning handler and log file belong to the process
@@ -440,6 +445,7 @@ def test_demo_refuses_an_out_that_is_a_file(tmp_path):
     assert snapshot(tmp_path) == {"file": b"mine"}
 
 
+@pytest.mark.jitter
 @pytest.mark.slow  # a real process, trained until its first epoch, twice
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
 def test_a_signal_during_demo_is_one_line_and_leaves_whole_files(tmp_path, signum):

@@ -163,6 +163,7 @@ def test_every_payload_position_is_refused_by_load_policy(hostile):
     assert "refusing to unpickle it" in message
 
 
+@pytest.mark.slow
 def test_lowdim_evaluate_refuses_every_payload(hostile):
     files, marker = hostile
     for path in files.values():
@@ -226,6 +227,7 @@ def test_genuine_lin_policy_plus_loads_with_every_pickle_protocol(tmp_path, prot
     np.testing.assert_array_equal(policy.b, np.zeros(N_ACT))
 
 
+@pytest.mark.jitter
 def test_genuine_lin_policy_plus_as_the_reference_writes_it(tmp_path):
     W, mean, std = good_arrays()
     np.savez(tmp_path / "lin_policy_plus.npz", np.asarray([W, mean, std], dtype=object))

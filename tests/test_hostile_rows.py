@@ -103,6 +103,7 @@ def test_a_robustness_file_must_hold_its_env_and_disturbance(tmp_path):
     assert store.read_rows_file(path) is None
 
 
+@pytest.mark.jitter
 def test_a_damaged_rows_file_is_done_again_on_the_next_pass(tiny_reproduce, tmp_path):
     """The evaluation whose file holds a text seed is measured again, results.csv comes out as
     the uninterrupted pass's, and the finished store stays complete with a nonzero throughput

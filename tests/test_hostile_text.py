@@ -162,6 +162,7 @@ def _zero_policy(path: Path) -> None:
 FAST = ["--episodes", "1", "--steps", "50", "--return-steps", "50", "--threads", "1"]
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize("case", ["close", "style", "escape"])
 def test_evaluate_names_the_policy_verbatim(tmp_path: Path, monkeypatch, case: str) -> None:
     name, shown = NAMES[case]

@@ -77,6 +77,7 @@ def alone(tmp_path_factory):
     return folders, states
 
 
+@pytest.mark.jitter
 def test_reset_states_draws_what_reset_draws():
     # to 1e-9: reset() starts the simulator, which --fp-jitter perturbs by ~1e-12 (in every
     # xdist worker); a draw out of order or of another law would be off by ~0.1
@@ -90,6 +91,7 @@ def test_reset_states_draws_what_reset_draws():
         assert rng.random() == again.random()  # the same number of draws
 
 
+@pytest.mark.jitter
 def test_a_training_rollout_steps_each_simulation_its_length_and_splits_exactly():
     # steps_taken of a run alone is its lengths summed (split_rollout relies on it)
     env = BatchEnv("Hopper", 6, 1)
@@ -111,6 +113,7 @@ def test_a_training_rollout_steps_each_simulation_its_length_and_splits_exactly(
     assert part.steps_taken == alone.steps_taken and part.unstable is alone.unstable is None
 
 
+@pytest.mark.jitter
 def test_lockstep_runs_equal_the_runs_trained_alone(tmp_path, alone):
     folders, states = alone
     outs = [tmp_path / f"run{i}" for i in range(len(CONFIGS))]
@@ -125,6 +128,7 @@ def test_lockstep_runs_equal_the_runs_trained_alone(tmp_path, alone):
         assert_same_folder(out, folder)
 
 
+@pytest.mark.jitter
 def test_runs_without_folders_and_a_run_repeated(alone):
     # the same config twice (same seed: the same random numbers) and no folders
     _, states = alone
@@ -133,6 +137,7 @@ def test_runs_without_folders_and_a_run_repeated(alone):
         assert_same_state(mine, theirs)
 
 
+@pytest.mark.jitter
 def test_the_authors_profile_unclipped_actions_and_normaliser_equal_alone():
     authors = [dataclasses.replace(c, profile=Profile("authors"), epochs=2) for c in CONFIGS]
     together = train_lockstep(authors, [None, None], threads=1)
@@ -140,6 +145,7 @@ def test_the_authors_profile_unclipped_actions_and_normaliser_equal_alone():
         assert_same_state(mine, train(c, None, threads=1))
 
 
+@pytest.mark.jitter
 def test_resume_from_other_epochs_equals_uninterrupted(tmp_path, alone):
     folders, states = alone
     outs = [tmp_path / "a", tmp_path / "b"]
@@ -155,6 +161,7 @@ def test_resume_from_other_epochs_equals_uninterrupted(tmp_path, alone):
         assert_same_state(mine, theirs)
 
 
+@pytest.mark.jitter
 def test_a_signal_checkpoints_every_run_and_resume_is_exact(tmp_path, alone):
     folders, states = alone
     outs = [tmp_path / "a", tmp_path / "b"]
@@ -174,6 +181,7 @@ def test_a_signal_checkpoints_every_run_and_resume_is_exact(tmp_path, alone):
         assert_same_folder(out, folder)
 
 
+@pytest.mark.jitter
 def test_a_diverging_run_is_checkpointed_and_dropped_while_the_others_train(tmp_path, alone):
     _, states = alone
     absurd = config(0, epochs=3, step_size=1e300)  # its first step is divergence

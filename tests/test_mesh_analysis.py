@@ -343,12 +343,15 @@ def test_bad_policy_files_are_refused(no_simulation, tmp_path):
     assert_one_line_error(run(walker, "--env", "Hopper"), "made for Walker2d")
 
 
+@pytest.mark.jitter
 def test_a_policy_that_falls_undisturbed_is_reported(tmp_path):
     hopper = LinearPolicy.zeros(11, 3, env="Hopper").save(tmp_path / "hopper.npz")
     r = run(hopper, "--no-progress", "--mc-episodes", "0")
     assert_one_line_error(r, "without any push", code=1)
 
 
+@pytest.mark.jitter
+@pytest.mark.slow
 def test_short_real_run_on_the_shipped_cheetah(tmp_path):
     plot = tmp_path / "mfpt.png"
     r = run(
@@ -381,6 +384,8 @@ def test_short_real_run_on_the_shipped_cheetah(tmp_path):
     assert plot.stat().st_size > 10_000 and plot.read_bytes()[:4] == b"\x89PNG"
 
 
+@pytest.mark.jitter
+@pytest.mark.slow
 def test_mesh_mfpt_api_is_repeatable_and_thread_independent():
     policy = load_policy(CHEETAH, env="HalfCheetah")
     one = analysis.mesh_mfpt(policy, "HalfCheetah", 4.0, magnitude=300.0, threads=1)
@@ -417,6 +422,8 @@ def test_numpy_integers_are_integers():
     assert mesh.samples_per_cell == 2 and type(mesh.samples_per_cell) is int
 
 
+@pytest.mark.jitter
+@pytest.mark.slow
 def test_shipped_walker_keeps_its_gait_and_the_defaults_fail_it_in_tens_of_steps():
     # lowdim train --env Walker2d --epochs 100 --seed 0: it walks (apex every ~24 steps) and
     # the default push (700 N) fells it in tens of section steps: Monte Carlo is quick to
@@ -436,6 +443,7 @@ def test_shipped_walker_keeps_its_gait_and_the_defaults_fail_it_in_tens_of_steps
     assert out["mc_censored"] == 0 and 15 < low < out["mfpt_monte_carlo"] < high < 150
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize(("env", "every"), [("HalfCheetah", 5), ("Walker2d", 24)])
 def test_time_section_is_the_closed_loop_sampled_every_k_steps(env, every):
     # the states are the undisturbed run every k control steps after the transient, and the
@@ -460,6 +468,8 @@ def test_time_section_is_the_closed_loop_sampled_every_k_steps(env, every):
     assert step.env_steps == every * len(first)  # exactly k control steps per section step
 
 
+@pytest.mark.jitter
+@pytest.mark.slow
 def test_a_policy_without_a_gait_is_pointed_to_the_time_section(tmp_path):
     # a HalfCheetah policy that holds still never crosses its thigh section
     still = LinearPolicy.zeros(17, 6, env="HalfCheetah").save(tmp_path / "still.npz")
@@ -475,6 +485,7 @@ def test_a_policy_without_a_gait_is_pointed_to_the_time_section(tmp_path):
     assert out["cells"] >= 1 and out["mc_episodes"] == 10
 
 
+@pytest.mark.jitter
 def test_a_cheetah_that_flips_undisturbed_is_refused(tmp_path):
     # HalfCheetah never terminates: a policy that goes over without any push (a random linear
     # policy does, in all 4 episodes) has nothing to mesh, on either section

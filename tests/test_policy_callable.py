@@ -67,6 +67,7 @@ def assert_same(got, expected):
 # --- a callable that is the linear policy gives the linear policy's results ---------------------
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize(
     ("policy", "disturbance", "profile"),
     [
@@ -104,6 +105,7 @@ def test_a_callable_linear_policy_equals_the_linear_policy_bit_for_bit(
     assert np.isfinite(got.lower).all()  # dimensions were measured (and equal)
 
 
+@pytest.mark.jitter
 def test_failures_and_calibration_take_callables():
     act = linear_act(HOPPER)
     kwargs = dict(episodes=EPISODES, steps=100, seed=4)
@@ -125,6 +127,7 @@ def test_failures_and_calibration_take_callables():
 # --- what the callable sees, and what its results do not depend on -----------------------------
 
 
+@pytest.mark.jitter
 def test_the_callable_sees_the_raw_noisy_observations_as_a_fresh_float64_batch():
     seen = []
 
@@ -150,6 +153,7 @@ def test_the_callable_sees_the_raw_noisy_observations_as_a_fresh_float64_batch()
     assert_same(got, float32)
 
 
+@pytest.mark.jitter
 def test_results_do_not_depend_on_the_thread_count():
     act = linear_act(CHEETAH)
     kwargs = dict(episodes=4, steps=STEPS, seed=3, action_std=0.1, push=Push(20.0, 0.2))
@@ -158,6 +162,7 @@ def test_results_do_not_depend_on_the_thread_count():
     assert_same(one, two)
 
 
+@pytest.mark.jitter
 def test_by_default_each_episode_is_normalised_by_its_own_states():
     act = linear_act(HOPPER)
     kwargs = dict(steps=STEPS, seed=5, transient=100, keep_states=True)
@@ -238,6 +243,7 @@ def nan_at_step(step):
     return act
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize(
     ("act", "error", "message"),
     [
@@ -272,6 +278,7 @@ def test_a_callable_returning_wrong_actions_is_one_clear_error(act, error, messa
         evaluate_policy(act, "HalfCheetah", episodes=2, steps=20, obs_std=0.01)
 
 
+@pytest.mark.jitter
 def test_a_callable_failing_later_raises_its_own_error_and_a_calibration_says_where():
     calls = []
 
@@ -291,6 +298,7 @@ def test_a_callable_failing_later_raises_its_own_error_and_a_calibration_says_wh
         evaluate_policy(HOPPER, "HalfCheetah", episodes=2, steps=20)
 
 
+@pytest.mark.jitter
 def test_rollout_callable_refuses_what_rollout_would_not_take():
     env = BatchEnv("Hopper", 2, nthread=1)
     with pytest.raises(TypeError, match="act must be a callable"):

@@ -278,6 +278,7 @@ print("workers alive")
 """
 
 
+@pytest.mark.jitter
 def test_a_worker_never_frees_a_native_thread_pool_it_inherited(tmp_path):
     # A forked dimension worker that collected a dropped BatchEnv ran MuJoCo's pool destructor
     # on threads that do not exist in the child: it aborted ("thread::join failed") or hung the

@@ -313,6 +313,7 @@ def assert_same_policy(a: LinearPolicy, b: LinearPolicy) -> None:
     assert a.stats.count == b.stats.count and a.env == b.env
 
 
+@pytest.mark.jitter
 def test_train_with_the_authors_profile_records_it_and_resumes_exactly(tmp_path):
     straight = train(tiny_config(2), tmp_path / "straight", threads=1)
     config = json.loads((tmp_path / "straight" / "config.json").read_text())
@@ -400,6 +401,7 @@ def normalized_trajectories(policy, evaluation):
     return [policy.normalize(s)[EVAL["transient"] :] for s in evaluation.states]
 
 
+@pytest.mark.jitter
 def test_mesh_d0_follows_the_profile_and_the_override(cheetah):
     authors = evaluate_policy(cheetah, "HalfCheetah", profile="authors", keep_states=True, **EVAL)
     paper = evaluate_policy(cheetah, "HalfCheetah", profile="paper", keep_states=True, **EVAL)
@@ -416,6 +418,7 @@ def test_mesh_d0_follows_the_profile_and_the_override(cheetah):
     assert not np.array_equal(coarse.upper, authors.upper)
 
 
+@pytest.mark.jitter
 def test_record_noisy_obs_measures_the_noisy_observations(cheetah):
     obs_std = 0.05
     runs = {
@@ -460,6 +463,7 @@ def test_record_noisy_obs_measures_the_noisy_observations(cheetah):
     assert np.std(paper_noisy.states - paper.states) == pytest.approx(obs_std, rel=0.05)
 
 
+@pytest.mark.jitter
 def test_push_hold_switch_equals_a_held_push(cheetah):
     kw = dict(seed=1, keep_states=True, **EVAL)
     switched = evaluate_policy(
@@ -473,6 +477,7 @@ def test_push_hold_switch_equals_a_held_push(cheetah):
     assert not np.array_equal(held.states, unheld.states)
 
 
+@pytest.mark.jitter
 def test_failure_rule_follows_the_profile_under_a_disturbance(cheetah):
     """Both profiles judge the same rollouts. The final-x rule is checked as a relation on
     those rollouts at every level, and pinned only where the margin is wide: a 1 mN push
@@ -521,6 +526,7 @@ def hopper_start(episodes: int):
     return qpos, qvel
 
 
+@pytest.mark.jitter
 def test_undisturbed_failure_is_termination_in_both_profiles():
     policy = toppling_hopper()
     for profile in ("paper", "authors"):
@@ -529,6 +535,7 @@ def test_undisturbed_failure_is_termination_in_both_profiles():
         assert evaluation.failure_rate == evaluation.termination_rate == 1.0
 
 
+@pytest.mark.jitter
 def test_returns_past_termination_sum_every_return_step():
     policy = toppling_hopper()
     qpos, qvel = hopper_start(EVAL["episodes"])
@@ -567,6 +574,7 @@ def test_returns_past_termination_sum_every_return_step():
     np.testing.assert_array_equal(stopped.returns, gymnasium_rule.returns)
 
 
+@pytest.mark.jitter
 def test_variation_norm_follows_the_profile(cheetah):
     kw = dict(keep_states=True, **EVAL)
     authors = evaluate_policy(cheetah, "HalfCheetah", profile="authors", **kw)
@@ -582,6 +590,7 @@ def test_variation_norm_follows_the_profile(cheetah):
         assert euclid.madogram[i] == madogram(states)
 
 
+@pytest.mark.jitter
 def test_paper_profile_evaluation_equals_the_default(cheetah):
     kw = dict(action_std=0.05, push=Push(3.0, 0.2), keep_states=True, **EVAL)
     runs = [evaluate_policy(cheetah, "HalfCheetah", profile=p, **kw) for p in (None, "paper")]
@@ -603,6 +612,7 @@ def cli_json(*args):
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.jitter
 def test_cli_profile_push_hold_and_d0(cheetah):
     authors = cli_json("--profile", "authors", "--json")
     assert authors["profile"] == "authors" and authors["env"] == "HalfCheetah-v4"

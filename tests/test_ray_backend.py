@@ -76,6 +76,7 @@ def _assert_same_store(a: Path, b: Path) -> None:
             assert np.array_equal(ca[key], cb[key], equal_nan=True), (curves, key)
 
 
+@pytest.mark.jitter
 @pytest.mark.slow  # a Ray cluster and reproduce passes
 def test_ray_backend_gives_the_local_store_bit_for_bit(ray_cluster, reference, tmp_path):
     config, local = reference
@@ -100,6 +101,7 @@ def test_ray_backend_gives_the_local_store_bit_for_bit(ray_cluster, reference, t
     )
 
 
+@pytest.mark.jitter
 @pytest.mark.slow  # a Ray cluster and reproduce passes
 def test_sigterm_stops_the_driver_in_order_and_the_same_command_continues(
     ray_cluster, reference, tmp_path
@@ -127,6 +129,7 @@ def test_sigterm_stops_the_driver_in_order_and_the_same_command_continues(
     _assert_same_store(local, out)
 
 
+@pytest.mark.jitter
 @pytest.mark.slow  # a Ray cluster and reproduce passes
 def test_a_worker_killed_mid_run_is_retried_from_its_checkpoint(ray_cluster, reference, tmp_path):
     from lowdim.experiment.ray_backend import run_ray
@@ -155,6 +158,7 @@ def test_a_worker_killed_mid_run_is_retried_from_its_checkpoint(ray_cluster, ref
     assert json.loads((out / store.MANIFEST_NAME).read_text())["backend"]["tasks"] == []
 
 
+@pytest.mark.jitter
 @pytest.mark.slow  # a Ray cluster and reproduce passes
 def test_a_task_that_raises_stops_the_grid_and_names_itself(ray_cluster, reference, tmp_path):
     """A damaged run folder is a failure of the task, not of its worker: no retry, one

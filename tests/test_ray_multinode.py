@@ -125,6 +125,7 @@ def _alive(pid: int) -> bool:
         return True
 
 
+@pytest.mark.jitter
 def test_a_worker_node_removed_mid_run_is_retried_on_another_node(cluster, reference, tmp_path):
     from lowdim.experiment.ray_backend import run_ray
 
@@ -199,6 +200,7 @@ def test_a_worker_node_removed_mid_run_is_retried_on_another_node(cluster, refer
     assert outcome["summary"].runs_trained == 4
 
 
+@pytest.mark.jitter
 def test_a_killed_driver_restarted_against_the_cluster_skips_what_is_done(
     cluster, reference, tmp_path
 ):

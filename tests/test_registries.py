@@ -166,6 +166,7 @@ def reproduce_through_import(
     return out, pd.read_csv(out / "results.csv")
 
 
+@pytest.mark.slow
 def test_a_registered_post_trains_reproduces_and_reports(tmp_path, plugin_dir):
     out, results = reproduce_through_import(tmp_path, plugin_dir, PLUGIN, TOY_CONFIG, "toy-path")
     metrics = pd.read_csv(out / "runs" / "HalfCheetah" / "toy-path" / "seed0" / "metrics.csv")

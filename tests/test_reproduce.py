@@ -81,6 +81,7 @@ def _results(out: Path) -> pd.DataFrame:
     return pd.read_csv(out / store.RESULTS_NAME)
 
 
+@pytest.mark.jitter
 def test_one_pass_writes_the_store(tiny):
     config, out, summary = tiny
     for key in ("out", "runs", "evaluations", "wall_s", "env_steps_per_s", "report"):
@@ -117,6 +118,7 @@ def test_one_pass_writes_the_store(tiny):
     assert mesh_run["init"].endswith(str(Path("runs", "HalfCheetah", "identity", "seed0")))
 
 
+@pytest.mark.jitter
 def test_a_second_pass_does_nothing_and_changes_nothing(tiny):
     config, out, _ = tiny
     before = (out / store.RESULTS_NAME).read_bytes()
@@ -125,6 +127,7 @@ def test_a_second_pass_does_nothing_and_changes_nothing(tiny):
     assert (out / store.RESULTS_NAME).read_bytes() == before
 
 
+@pytest.mark.jitter
 def test_evaluation_dimensions_equal_lowdim_dims_on_the_recorded_states(tiny):
     from lowdim.dims import (
         correlation_dimension,
@@ -182,6 +185,8 @@ def _wait_for(predicate, process: subprocess.Popen, timeout: float = 120) -> boo
     return False
 
 
+@pytest.mark.jitter
+@pytest.mark.slow
 def test_killed_at_random_points_then_continued_equals_one_pass(tiny):
     config, reference, _ = tiny
     out = reference.parent / "killed"
@@ -230,6 +235,7 @@ def test_killed_at_random_points_then_continued_equals_one_pass(tiny):
         )
 
 
+@pytest.mark.jitter
 def test_an_out_holding_a_users_file_is_refused_and_the_file_survives(tiny, tmp_path):
     config, _, _ = tiny
     folder = tmp_path / "mine"
@@ -242,6 +248,7 @@ def test_an_out_holding_a_users_file_is_refused_and_the_file_survives(tiny, tmp_
     assert (folder / "notes.txt").read_text() == "my notes"
 
 
+@pytest.mark.jitter
 def test_a_store_of_another_config_is_refused(tiny, tmp_path):
     _, out, _ = tiny
     other = tmp_path / "other.toml"
@@ -252,6 +259,8 @@ def test_a_store_of_another_config_is_refused(tiny, tmp_path):
     assert (out / store.RESULTS_NAME).read_bytes() == before
 
 
+@pytest.mark.jitter
+@pytest.mark.slow
 def test_a_stage_without_results_may_change_its_section(tiny, tmp_path):
     """A robustness stage that failed (no robustness file yet) is rerun with a corrected
     robustness section, keeping the training and the evaluation; once it has results, the
@@ -283,6 +292,7 @@ def test_a_stage_without_results_may_change_its_section(tiny, tmp_path):
     assert done.returncode == 2 and "differs in evaluation" in done.stderr, done.stderr
 
 
+@pytest.mark.jitter
 def test_a_reproduce_refused_by_the_lock_leaves_the_config_alone(tiny, tmp_path):
     _, reference, _ = tiny
     out = tmp_path / "store"

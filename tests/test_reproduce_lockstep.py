@@ -18,6 +18,8 @@ from lowdim.experiment.store import Store
 from test_ray_backend import _assert_same_store
 from test_reproduce import TINY, _run
 
+pytestmark = pytest.mark.slow
+
 LOCKSTEP_TINY = TINY.replace("[train]\n", "[train]\nlockstep = true\n")
 OLD_TRAIN_KEYS = {"scratch_epochs", "mesh_epochs", "shipped_identity", "checkpoint_every"}
 
@@ -36,6 +38,7 @@ def lockstep_store(tiny_reproduce, tmp_path_factory):
     return reference, out
 
 
+@pytest.mark.jitter
 def test_lockstep_gives_the_store_of_runs_trained_alone(lockstep_store):
     reference, out = lockstep_store
     # results.csv byte for byte, every run's policy and metrics (less timing), every row
@@ -53,6 +56,7 @@ def test_lockstep_gives_the_store_of_runs_trained_alone(lockstep_store):
         assert "physics" not in json.loads((run / "config.json").read_text())
 
 
+@pytest.mark.jitter
 def test_a_second_lockstep_pass_does_nothing(lockstep_store):
     _, out = lockstep_store
     before = (out / store.RESULTS_NAME).read_bytes()
@@ -61,6 +65,7 @@ def test_a_second_lockstep_pass_does_nothing(lockstep_store):
     assert (out / store.RESULTS_NAME).read_bytes() == before
 
 
+@pytest.mark.jitter
 def test_a_store_made_without_the_keys_resumes_unchanged(tiny_reproduce):
     config, out, _ = tiny_reproduce
     marker = json.loads((out / store.MARKER_NAME).read_text())
@@ -72,6 +77,7 @@ def test_a_store_made_without_the_keys_resumes_unchanged(tiny_reproduce):
     assert (back.lockstep, back.physics) == (False, "mujoco")
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize(
     ("text", "message"),
     [
@@ -103,6 +109,7 @@ def test_bad_keys_are_refused_naming_the_key_and_nothing_is_written(cli, tmp_pat
     assert not (tmp_path / "store").exists()
 
 
+@pytest.mark.jitter
 def test_the_keys_round_trip_and_physics_reaches_the_runs_but_not_shipped_ones(tmp_path):
     config = parse_config(
         'envs = ["HalfCheetah"]\nposts = ["identity", "lower-mesh"]\nseeds = [0, 99]\n'
@@ -121,6 +128,7 @@ def test_the_keys_round_trip_and_physics_reaches_the_runs_but_not_shipped_ones(t
     assert runs["lower-mesh", 0].train_config(at).to_dict()["physics"] == "warp"
 
 
+@pytest.mark.jitter
 def test_groups_wait_for_the_runs_they_continue():
     from lowdim.experiment.local import _groups
 
@@ -147,6 +155,7 @@ def test_groups_wait_for_the_runs_they_continue():
     assert [len(g) for g in _groups(build_grid(config).train[:3], lockstep=False)] == [1, 1, 1]
 
 
+@pytest.mark.jitter
 def test_a_diverged_run_of_a_group_is_named_by_its_label(tmp_path, monkeypatch):
     import lowdim.lockstep
     from lowdim.experiment.tasks import train_group
@@ -168,6 +177,7 @@ def test_a_diverged_run_of_a_group_is_named_by_its_label(tmp_path, monkeypatch):
     ]
 
 
+@pytest.mark.jitter
 def test_the_ray_backend_refuses_lockstep_before_anything_runs(tmp_path):
     from lowdim.experiment.ray_backend import run_ray
 
@@ -176,6 +186,7 @@ def test_the_ray_backend_refuses_lockstep_before_anything_runs(tmp_path):
     assert not (tmp_path / "store").exists()
 
 
+@pytest.mark.jitter
 def test_a_device_needs_the_warp_back_end(tmp_path):
     from lowdim.experiment.local import run_local
 

@@ -20,6 +20,8 @@ from lowdim.policy import load_policy
 from lowdim.report.tables import _fmt_steps
 from lowdim.report.writer import build_report
 
+pytestmark = pytest.mark.slow
+
 # Shipped identity policies (seeds 0, 1) keep a gait; a 1-epoch lower-mesh continuation may or
 # may not, and a refused policy is stored as an error: both paths are covered.
 TINY = """
@@ -85,6 +87,7 @@ def _file(out: Path, post: str, seed: int) -> dict:
     return content
 
 
+@pytest.mark.jitter
 def test_stored_numbers_are_mesh_mfpt_of_the_runs_policy(tiny):
     _, out, summary = tiny
     assert summary["mesh_analysis_tasks"] == 4
@@ -126,6 +129,7 @@ def test_stored_numbers_are_mesh_mfpt_of_the_runs_policy(tiny):
     )
 
 
+@pytest.mark.jitter
 def test_report_has_table5_with_the_stored_numbers(tiny):
     _, out, _ = tiny
     result = build_report(out, render=False)
@@ -146,6 +150,7 @@ def test_report_has_table5_with_the_stored_numbers(tiny):
         assert "fewer cells: n/a" in index
 
 
+@pytest.mark.jitter
 def test_report_without_the_stage_leaves_table5_out_with_a_note(tiny, tmp_path):
     _, out, _ = tiny
     copy = tmp_path / "store"
@@ -157,6 +162,7 @@ def test_report_without_the_stage_leaves_table5_out_with_a_note(tiny, tmp_path):
     assert "## Left out" in (copy / "report" / "index.md").read_text()
 
 
+@pytest.mark.jitter
 def test_resume_skips_finished_analyses(tiny):
     config, out, _ = tiny
     paths = {
@@ -173,6 +179,7 @@ def test_resume_skips_finished_analyses(tiny):
             assert path.stat().st_mtime_ns == before[key][0], key  # not redone
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize("key", ["refine_rounds", "min_failures"])
 def test_a_file_from_before_the_refined_mesh_is_redone(tiny, key):
     """A mesh-analysis file without refine_rounds was made by the first-arrival method, one
@@ -197,6 +204,7 @@ def _numbers(value):
     return value
 
 
+@pytest.mark.jitter
 def test_table5_names_samples_per_cell_and_refuses_a_bad_one(tiny, tmp_path):
     _, out, _ = tiny
     copy = tmp_path / "store"
@@ -219,6 +227,7 @@ def test_table5_names_samples_per_cell_and_refuses_a_bad_one(tiny, tmp_path):
     assert "HalfCheetah: the files mix push magnitudes (N) (70, 150)" in index
 
 
+@pytest.mark.jitter
 def test_stored_meshes_say_what_their_mfpt_rests_on(tiny):
     _, out, _ = tiny
     for post in POSTS:
@@ -235,6 +244,7 @@ def test_stored_meshes_say_what_their_mfpt_rests_on(tiny):
                 assert mesh["transitions"] >= mesh["samples"] * 2  # every sample, both pushes
 
 
+@pytest.mark.jitter
 def test_table5_marks_an_unresolved_mesh_and_refuses_a_bad_flag(tiny, tmp_path):
     _, out, _ = tiny
     copy = tmp_path / "store"
@@ -267,6 +277,7 @@ def test_table5_marks_an_unresolved_mesh_and_refuses_a_bad_flag(tiny, tmp_path):
     assert any(where in n for n in result.notes), result.notes
 
 
+@pytest.mark.jitter
 def test_a_refused_policy_keeps_its_samples_per_cell():
     from lowdim.report.reader import _mesh_analysis_rows
 
@@ -278,6 +289,7 @@ def test_a_refused_policy_keeps_its_samples_per_cell():
     assert row.error == "falls" and row.samples_per_cell == 8
 
 
+@pytest.mark.jitter
 def test_the_stage_meshes_on_a_time_section_when_asked(tiny, tmp_path):
     # the measured file equals mesh_mfpt with section="time" on the run's policy
     from lowdim.experiment.config import parse_config
@@ -304,6 +316,7 @@ def test_the_stage_meshes_on_a_time_section_when_asked(tiny, tmp_path):
     assert measured["meshes"][0]["mfpt_mesh"] == (mfpt if math.isfinite(mfpt) else None)
 
 
+@pytest.mark.jitter
 def test_table5_says_the_unit_of_a_time_section_and_notes_mixed_sections(tiny, tmp_path):
     _, out, _ = tiny
     copy = tmp_path / "store"
@@ -322,6 +335,7 @@ def test_table5_says_the_unit_of_a_time_section_and_notes_mixed_sections(tiny, t
     assert any("seed1.json left out: section is 'apex'" in n for n in result.notes), result.notes
 
 
+@pytest.mark.jitter
 def test_the_stage_defaults_are_mesh_analysis_defaults():
     # Table 5 meshes at lowdim mesh-analysis's own defaults unless the config says otherwise
     from lowdim.analysis import ENV_DEFAULTS
@@ -337,6 +351,7 @@ def test_the_stage_defaults_are_mesh_analysis_defaults():
         cfg.parse_config(TINY.replace("refine_rounds = 2", "refine_rounds = -1"))
 
 
+@pytest.mark.jitter
 def test_the_report_draws_mesh_convergence_and_flags_uninformative_meshes(tiny, tmp_path):
     """Meshes at two box sizes give the convergence figure; a mesh of under 10 cells is marked
     uninformative in Table 5 (its MFPT restates Monte Carlo by construction)."""

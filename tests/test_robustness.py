@@ -60,6 +60,7 @@ def test_disturbance_kwargs():
 # --- failures: the profile's rule, seed + i -----------------------------------------------------
 
 
+@pytest.mark.jitter
 def test_failures_are_terminations_under_the_paper_profile():
     policies = [hopper_zero(), hopper_zero(), hopper_zero()]
     policies[1].W[:] = 0.05  # three different policies
@@ -72,6 +73,7 @@ def test_failures_are_terminations_under_the_paper_profile():
     assert 0 < got.sum() < got.size  # the case tells something
 
 
+@pytest.mark.jitter
 def test_failures_follow_the_authors_final_x_rule():
     policy = load_policy(CHEETAH)
     got = rb.failures(
@@ -199,6 +201,7 @@ def test_halfcheetah_cannot_fail_by_termination(monkeypatch):
 # --- a real calibration ------------------------------------------------------------------------
 
 
+@pytest.mark.jitter
 def test_real_calibration_halfcheetah_final_x():
     policy = load_policy(CHEETAH)
     options = dict(profile=FINAL_X, episodes=4, steps=300)
@@ -288,6 +291,7 @@ def test_cli_list_forms(monkeypatch, hopper_files, form):
     assert out["candidate"] == [str(hopper_files[2])]
 
 
+@pytest.mark.jitter
 def test_cli_json_keys_and_values():
     r = run(
         "--env", "HalfCheetah", "--profile", "authors", "--disturbance", "push",

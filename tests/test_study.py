@@ -111,6 +111,8 @@ def test_reproduce_refuses_an_env_the_config_does_not_run(tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.jitter
+@pytest.mark.slow
 def test_a_tiny_study_runs_end_to_end(tmp_path):
     config, out = tmp_path / "tiny-study.toml", tmp_path / "store"
     config.write_text(_tiny_study())

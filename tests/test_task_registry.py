@@ -91,6 +91,7 @@ def test_register_task_refuses_bad_entries():
     assert "Other" not in TASKS and "V4ish" not in TASKS
 
 
+@pytest.mark.jitter
 def test_a_registered_task_steps_with_its_own_reward(plugin_dir, monkeypatch):
     with pytest.raises(ValueError, match="unknown environment 'ToyHopper'"):
         canonical_env_name("ToyHopper")
@@ -127,6 +128,7 @@ def test_a_registered_task_steps_with_its_own_reward(plugin_dir, monkeypatch):
         sys.modules.pop(PLUGIN, None)
 
 
+@pytest.mark.slow
 def test_a_registered_task_trains_evaluates_reproduces_and_reports(tmp_path, plugin_dir):
     train = ["train", "--env", "ToyHopper", "--epochs", "2", *TINY_TRAIN, "--json"]
     refused = _lowdim([*train, "--out", "toy"], plugin_dir, tmp_path)
@@ -168,6 +170,7 @@ def test_a_registered_task_trains_evaluates_reproduces_and_reports(tmp_path, plu
     assert "ToyHopper" in index
 
 
+@pytest.mark.slow
 def test_swimmer_trains(tmp_path):
     train = ["train", "--env", "Swimmer", "--epochs", "1", *TINY_TRAIN, "--json", "--no-progress"]
     done = _lowdim([*train, "--out", "swim"], tmp_path, tmp_path)

@@ -51,6 +51,7 @@ def train_args(out, *extra, epochs=4, post="lower-mesh"):
             "--out", out, *TINY, "--no-progress", *extra]  # fmt: skip
 
 
+@pytest.mark.jitter
 def test_run_folder_and_same_seed_is_identical_across_runs_and_thread_counts(tmp_path):
     one, two = tmp_path / "one", tmp_path / "two"
     r1 = run_cli(*train_args(one, "--threads", "1", "--json"))
@@ -79,6 +80,7 @@ def test_run_folder_and_same_seed_is_identical_across_runs_and_thread_counts(tmp
     assert load_policy(one / "policy.npz", env="HalfCheetah").stats.count == 4 * 6 * 250
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize("post", ["correlation", "mle"])
 def test_the_set_dimension_posts_train_and_divide_by_their_clipped_dimension(tmp_path, post):
     """correlation and mle plug into training like the mesh posts: each epoch's dim_mean is a
@@ -101,6 +103,8 @@ def quick_args(out, epochs):
             *QUICK, "--no-progress"]  # fmt: skip
 
 
+@pytest.mark.jitter
+@pytest.mark.slow
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_interrupt_with_a_real_signal_then_resume_is_bit_identical(tmp_path, signum):
     epochs = 60
@@ -133,6 +137,7 @@ def test_interrupt_with_a_real_signal_then_resume_is_bit_identical(tmp_path, sig
     assert reproducible(read_rows(reference)) == reproducible(read_rows(interrupted))
 
 
+@pytest.mark.jitter
 def test_init_from_a_run_folder_continues_its_policy(tmp_path):
     base, cont = tmp_path / "base", tmp_path / "cont"
     assert run_cli(*train_args(base, epochs=2, post="identity")).exit_code == 0
@@ -167,6 +172,7 @@ def test_bad_inputs_exit_2_with_a_clear_message(tmp_path, args, message):
     assert message in r.output and "lowdim: error:" in r.output
 
 
+@pytest.mark.jitter
 def test_existing_runs_and_resume_mismatches_are_refused(tmp_path):
     out = tmp_path / "run"
     assert run_cli(*train_args(out, epochs=1, post="identity")).exit_code == 0
@@ -207,6 +213,7 @@ def test_lowdim_subprocess_environment_is_importable():
     assert os.access(LOWDIM, os.X_OK)
 
 
+@pytest.mark.jitter
 def test_unusable_out_folders_exit_2_without_a_traceback(tmp_path):
     # Found in review: these raised FileExistsError, JSONDecodeError and ValueError tracebacks.
     (tmp_path / "file").write_text("not a folder")
@@ -280,6 +287,7 @@ def test_a_crash_between_any_two_writes_still_resumes_exactly(tmp_path, monkeypa
     )
 
 
+@pytest.mark.jitter
 def test_profile_authors_trains_madogram_variogram_in_the_authors_norm(tmp_path):
     paper, authors = tmp_path / "paper", tmp_path / "authors"
     assert run_cli(*train_args(paper, epochs=1, post="variogram")).exit_code == 0

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import json
 
+import pytest
 from typer.testing import CliRunner
 
 from lowdim.cli import app
 
 
+@pytest.mark.jitter
 def test_bench_learn_tiny(tmp_path):
     args = ["bench", "learn", "--epochs", "1", "--seeds", "2", "--directions", "2", "--top", "1",
             "--rollout-steps", "250", "--timing-epochs", "1", "--threads", "1",

@@ -32,6 +32,7 @@ def cheetah_path() -> Path:
     return Path(shipped_policy("HalfCheetah", 0))
 
 
+@pytest.mark.jitter
 def test_batch_env_marks_the_blown_up_simulation_and_leaves_termination_alone():
     env = BatchEnv("Hopper", 3, nthread=1)
     env.reset(np.random.default_rng(0))
@@ -49,6 +50,7 @@ def test_batch_env_marks_the_blown_up_simulation_and_leaves_termination_alone():
     assert not env.unstable.any() and env.active.all()
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize("keep_stepping", [False, True])
 def test_a_rollout_stops_a_blown_up_simulation_there(keep_stepping):
     env = BatchEnv("Hopper", 2, nthread=1)
@@ -74,6 +76,7 @@ def test_a_rollout_stops_a_blown_up_simulation_there(keep_stepping):
     assert calm.unstable is None  # reset clears it; nothing blew up
 
 
+@pytest.mark.jitter
 @pytest.mark.parametrize("profile", ["paper", "authors"])
 def test_evaluate_counts_every_blown_up_episode_failed(cheetah_path, profile):
     policy = load_policy(cheetah_path)
@@ -105,6 +108,7 @@ def test_monte_carlo_counts_unstable_failures():
     assert mc.unstable_episodes == 10 and not mc.unstable[1::2].any()
 
 
+@pytest.mark.jitter
 def test_mesh_analysis_of_a_huge_push_is_failure_with_one_note(tmp_path, cheetah_path):
     # Was exit 0 with an infinite mesh MFPT, 17 of 20 Monte Carlo episodes "surviving" and
     # 891 MuJoCo warning lines on stderr.
@@ -123,6 +127,7 @@ def test_mesh_analysis_of_a_huge_push_is_failure_with_one_note(tmp_path, cheetah
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
 
 
+@pytest.mark.jitter
 def test_robustness_at_a_huge_push_fails_every_episode_with_a_note(tmp_path, cheetah_path):
     # Was a failure rate of 0.0 with exit 0 and no note.
     p = cheetah_path
@@ -140,6 +145,7 @@ def test_robustness_at_a_huge_push_fails_every_episode_with_a_note(tmp_path, che
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
 
 
+@pytest.mark.jitter
 def test_evaluate_reports_unstable_episodes(tmp_path, cheetah_path):
     r = lowdim("evaluate", cheetah_path, "--episodes", 2, "--steps", 100, "--push-magnitude",
                "1e12", "--push-rate", "0.2", "--json", cwd=tmp_path)  # fmt: skip

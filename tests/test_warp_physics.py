@@ -24,6 +24,7 @@ from lowdim.envs.warp_physics import warp_available
 pytestmark = [
     pytest.mark.skipif(not warp_available(), reason="the lowdim[warp] extra is not installed"),
     pytest.mark.slow,  # MuJoCo Warp's kernels compile or load once per process
+    pytest.mark.float32,  # Warp rounds a 1e-12 perturbation away: not in the jitter pass
 ]
 # control steps of the statistical rollouts
 TASKS = {"HalfCheetah": 20, "Hopper": 12, "Walker2d": 12}

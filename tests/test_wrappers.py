@@ -29,6 +29,7 @@ def make(name, steps, post, **kwargs):
     return PostProcessReward(env, post, **kwargs)
 
 
+@pytest.mark.jitter
 def test_identity_changes_nothing():
     plain = gym.make("HalfCheetah-v5", max_episode_steps=50)
     plain.action_space.seed(0)
@@ -39,6 +40,7 @@ def test_identity_changes_nothing():
     assert info["dimension"] == 1.0 and info["post_return"] == pytest.approx(raw.sum())
 
 
+@pytest.mark.jitter
 def test_rewards_sum_to_the_post_processed_return_and_the_difference_is_paid_last():
     mean, std = np.zeros(17), np.full(17, 2.0)
     env = make("HalfCheetah", 260, "lower-mesh", normalizer=(mean, std))
@@ -58,6 +60,7 @@ def test_rewards_sum_to_the_post_processed_return_and_the_difference_is_paid_las
     assert paid[-1] == pytest.approx(raw[-1] + info["post_return"] - raw.sum())
 
 
+@pytest.mark.jitter
 def test_terminated_episode_gets_the_worst_mesh_dimension():
     env = make("Hopper", 1000, "lower-mesh")
     _, paid, terminated, info = play(env, seed=0)
@@ -66,6 +69,7 @@ def test_terminated_episode_gets_the_worst_mesh_dimension():
     assert paid.sum() == pytest.approx(info["return"] / 5.5)
 
 
+@pytest.mark.jitter
 def test_running_normalizer_uses_earlier_episodes_only():
     env = make("HalfCheetah", 30, "madogram")
     first, _, _, info1 = play(env, seed=0)
@@ -85,6 +89,7 @@ def test_bad_normalizer_and_unknown_post_processor():
         make("Hopper", 10, "identity", normalizer=(np.zeros(3), np.ones(3)))
 
 
+@pytest.mark.jitter
 @pytest.mark.filterwarnings("ignore:.*(unwrapped version|infinity).*:UserWarning")
 def test_check_env_accepts_the_wrapper():
     from gymnasium.utils.env_checker import check_env
@@ -93,6 +98,7 @@ def test_check_env_accepts_the_wrapper():
     check_env(env, skip_render_check=True)  # raises on a failed check
 
 
+@pytest.mark.jitter
 def test_spec_make_recreates_an_equal_wrapper():
     mean, std = np.zeros(11), np.full(11, 3.0)
     env = PostProcessReward(gym.make("Hopper-v5"), "madogram", normalizer=(mean, std))
@@ -110,6 +116,7 @@ def test_spec_make_recreates_an_equal_wrapper():
     assert first[3]["post_return"] == second[3]["post_return"]
 
 
+@pytest.mark.jitter
 def test_vector_env_of_wrapped_envs_pays_the_single_env_post_returns():
     seeds, steps = [5, 6], 120
 

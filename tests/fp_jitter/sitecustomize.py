@@ -74,6 +74,31 @@ def install(gymnasium: bool = True) -> None:
     _jitter_method(MujocoEnv, "set_state")  # reset_model() calls it too
 
 
+RECORD_VAR = "LOWDIM_TEST_RECORD_SIMULATIONS"
+"""``tests/conftest.py``'s record mode: a child process appends the test that started it
+(``PYTEST_CURRENT_TEST``, inherited) to this file when it starts a simulation."""
+
+
+def record_simulations(path: str) -> None:
+    """Append the current test's node id to ``path`` the first time lowdim simulates here."""
+    from lowdim.envs.batch_env import BatchEnv
+
+    method = BatchEnv._start
+
+    def recorded(self, qpos, qvel):
+        test = os.environ.get("PYTEST_CURRENT_TEST", "")
+        if test.endswith(" (call)"):
+            with open(path, "a") as f:
+                f.write(test.removesuffix(" (call)") + "\n")
+        BatchEnv._start = method
+        return method(self, qpos, qvel)
+
+    BatchEnv._start = recorded
+
+
+if os.environ.get(RECORD_VAR):
+    record_simulations(os.environ[RECORD_VAR])
+
 if os.environ.get(ENV_VAR) == "1":
     # A child process: lowdim's commands step Gymnasium's envs only for a gym:<id> (the
     # general path, not perturbed in a child), and importing it would slow every child down.
