@@ -256,7 +256,8 @@ def check_evaluation_options(
             ("push_body", "push_magnitude", "push_rate"),
         )
     if env is not None and push_magnitude is not None:
-        from lowdim.envs.gym_env import check_task_push_body, is_gym_name, push_body_id
+        from lowdim.envs.gym_env import is_gym_name, push_body_id
+        from lowdim.envs.make import check_task_push_body
 
         if is_gym_name(env) and push_body is None:
             raise ParamError(
@@ -382,7 +383,8 @@ def evaluate_policy(
     """
     from lowdim.envs import Push, env_spec
     from lowdim.envs.batch_env import available_cores
-    from lowdim.envs.gym_env import is_gym_name, make_env
+    from lowdim.envs.gym_env import is_gym_name
+    from lowdim.envs.make import make_env
 
     linear = _check_policy(policy)
     profile = get_profile(profile)
@@ -592,7 +594,7 @@ def mean_return(
 ) -> float:
     """Mean Gymnasium return of ``episodes`` noiseless ``steps``-step rollouts (no dimensions)
     of a :class:`LinearPolicy` or a callable ``act(obs) -> actions``."""
-    from lowdim.envs.gym_env import make_env
+    from lowdim.envs.make import make_env
 
     _check_policy(policy)
     batch = make_env(env, episodes)

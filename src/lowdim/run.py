@@ -467,7 +467,7 @@ EnvFactory = Callable[[str, int, int | None], Any]
 
 
 def _default_env_factory(name: str, nsim: int, nthread: int | None) -> Any:
-    from lowdim.envs.gym_env import make_env
+    from lowdim.envs.make import make_env
 
     return make_env(name, nsim, nthread)  # BatchEnv, or GymEnv for gym:<id>
 
@@ -475,9 +475,9 @@ def _default_env_factory(name: str, nsim: int, nthread: int | None) -> Any:
 def make_physics_env(config: TrainConfig, nsim: int, threads: int | None, device: str) -> Any:
     """The run's batch of ``nsim`` simulations on its physics back end
     (:mod:`lowdim.envs.physics`), on ``device``."""
-    from lowdim.envs.physics import get_physics
+    from lowdim.envs.make import make_env
 
-    return get_physics(config.physics).make_env(config.env_id, nsim, threads, device=device)
+    return make_env(config.env_id, nsim, threads, physics=config.physics, device=device)
 
 
 def env_dims(env: Any) -> tuple[int, int]:

@@ -14,6 +14,14 @@ v2-era models the paper's authors used), built on ``mujoco.batch``.
 - :func:`rollout`: closed-loop rollouts of ``nsim`` linear policies at once (returns, lengths,
   optional recorded states), with optional action/observation noise and pushes (:class:`Push`).
 
+The modules form layers, each importing only those below it (no import circle; the test
+``tests/test_import_graph.py`` keeps it so). From the bottom: ``gym_names`` (what names a
+``gym:<id>``), ``checks`` (shared argument checks), ``spec_data`` (the specs as data),
+``warp_physics`` and ``disturbances``; ``task_registry``; ``gym_env``; ``specs`` (a spec by
+name), ``tasks`` (a task by name) and ``rollout_common`` (what both rollout loops share);
+``warp_rollout``; ``physics`` (the back ends' registry); ``batch_env``; ``rollout``,
+``memory`` and ``bench``; ``make`` (:func:`make_env`) at the top.
+
 Typical use (ARS evaluates 2N perturbed policies per epoch)::
 
     env = BatchEnv("Hopper", nsim=len(W), nthread=2)
@@ -23,7 +31,8 @@ Typical use (ARS evaluates 2N perturbed policies per epoch)::
 
 from lowdim.envs.batch_env import BatchEnv
 from lowdim.envs.disturbances import Push
-from lowdim.envs.gym_env import GymEnv, GymSpec, make_env
+from lowdim.envs.gym_env import GymEnv, GymSpec
+from lowdim.envs.make import make_env
 from lowdim.envs.rollout import Rollout, rollout
 from lowdim.envs.specs import (
     ENV_NAMES,

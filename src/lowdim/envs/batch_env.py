@@ -47,19 +47,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from lowdim.envs.checks import check_rng, positive_int, read_only
 from lowdim.envs.physics import DEFAULT_PHYSICS, get_physics
 from lowdim.envs.specs import EnvSpec, env_spec, load_model
 
 # observation extras: the rows of each field that Gymnasium leaves out (the world body; the free
 # joint's six dofs)
 _EXTRA_SKIP = {"cinert": 1, "cvel": 1, "cfrc_ext": 1, "qfrc_actuator": 6}
-
-
-def read_only(array: np.ndarray) -> np.ndarray:
-    """A read-only view of ``array`` (the simulations' flags, which only the env may set)."""
-    view = array.view()
-    view.flags.writeable = False
-    return view
 
 
 class BatchEnv:
@@ -83,8 +77,8 @@ class BatchEnv:
         device: str = "cpu",
     ) -> None:
         spec = env_spec(name)
-        nsim = _positive_int(nsim, "nsim")
-        nthread = _positive_int(available_cores() if nthread is None else nthread, "nthread")
+        nsim = positive_int(nsim, "nsim")
+        nthread = positive_int(available_cores() if nthread is None else nthread, "nthread")
         backend = get_physics(physics)  # lowdim.envs.physics: the registered back ends
         backend.check_device(device)
         backend.check_task(spec.name)
@@ -465,7 +459,7 @@ def reset_states(
     init_qpos + U(-s, s)``, then ``qvel`` (``spec.qvel_noise``). Starting a batch at them with
     :meth:`BatchEnv.set_state` is starting it with ``reset(rng)``; :mod:`lowdim.lockstep` draws
     each run's part of one large batch so."""
-    rng = _generator(rng)
+    rng = check_rng(rng)
     s, nq, nv = spec.reset_noise_scale, len(init_qpos), len(init_qvel)
     qpos = np.empty((n, nq))
     qvel = np.empty((n, nv))
@@ -483,20 +477,6 @@ def available_cores() -> int:
     if hasattr(os, "sched_getaffinity"):
         return len(os.sched_getaffinity(0))
     return os.cpu_count() or 1
-
-
-def _positive_int(value: object, what: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-        raise ValueError(f"{what} must be a positive integer, got {value!r}")
-    return int(value)
-
-
-def _generator(rng: object) -> np.random.Generator:
-    if not isinstance(rng, np.random.Generator):
-        raise TypeError(
-            f"rng must be a numpy.random.Generator (np.random.default_rng(seed)), got {type(rng)}"
-        )
-    return rng
 
 
 def _finite_state(values: np.ndarray, shape: tuple[int, int], what: str) -> np.ndarray:

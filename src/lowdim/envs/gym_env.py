@@ -47,10 +47,10 @@ from typing import Any
 
 import numpy as np
 
-from lowdim.envs.physics import DEFAULT_PHYSICS, get_physics
+from lowdim.envs.checks import check_rng, positive_int, read_only
+from lowdim.envs.gym_names import GYM_PREFIX, gym_id, is_gym_name
+from lowdim.envs.task_registry import TASKS
 
-GYM_PREFIX = "gym:"
-"""The prefix of an environment name on the general path: ``gym:<Gymnasium id>``."""
 SEED_HIGH = 2**63
 """Seeds drawn from a generator are uniform in ``[0, SEED_HIGH)`` (one 64-bit draw each)."""
 SIM_BYTES = 1 << 18
@@ -74,16 +74,6 @@ class GymSpec:
     @property
     def task(self) -> str:
         return self.name
-
-
-def is_gym_name(name: object) -> bool:
-    """Whether ``name`` names the general path (``gym:<id>``, prefix in any case)."""
-    return isinstance(name, str) and name.strip()[: len(GYM_PREFIX)].lower() == GYM_PREFIX
-
-
-def gym_id(name: str) -> str:
-    """The Gymnasium id of ``gym:<id>`` (case kept: Gymnasium's ids are case-sensitive)."""
-    return name.strip()[len(GYM_PREFIX) :].strip()
 
 
 def canonical_gym_name(name: str) -> str:
@@ -151,8 +141,6 @@ def task_twin(name: str) -> str | None:
     """The registered task whose Gymnasium model ``gym:<id>`` steps (``gym:Hopper-v5`` ->
     ``Hopper``, ``gym:Hopper-v4`` -> ``Hopper-v4``), or None: a policy trained on either fits
     the other (the same observation, action and model)."""
-    from lowdim.envs.tasks import TASKS
-
     if not is_gym_name(name):
         return None
     base, _, version = gym_id(name).rpartition("-v")
@@ -222,12 +210,10 @@ class GymEnv:
     def __init__(
         self, name: str, nsim: int, nthread: int | None = None, *, push_body: str | None = None
     ) -> None:
-        from lowdim.envs.batch_env import _positive_int
-
         spec = gym_spec(name)
         self.push_body = push_body
         self.torso_id = -1 if push_body is None else push_body_id(name, push_body)
-        nsim = _positive_int(nsim, "nsim")
+        nsim = positive_int(nsim, "nsim")
         self.spec = spec
         self.nsim, self.nthread = nsim, 1
         self.obs_dim, self.act_dim = spec.obs_dim, spec.act_dim
@@ -257,9 +243,7 @@ class GymEnv:
         """Reset simulation ``i`` with ``seeds[i]`` (``(nsim,)`` non-negative integers), or with
         seeds drawn from ``rng`` (:func:`episode_seeds`); returns the observations."""
         if seeds is None:
-            from lowdim.envs.batch_env import _generator
-
-            seeds = episode_seeds(_generator(rng), self.nsim)
+            seeds = episode_seeds(check_rng(rng), self.nsim)
         seeds = np.asarray(seeds)
         if seeds.shape != (self.nsim,) or seeds.dtype.kind not in "iu" or (seeds < 0).any():
             raise ValueError(f"seeds must be {self.nsim} non-negative integers, got {seeds!r}")
@@ -305,14 +289,10 @@ class GymEnv:
 
     @property
     def active(self) -> np.ndarray:
-        from lowdim.envs.batch_env import read_only
-
         return read_only(self._active)
 
     @property
     def unstable(self) -> np.ndarray:
-        from lowdim.envs.batch_env import read_only
-
         return read_only(self._unstable)
 
     def set_active(self, mask: np.ndarray) -> None:
@@ -373,31 +353,3 @@ class GymEnv:
             return False
         warning = env.unwrapped.data.warning
         return any(warning[k].number for k in self._bad_warnings)
-
-
-def make_env(
-    name: str,
-    nsim: int,
-    nthread: int | None = None,
-    *,
-    push_body: str | None = None,
-    physics: str = DEFAULT_PHYSICS,
-    device: str = "cpu",
-) -> Any:
-    """The batch of ``nsim`` simulations of ``name``: a :class:`GymEnv` for ``gym:<id>`` (its
-    ``push_body``: the body pushes act on), else the fast path's :class:`~lowdim.envs.BatchEnv`
-    (every registered task; pushes act on its torso, ``push_body`` must be that or None) on the
-    registered back end ``physics`` (:mod:`lowdim.envs.physics`), on ``device``."""
-    return get_physics(physics).make_env(name, nsim, nthread, push_body=push_body, device=device)
-
-
-def check_task_push_body(name: str, body: str) -> None:
-    """A registered task pushes its torso: ``--push-body`` may only name that body."""
-    from lowdim.envs.specs import env_spec
-
-    torso = env_spec(name).torso_body
-    if body != torso:
-        raise ValueError(
-            f"{name} is pushed on its {torso!r} (lowdim's task); --push-body {body[:40]!r} is "
-            f"for gym:<id> environments (leave it out, or give {torso!r})"
-        )

@@ -28,6 +28,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from lowdim.envs.gym_names import is_gym_name
+from lowdim.envs.specs import env_spec
+from lowdim.envs.task_registry import task_names
 from lowdim.envs.warp_physics import INSTALL_LINE
 
 DEFAULT_PHYSICS = "mujoco"
@@ -71,9 +74,6 @@ class Physics:
 
     def simulates(self, env_id: str) -> bool:
         """Whether this back end can simulate ``env_id`` (a task name or ``gym:<id>``)."""
-        from lowdim.envs.gym_env import is_gym_name
-        from lowdim.envs.specs import env_spec
-
         if is_gym_name(env_id):
             return self.gym_ids
         return self.derived_fields or not env_spec(env_id).needs_derived
@@ -82,8 +82,6 @@ class Physics:
         """``ValueError`` unless this back end can simulate ``env_id``."""
         if self.simulates(env_id):
             return
-        from lowdim.envs.tasks import task_names
-
         able = [name for name in task_names() if self.simulates(name)]
         others = [p.name for p in PHYSICS_REGISTRY.values() if p.simulates(env_id)]
         raise ValueError(
@@ -113,29 +111,6 @@ class Physics:
                 f"--physics {self.name} cannot apply {', '.join(missing)} disturbances "
                 f"(it applies {', '.join(sorted(self.disturbances)) or 'none'})"
             )
-
-    def make_env(
-        self,
-        name: str,
-        nsim: int,
-        nthread: int | None = None,
-        *,
-        push_body: str | None = None,
-        device: str = "cpu",
-    ) -> Any:
-        """The batch of ``nsim`` simulations of ``name`` on this back end: a
-        :class:`~lowdim.envs.GymEnv` for ``gym:<id>`` (where ``gym_ids``), else a
-        :class:`~lowdim.envs.BatchEnv` on ``device``."""
-        from lowdim.envs.gym_env import GymEnv, check_task_push_body, is_gym_name
-
-        self.check_task(name)
-        if is_gym_name(name):
-            return GymEnv(name, nsim, nthread, push_body=push_body)
-        if push_body is not None:
-            check_task_push_body(name, push_body)
-        from lowdim.envs import BatchEnv  # the package's name, which tests replace to catch runs
-
-        return BatchEnv(name, nsim, nthread=nthread, physics=self.name, device=device)
 
 
 PHYSICS_REGISTRY: dict[str, Physics] = {}

@@ -360,14 +360,14 @@ def device_rollout(
     if any disturbance is on, the one seed of the device's random numbers."""
     import warp as wp
 
-    from lowdim.envs.batch_env import _positive_int
-    from lowdim.envs.rollout import start_rollout
+    from lowdim.envs.checks import positive_int
+    from lowdim.envs.rollout_common import start_rollout
 
     steps, return_steps, action_std, obs_std, rng = start_rollout(
         env, steps, return_steps, action_std, obs_std, rng, init_qpos, init_qvel,
         returns_past_termination, continue_after_termination,
     )  # fmt: skip
-    check_every = _positive_int(check_every, "check_every")
+    check_every = positive_int(check_every, "check_every")
     disturbed = bool(action_std or obs_std or push is not None)
     seed = int(rng.integers(2**31)) if disturbed else 0  # the one draw (module docstring)
     Task, Options, _, _ = _kernels()
@@ -440,7 +440,7 @@ class _World:
     def __init__(self, env: Any, W, b, mean, std, steps: int, record: bool) -> None:
         import warp as wp
 
-        from lowdim.envs.rollout import action_bounds
+        from lowdim.envs.rollout_common import action_bounds
 
         P, n_obs, n_act = env.nsim, env.obs_dim, env.act_dim
         low, high = action_bounds(env)
@@ -471,7 +471,7 @@ class _World:
         stopped worlds out of ``env.active``; the last step's actions in its controls and
         the running worlds' last pushes in its ``xfrc_applied`` (the stopped worlds': zero,
         where the host path leaves their last ones; nothing reads them)."""
-        from lowdim.envs.rollout import Rollout
+        from lowdim.envs.rollout_common import Rollout
 
         batch = env.batch
         alive = self.active.numpy().astype(bool)
