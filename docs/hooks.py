@@ -4,7 +4,7 @@ from __future__ import annotations
 
 
 def on_page_markdown(markdown, page, config, files, **kwargs):
-    from lowdim._docs import MARKER, cli_markdown
+    from lowdim.commands.docs_reference import MARKER, cli_markdown
 
     if MARKER in markdown:
         return markdown.replace(MARKER, cli_markdown(level=3))
