@@ -21,9 +21,11 @@ post-processors continue from working identity policies):
    dimension with its 95% interval and paired p over the ten seeds
    (:func:`lowdim.report.summary.main_effect`).
 
-Ten seeds of 60 short epochs make this a demonstration of the main effect, not the paper's
-statistics (250 epochs of N = 50, three tasks, three disturbances): ``lowdim reproduce --preset
-study`` and ``--preset paper`` are the real thing.
+Ten seeds of 60 short epochs make this a demonstration of the protocol, not the paper's
+statistics: on a fresh clone they moved the lower mesh dimension from 2.14 to about 1.70, an
+interval that includes 0, and the closing lines say so (250 epochs of N = 50, three tasks,
+three disturbances: ``lowdim reproduce --preset study`` and ``--preset paper`` are the real
+thing).
 """
 
 from __future__ import annotations
