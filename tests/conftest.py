@@ -74,7 +74,7 @@ def pytest_configure(config: pytest.Config) -> None:
         config._fp_jitter = jitter  # type: ignore[attr-defined]
 
 
-JITTER_ELSEWHERE = frozenset({"tests/test_report.py::test_rendered_overlay_of_a_relative_store"})
+JITTER_ELSEWHERE: frozenset[str] = frozenset()
 """Tests marked ``jitter`` from here, until their module carries the mark itself."""
 
 ONE_WORKER_MODULES = frozenset(

@@ -369,6 +369,8 @@ def _rendering_works() -> bool:
         return False
 
 
+@pytest.mark.jitter
+@pytest.mark.slow
 @pytest.mark.skipif(not _rendering_works(), reason="no headless OpenGL (MUJOCO_GL=egl) here")
 def test_rendered_overlay_of_a_relative_store(tmp_path: Path, monkeypatch) -> None:
     """The overlay is rendered, also for a store named relative to the caller's folder (the
