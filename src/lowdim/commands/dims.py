@@ -354,7 +354,7 @@ def bench_meshdim(
     )
 
 
-# --- lowdim bench estimators (issue 18) -----------------------------------------------------
+# --- lowdim bench estimators ---------------------------------------------------------------
 
 _SUITE_PLOT_SUFFIXES = (".png", ".pdf", ".svg")
 _SHORT = {"box": "box", "correlation": "corr", "graph": "graph"}
