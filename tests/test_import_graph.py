@@ -149,3 +149,18 @@ def test_the_detector_finds_a_circle_in_a_small_graph(graph, expected):
 def test_a_name_taken_through_a_package_counts_as_its_module():
     found = _through_packages("def f():\n    from lowdim.envs import BatchEnv, env_spec\n")
     assert {"lowdim.envs.batch_env", "lowdim.envs.specs"} <= found
+
+
+def test_no_source_comment_cites_an_issue_number():
+    """The history lives in git and CHANGELOG.md: a reader of the code cannot follow "issue
+    21". (A third-party tracker named with its project, "Gymnasium issue 526", is a citation.)"""
+    import re
+
+    pattern = re.compile(r"(?<!Gymnasium )\bissues? \d+", re.IGNORECASE)
+    found = [
+        f"{path.relative_to(ROOT)}:{number}"
+        for path in SOURCES
+        for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1)
+        if pattern.search(line)
+    ]
+    assert not found, found
