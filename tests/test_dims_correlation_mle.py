@@ -426,3 +426,41 @@ def test_a_long_trajectory_runs_in_bounded_memory():
     assert done.returncode == 0, done.stderr[-2000:]
     correlation, mle = map(float, done.stdout.split())
     assert 0.8 < correlation < 1.3 and 0.8 < mle < 1.4
+
+
+_WIDE_SCRIPT = """
+import resource
+import numpy as np
+limit = 1200 * 2**20
+resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+from lowdim.dims import set_dimensions
+x = np.random.default_rng(0).standard_normal((5, 200_000))
+found = set_dimensions(x)
+print(found.correlation, found.mle)
+"""
+
+
+def test_more_coordinates_than_states_allocates_no_square_of_the_coordinates():
+    """5 states in 200,000 coordinates (8 MB): the principal-axes rotation of d > n states goes
+    through the states' span (an SVD of 5 x 200,000), not a d x d matrix (298 GiB)."""
+    import subprocess
+    import sys
+
+    done = subprocess.run(
+        [sys.executable, "-c", _WIDE_SCRIPT], capture_output=True, text=True, timeout=600
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    correlation, mle = map(float, done.stdout.split())
+    assert 0.0 <= correlation <= 5 and 0.0 <= mle <= 5  # at most the states' span
+
+
+def test_the_span_rotation_keeps_the_estimates_of_the_coordinates_it_drops():
+    """A wide set and the same set with its coordinates rotated read the same (distances kept
+    by both the eigen- and the SVD path; rounding aside)."""
+    rng = np.random.default_rng(4)
+    t = np.arange(60) * 2 * np.pi / 9.7
+    narrow = np.c_[np.cos(t), np.sin(t)] @ rng.standard_normal((2, 80))  # 60 states, 80 coords
+    rotation = np.linalg.qr(rng.standard_normal((80, 80)))[0]
+    a, b = set_dimensions(narrow), set_dimensions(narrow @ rotation)
+    assert a.correlation == pytest.approx(b.correlation, abs=1e-6)
+    assert a.mle == pytest.approx(b.mle, abs=1e-6)

@@ -226,8 +226,11 @@ class _NeighbourPairs:
         y -= np.ldexp(states, -e).mean(axis=0) if pool.size < n else y.mean(axis=0)
         e2 = _exponent(y)
         y = np.ldexp(y, -e2) + 0.0  # + 0.0: no -0.0, so equal states are equal rows
-        if y.any():
+        if y.any() and y.shape[1] <= y.shape[0]:
             y = y @ np.linalg.eigh(y.T @ y)[1] + 0.0  # orthonormal: distances kept
+        elif y.any():  # more coordinates than states: onto the states' span (no d x d matrix)
+            u, singular, _ = np.linalg.svd(y, full_matrices=False)
+            y = u * singular + 0.0  # y = U S V^T, and y V = U S keeps every distance
         self.unit = 2.0 ** (e + e2)
         self.resolution = RESOLUTION / self.unit
         self.w = w
