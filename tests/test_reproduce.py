@@ -347,3 +347,21 @@ def test_robustness_stage_uses_the_calibration_api(tmp_path, monkeypatch):
     content = store.read_rows_file(task.path(at))
     assert content["calibration"]["level"] == 0.3 and content["calibration"]["paper_level"] == paper
     assert len(content["rows"]) == 2 * 2 * 2 * 2  # levels x posts x seeds x episodes
+
+
+def test_a_rerun_refused_by_a_damaged_run_leaves_the_store_as_it_was(tiny, tmp_path):
+    """The refusal comes while the runs are prepared, before anything runs: results.csv and
+    manifest.json keep their bytes (the manifest was rewritten with complete false before)."""
+    import shutil
+
+    config, out, _ = tiny
+    copy = tmp_path / "store"
+    shutil.copytree(out, copy)
+    run = next(
+        p for p in sorted((copy / "runs").glob("*/*/seed*")) if (p / "config.json").is_file()
+    )
+    (run / "config.json").write_text("{broken")
+    before = {name: (copy / name).read_bytes() for name in (store.RESULTS_NAME, "manifest.json")}
+    done = subprocess.run(_command(config, copy), capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2 and "config.json is damaged" in done.stderr, done.stderr
+    assert {name: (copy / name).read_bytes() for name in before} == before

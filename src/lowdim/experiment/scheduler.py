@@ -345,6 +345,21 @@ def pending_tasks(store: Store, grid: Grid) -> tuple[list[Task], int]:
     return pending, installed
 
 
+def _write_outcome(
+    out: Path, store: Store, grid: Grid, executor: Executor, this: Pass, complete: bool
+) -> tuple[dict, dict]:
+    """results.csv from the rows files, then the manifest of this pass (``complete`` or not);
+    returns the pass's wall times and env-steps."""
+    wall, steps = this.wall(), this.env_steps()
+    layout.assemble_results(out)
+    manifest = build_manifest(store, grid, wall, steps, complete)
+    backend = executor.manifest(this)
+    if backend is not None:
+        manifest["backend"] = backend
+    layout.write_manifest(out, manifest)
+    return wall, steps
+
+
 def run_grid(
     config: ExperimentConfig,
     out: str | Path,
@@ -379,17 +394,10 @@ def run_grid(
             complete = True
     finally:
         try:
-            if this is None:  # refused while preparing the runs: nothing ran
-                wall = dict.fromkeys([*STAGES, "total"], 0.0)
-                steps = dict.fromkeys([*STAGES, "total"], 0)
-            else:
-                wall, steps = this.wall(), this.env_steps()
-            layout.assemble_results(out)
-            manifest = build_manifest(store, grid, wall, steps, complete)
-            backend = None if this is None else executor.manifest(this)
-            if backend is not None:
-                manifest["backend"] = backend
-            layout.write_manifest(out, manifest)
+            # refused while preparing the runs (a damaged run folder): nothing ran, so the
+            # store's results and manifest stay as they were
+            if this is not None:
+                wall, steps = _write_outcome(out, store, grid, executor, this, complete)
         finally:
             lock.close()
     return Summary(
