@@ -175,3 +175,18 @@ def test_bench_estimators_speed_gives_the_ratio_of_the_set_estimators_to_the_mes
         assert r["ratio"] == pytest.approx(r["correlation_and_mle_ms"] / r["mesh_ms"])
     text = runner.invoke(app, ["bench", "estimators", "--speed"]).stdout
     assert "n =    300" in text and "x the mesh" in text
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--realisations", "1000000000"], "realisations must be integers from 1 to 10,000"),
+        (["--sizes", "1000000000"], "every size must be an integer from 10 to 1,000,000"),
+        (["--jobs", "1000000000"], "--jobs must be from 1 to 256 processes"),
+        (["--sizes", "800", "--realisations-at", "800=1000000000"], "from 1 to 10,000"),
+    ],
+)
+def test_bench_estimators_refuses_counts_past_its_limits_before_any_work(args, message):
+    result = runner.invoke(app, ["bench", "estimators", *args, "--no-progress"])
+    assert result.exit_code == 2 and message in result.stderr, result.output
+    assert "Traceback" not in result.output

@@ -315,7 +315,7 @@ def test_bad_configs_are_refused_with_a_reason():
     for config, message in [
         (SuiteConfig(systems=("nope",)), "unknown system 'nope'"),
         (SuiteConfig(estimator_names=("nope",)), "unknown estimator 'nope'"),
-        (SuiteConfig(sizes=(5,)), "integer >= 10"),
+        (SuiteConfig(sizes=(5,)), "integer from 10 to 1,000,000"),
         (SuiteConfig(noises=(math.nan,)), "noise level"),
         (SuiteConfig(realisations=0), "realisations"),
         (SuiteConfig(sizes=(800,), realisations_at=((2000, 3),)), "not one of the sizes"),

@@ -517,8 +517,10 @@ def bench_estimators(
         fail("--json and --markdown exclude each other")
     if realisations is not None and realisations < 1:
         fail(f"--realisations must be >= 1, got {realisations}")
-    if jobs < 1:
-        fail(f"--jobs must be >= 1, got {jobs}")
+    from lowdim.dims.suite import MAX_JOBS
+
+    if not 1 <= jobs <= MAX_JOBS:
+        fail(f"--jobs must be from 1 to {MAX_JOBS} processes, got {jobs}")
     if seed < 0:
         fail(f"--seed must be >= 0, got {seed}")
     size_list = base.sizes if sizes is None else tuple(_comma_list(sizes, "--sizes", int, "sizes"))

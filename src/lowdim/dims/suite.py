@@ -278,16 +278,23 @@ def check_config(config: SuiteConfig) -> SuiteConfig:
     if not config.sizes:
         raise ValueError("choose at least one size")
     for n in config.sizes:
-        if isinstance(n, bool) or not isinstance(n, int) or n < 10:
-            raise ValueError(f"every size must be an integer >= 10, got {n!r}")
+        if isinstance(n, bool) or not isinstance(n, int) or not 10 <= n <= MAX_SUITE_SIZE:
+            raise ValueError(
+                f"every size must be an integer from 10 to {MAX_SUITE_SIZE:,} states, got {n!r}"
+            )
     for noise in config.noises:
         if not (math.isfinite(noise) and noise >= 0):
             raise ValueError(f"every noise level must be a finite number >= 0, got {noise!r}")
     if not config.noises:
         raise ValueError("choose at least one noise level")
     counts = [config.realisations, *(r for _, r in config.realisations_at)]
-    if any(isinstance(r, bool) or not isinstance(r, int) or r < 1 for r in counts):
-        raise ValueError(f"realisations must be integers >= 1, got {counts}")
+    if any(
+        isinstance(r, bool) or not isinstance(r, int) or not 1 <= r <= MAX_REALISATIONS
+        for r in counts
+    ):
+        raise ValueError(
+            f"realisations must be integers from 1 to {MAX_REALISATIONS:,}, got {counts}"
+        )
     for n, _ in config.realisations_at:
         if n not in config.sizes:
             raise ValueError(f"realisations_at names size {n}, which is not one of the sizes")
@@ -307,6 +314,15 @@ def check_config(config: SuiteConfig) -> SuiteConfig:
             "the chosen systems (fixed points) run at noise 0 only: add 0 to the noise levels"
         )
     return config
+
+
+MAX_SUITE_SIZE = 1_000_000
+"""The most states one reference set may have (the estimators' documented range; 10^6 x 17
+states are 136 MB)."""
+MAX_REALISATIONS = 10_000
+"""The most sets per system, size and noise level: 30 resolve a bias to a few hundredths."""
+MAX_JOBS = 256
+"""The most worker processes over realisations."""
 
 
 @dataclass(frozen=True)
