@@ -169,7 +169,7 @@ def test_spaces_and_names():
 @pytest.mark.parametrize(
     "name, expected",
     [
-        ("gym:NoSuchEnv-v0", "unknown Gymnasium environment 'NoSuchEnv-v0'"),
+        ("gym:NoSuchEnv-v0", "unknown Gymnasium environment gym:NoSuchEnv-v0"),
         ("gym:mypkg/MyEnv-v0", "lowdim --import mypkg"),
         ("gym:CartPole-v1", "action space is Discrete(2)"),
         ("gym:FrozenLake-v1", "observation space is Discrete(16)"),
@@ -269,3 +269,24 @@ def test_a_tasks_policy_fits_its_gymnasium_model_and_no_other():
     for env in ("gym:Walker2d-v5", "gym:Pendulum-v1"):
         with pytest.raises(ValueError, match="was made for Hopper"):
             load_policy(path, env=env)
+
+
+def test_a_long_or_path_like_id_is_shown_cut_and_gets_no_import_hint():
+    """A 5,000-character id is not echoed whole (it was, three times, in a 15,181-character
+    line); a namespace that is no Python package name (gym:../../x) gets no --import hint."""
+    from lowdim.envs.gym_env import make_gym_env
+
+    with pytest.raises(ValueError) as long_id:
+        make_gym_env("A" * 5000)
+    assert len(str(long_id.value)) < 1000 and "(5,000 characters)" in str(long_id.value)
+    with pytest.raises(ValueError) as path_like:
+        make_gym_env("../../x")
+    assert "--import" not in str(path_like.value)
+    assert "[namespace/]Name-vN" in str(path_like.value)
+
+
+def test_mesh_analysis_of_a_gymnasium_id_is_refused_in_one_line():
+    from lowdim.envs.tasks import get_task
+
+    with pytest.raises(ValueError, match="gym:Hopper-v5 is a Gymnasium environment, not one"):
+        get_task("gym:Hopper-v5")

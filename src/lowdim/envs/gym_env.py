@@ -164,16 +164,21 @@ def make_gym_env(env_id: str) -> Any:
         gymnasium.spec(env_id)
     except GymnasiumError as exc:
         namespace = env_id.split("/")[0] if "/" in env_id else None
-        hint = (
-            f"an id of namespace {namespace} exists once its package is imported: lowdim "
-            f"--import {namespace} (or the module that registers it)"
-            if namespace
-            else "an id that a package of yours registers (gym:mypkg/MyEnv-v0) needs lowdim "
-            "--import mypkg"
-        )
+        if namespace and all(part.isidentifier() for part in namespace.split(".")):
+            hint = (
+                f"an id of namespace {namespace} exists once its package is imported: lowdim "
+                f"--import {namespace} (or the module that registers it)"
+            )
+        elif namespace:  # not a module name (a path, say): no --import can register it
+            hint = "a Gymnasium id reads [namespace/]Name-vN, its namespace a Python package"
+        else:
+            hint = (
+                "an id that a package of yours registers (gym:mypkg/MyEnv-v0) needs lowdim "
+                "--import mypkg"
+            )
+        reason = shown_text(str(exc).rstrip("."), 4 * SHOWN_CHARACTERS)
         raise ValueError(
-            f"unknown Gymnasium environment {env_id!r} (gym:{env_id}): "
-            f"{str(exc).rstrip('.')}; {hint}"
+            f"unknown Gymnasium environment gym:{shown_text(env_id)}: {reason}; {hint}"
         ) from None
     try:
         return gymnasium.make(env_id)
@@ -181,6 +186,18 @@ def make_gym_env(env_id: str) -> Any:
         raise ValueError(
             f"gym:{env_id}: gymnasium.make failed ({type(exc).__name__}: {exc})"
         ) from None
+
+
+SHOWN_CHARACTERS = 80
+"""An id or message from the user longer than this is shown cut, with its length."""
+
+
+def shown_text(text: str, limit: int = SHOWN_CHARACTERS) -> str:
+    """``text`` as an error line shows it: whole up to ``limit`` characters, else its start,
+    an ellipsis and how long it is (a 5,000-character id is not echoed whole)."""
+    if len(text) <= limit:
+        return text
+    return f"{text[: limit - 20]}... ({len(text):,} characters)"
 
 
 def _box_dim(space: Any, env_id: str, what: str) -> int:

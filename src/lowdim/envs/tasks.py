@@ -47,8 +47,16 @@ __all__ = [
 
 
 def get_task(env: str) -> Task:
-    """The entry of ``env``: any spelling :func:`~lowdim.envs.canonical_env_name` accepts."""
-    return TASKS[canonical_env_name(env).split("-v")[0]]
+    """The entry of ``env``: any spelling :func:`~lowdim.envs.canonical_env_name` accepts;
+    ``ValueError`` for a ``gym:<id>`` environment, which has none (no section, no push body)."""
+    name = canonical_env_name(env)
+    if is_gym_name(name):
+        raise ValueError(
+            f"{name[:80]} is a Gymnasium environment, not one of lowdim's tasks "
+            f"({', '.join(TASKS)}): this needs a task's entry (its Poincare section, push body "
+            "and calibrated defaults)"
+        )
+    return TASKS[name.split("-v")[0]]
 
 
 def baseline_post(env: str) -> str:
