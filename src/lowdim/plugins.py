@@ -47,11 +47,20 @@ def import_modules(names: Iterable[str]) -> list[str]:
             continue
         try:
             importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            raise PluginError(
+                f"--import {name}: no such module ({exc}); is it installed in this Python "
+                "environment, or on PYTHONPATH?"
+            ) from exc
         except Exception as exc:  # the user's module: any error it raises is theirs to see
             raise PluginError(
-                f"--import {name}: the import failed ({type(exc).__name__}: {exc}); is it "
-                "installed in this Python environment, or on PYTHONPATH?"
+                f"--import {name}: the module raised {type(exc).__name__} while importing: {exc}"
             ) from exc
+        except SystemExit as exc:  # sys.exit() on import would end lowdim with its code
+            raise PluginError(
+                f"--import {name}: the module called sys.exit({exc.code!r}) while importing; "
+                "a plugin registers things, it does not end the program"
+            ) from None
         _imported.append(name)
     return names
 

@@ -113,19 +113,49 @@ class PostProcessor:
         policy's statistics, ``lengths`` (P,) valid rows of each, ``terminated`` (P,) bool."""
         returns = np.asarray(returns, dtype=np.float64)
         if not self.needs_states:
-            dims = np.array([self.dimension(np.empty((0, 0)), bool(t)) for t in terminated])
+            dims = _dimensions(self, [(np.empty((0, 0)), bool(t)) for t in terminated])
+            dims = _checked_dims(self, dims)
             return PostProcessed(returns / dims, dims)
         if states is None:
             raise ValueError(f"the {self.name} post-processor needs the rollouts' states")
         jobs = [(states[i, : int(lengths[i])], bool(terminated[i])) for i in range(len(returns))]
         workers = min(threads, len(jobs))
         dims = _parallel_dimensions(self, jobs, workers) if workers > 1 else _dimensions(self, jobs)
-        dims = np.asarray(dims, dtype=np.float64)
+        dims = _checked_dims(self, dims)
         return PostProcessed(returns / dims, dims)
 
 
+class PostProcessorError(ValueError):
+    """A post-processor failed on a rollout or gave a dimension that is not a number > 0."""
+
+
 def _dimensions(post: PostProcessor, jobs: list[tuple[np.ndarray, bool]]) -> list[float]:
-    return [post.dimension(states, terminated) for states, terminated in jobs]
+    try:
+        return [post.dimension(states, terminated) for states, terminated in jobs]
+    except Exception as exc:  # a plugin's code: one line naming it, not a traceback
+        raise PostProcessorError(
+            f"post-processor {post.name!r} failed on a rollout: {type(exc).__name__}: {exc}"
+        ) from None
+
+
+def _checked_dims(post: PostProcessor, dims: Sequence[float]) -> np.ndarray:
+    """``dims`` as floats, or a :class:`PostProcessorError`: a dimension that is negative, 0,
+    NaN or not a number would flip or void the training signal (the return is divided by
+    it) without a word."""
+    try:
+        values = np.asarray(dims, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise PostProcessorError(
+            f"post-processor {post.name!r} returned a dimension that is not a number"
+        ) from None
+    bad = ~(np.isfinite(values) & (values > 0))
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise PostProcessorError(
+            f"post-processor {post.name!r} returned dimension {float(values[i])!r} for "
+            f"rollout {i}; a dimension must be a finite number > 0 (the return is divided by it)"
+        )
+    return values
 
 
 _PROCESS_POOLS: dict[int, ProcessPoolExecutor] = {}
@@ -404,8 +434,15 @@ def register(factory: Callable[..., PostProcessor], name: str | None = None) -> 
             f"{key}: unknown report tables {sorted(unknown)}; "
             f"choose from {', '.join(REPORT_TABLES)}"
         )
+    if key in BUILTIN_POSTS and POSTPROCESSORS.get(key) is not factory:
+        raise ValueError(
+            f"{key!r} is one of lowdim's built-in post-processors and cannot be registered "
+            "again; register yours under another name"
+        )
     POSTPROCESSORS[key] = factory
 
+
+BUILTIN_POSTS: frozenset[str] = frozenset()  # sealed once the built-ins are registered
 
 for _cls in (
     Identity,
@@ -418,6 +455,7 @@ for _cls in (
     LowerMeshUnderNoise,
 ):
     register(_cls)
+BUILTIN_POSTS = frozenset(POSTPROCESSORS)
 
 
 class EstimatorPost(SetDimension):

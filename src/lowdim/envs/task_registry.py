@@ -141,6 +141,9 @@ TASKS: dict[str, Task] = {}
 _TASK_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,39}")
 
 
+BUILTIN_TASKS: frozenset[str] = frozenset()  # sealed below, once the built-ins are in
+
+
 def register_task(
     spec: EnvSpec,
     *,
@@ -165,6 +168,11 @@ def register_task(
         raise ValueError(f"{name}: v4 must be {name}-v4's spec (task {name!r}, version 4)")
     if not isinstance(baseline_post, str) or not baseline_post:
         raise ValueError(f"{name}: baseline_post must name a post-processor")
+    if name in BUILTIN_TASKS:  # a plugin would take over the task every result names
+        raise ValueError(
+            f"{name} is one of lowdim's built-in tasks and cannot be registered again; "
+            "register yours under another name"
+        )
     task = Task(spec, v4, baseline_post, section, mesh_defaults)
     TASKS[name] = task
     return task
@@ -295,3 +303,6 @@ register_task(
 )
 for _name in ("Swimmer", "Ant", "Humanoid"):
     register_task(_V5[_name], v4=_V4.get(_name))
+
+BUILTIN_TASKS: frozenset[str] = frozenset(TASKS)
+"""The tasks lowdim ships: :func:`register_task` refuses to replace them."""
