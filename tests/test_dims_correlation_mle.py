@@ -464,3 +464,16 @@ def test_the_span_rotation_keeps_the_estimates_of_the_coordinates_it_drops():
     a, b = set_dimensions(narrow), set_dimensions(narrow @ rotation)
     assert a.correlation == pytest.approx(b.correlation, abs=1e-6)
     assert a.mle == pytest.approx(b.mle, abs=1e-6)
+
+
+def test_a_set_a_few_resolutions_wide_does_not_crash():
+    """A policy that all but stands still (steps of 1e-10, the whole set 1.5e-9 wide, just
+    above the resolution): every neighbour a reference asks for is a copy, which left the top
+    radius no distance to read (an IndexError in the study's evaluation of a HalfCheetah MLE
+    policy). Both estimates stay in [0, n_dims]."""
+    rng = np.random.default_rng(7)
+    x = 1.0 + np.cumsum(rng.uniform(-1e-10, 1e-10, (9800, 17)), axis=0) * 0.05
+    x[:, 0] += np.linspace(0.0, 1.5e-9, 9800)
+    found = set_dimensions(x)
+    assert 0.0 <= found.correlation <= 17 and 0.0 <= found.mle <= 17
+    assert found.revisits

@@ -268,7 +268,9 @@ class _NeighbourPairs:
         # than the one asked for
         radii = np.sort(dist[counted])
         rank = math.ceil(per_reference * picked.size) - 1
-        if k == self.pool and rank >= radii.size:
+        if (k == self.pool and rank >= radii.size) or not radii.size:
+            # every neighbour asked for is a copy or in the window (a policy that all but
+            # stands still, a whole set within a few resolutions): take the whole set
             return self.diameter * 1.0001
         return float(radii[min(rank, radii.size - 1)]) * 1.0001
 
