@@ -240,3 +240,37 @@ if physics == DEFAULT_PHYSICS: pass
 z = {"mujoco": 1}
 """
     assert _name_comparisons(ast.parse(code), {"mujoco", "warp"}) == [2, 3, 4, 5, 6, 8]
+
+
+def test_a_device_that_is_not_here_is_refused_before_a_store_is_begun(cli, tmp_path):
+    """``reproduce`` with a back end whose GPU is missing wrote a whole store (results.csv,
+    manifest, locks, logs) before its first run failed; now it is one line, nothing written."""
+
+    def make_batch(model, nsim, nthread, device, persistent):
+        import mujoco
+
+        return mujoco.batch.Batch(model, nsim, nthread=nthread)
+
+    register_physics(
+        Physics(
+            name="no-gpu-here",
+            summary="a back end whose cuda device is missing",
+            make_batch=make_batch,
+            devices=("cpu", "cuda"),
+            device_problem=lambda device: (
+                "--device cuda: no CUDA device here" if device == "cuda" else None
+            ),
+        )
+    )
+    try:
+        config = tmp_path / "gpu.toml"
+        config.write_text(
+            'envs = ["HalfCheetah"]\nposts = ["identity"]\nseeds = [0]\n'
+            '[train]\nphysics = "no-gpu-here"\nscratch_epochs = 1\n'
+        )
+        out = tmp_path / "store"
+        done = cli("reproduce", "--config", config, "--device", "cuda", "--out", out)
+        assert done.exit_code == 2 and "no CUDA device here" in done.stderr, done.output
+        assert not out.exists()
+    finally:
+        unregister_physics("no-gpu-here")

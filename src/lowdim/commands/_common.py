@@ -327,3 +327,6 @@ def check_backend(physics: str, device: str, *, key: str = "--physics") -> None:
     if not backend.available():
         how = backend.install or "install what it needs"
         fail(f"{key} {physics} cannot run here: what it needs is not installed; {how}")
+    problem = backend.device_problem(device)
+    if problem:
+        fail(problem)

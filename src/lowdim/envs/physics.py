@@ -40,6 +40,10 @@ DISTURBANCE_KINDS = frozenset({"action", "obs", "push"})
 _NAME = re.compile(r"[a-z][a-z0-9-]{0,31}")
 
 
+def _no_problem(device: str) -> str | None:
+    return None
+
+
 def _always() -> bool:
     return True
 
@@ -71,6 +75,9 @@ class Physics:
     rollout: Callable[..., Any] | None = None
     available: Callable[[], bool] = _always
     install: str = ""
+    device_problem: Callable[[str], str | None] = _no_problem
+    """Why ``device`` cannot be used on this machine (None: it can), asked before anything
+    is written: a reproduce store is not begun for a GPU that is not there."""
 
     def simulates(self, env_id: str) -> bool:
         """Whether this back end can simulate ``env_id`` (a task name or ``gym:<id>``)."""
@@ -217,6 +224,25 @@ def _warp_available() -> bool:
     return warp_physics.warp_available()
 
 
+def _warp_device_problem(device: str) -> str | None:
+    from lowdim.envs import warp_physics
+
+    if device != "cuda" or not warp_physics.warp_available():
+        return None  # the CPU device is always there; a missing Warp is said elsewhere
+    import contextlib
+    import io
+
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        wp, _ = warp_physics.require_warp()  # its "no CUDA driver" warning: said below
+        present = wp.is_cuda_available()
+    if present:
+        return None
+    return (
+        "--device cuda: Warp finds no CUDA device here (no NVIDIA driver or GPU); use "
+        "--device cpu (slow) or run on a machine with an NVIDIA GPU"
+    )
+
+
 register_physics(
     Physics(
         name=DEFAULT_PHYSICS,
@@ -236,5 +262,6 @@ register_physics(
         rollout=_warp_rollout,
         available=_warp_available,
         install=INSTALL_LINE,
+        device_problem=_warp_device_problem,
     )
 )
