@@ -56,7 +56,7 @@ Two versions. The plain name (``"Hopper"``, or ``"Hopper-v5"``) is v5, lowdim's 
 from v5 in exactly two ways here:
 
 - the healthy reward of Hopper and Walker2d is paid on every step, the terminating one included
-  (``float(is_healthy or terminate_when_unhealthy)``; v5 fixed that, Gymnasium issue 526);
+  (``float(is_healthy or terminate_when_unhealthy)``; v5 fixed that, Gymnasium #526);
 - Walker2d-v4 loads ``walker2d.xml``, whose right foot (``foot_geom``) has friction 0.9 and left
   foot 1.9; v5's ``walker2d_v5.xml`` gives both feet 1.9.
 
