@@ -63,6 +63,7 @@ from lowdim.disturbance import (
     disturbance_names,
 )
 from lowdim.envs.disturbances import PUSH_RATE
+from lowdim.envs.gym_env import GymEnvError
 from lowdim.limits import MAX_PROBES
 from lowdim.params import ParamError, Rule, check, escape
 from lowdim.policy import LinearPolicy, Policy, load_policy
@@ -550,7 +551,7 @@ def calibrate(
                 blown[level] = blown_up[0] if blown_up else np.zeros_like(seen[level])
             except ValueError as exc:
                 where = f"calibrating {DISTURBANCE_NAMES[disturbance]} at {level:.6g}: "
-                if isinstance(exc, ParamError):
+                if isinstance(exc, ParamError | GymEnvError):
                     raise exc.prefixed(where) from None
                 raise ValueError(f"{where}{exc}") from None
         rate = float(np.mean(seen[level]))

@@ -20,6 +20,7 @@ finished epoch and stops with :class:`TrainingInterrupted`.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -50,6 +51,7 @@ from lowdim.ars import (
     epoch_rng,
     prepare_postprocessor,
 )
+from lowdim.envs.gym_env import GymEnvError
 from lowdim.envs.physics import DEFAULT_PHYSICS
 from lowdim.policy import LinearPolicy, RunningStats, load_policy
 from lowdim.postprocess import PostProcessor, Variation, make_postprocessor, start_workers
@@ -569,6 +571,8 @@ def train(
         state = folder.load_checkpoint(env=config.env, shape=(n_act, n_obs))
     else:
         state = TrainState(initial_policy(config, n_obs, n_act))
+    # the folders this call creates (a fresh run that a broken env stops at once leaves none)
+    made = None if folder is None or resume else _missing_folders(folder.path)
     if folder is not None:
         folder.write_config(config)
         folder.save_checkpoint(state)
@@ -593,6 +597,9 @@ def train(
                 guard.abortable = False
             except guard.Abort:
                 break
+            except GymEnvError as exc:  # a foreign environment broke its contract
+                guard.abortable = False
+                raise _env_failed(exc, config, state, folder, made) from None
             except TrainingDiverged as exc:
                 guard.abortable = False
                 where = ""
@@ -623,6 +630,41 @@ def train(
                 message += f"; checkpoint saved, continue with --resume --out {folder.path}"
             raise TrainingInterrupted(message, guard.signum)
     return state
+
+
+def _missing_folders(path: Path) -> list[Path]:
+    """``path`` and those of its ancestors that do not exist yet, deepest first."""
+    missing = []
+    while not path.exists() and path != path.parent:
+        missing.append(path)
+        path = path.parent
+    return missing
+
+
+def _env_failed(
+    exc: GymEnvError,
+    config: TrainConfig,
+    state: TrainState,
+    folder: RunFolder | None,
+    made: list[Path] | None,
+) -> GymEnvError:
+    """The error of an environment that broke in epoch ``state.epoch + 1``, after what it
+    leaves on disk: a fresh run (``made``: the folders it created) stopped in its first epoch
+    takes back its files and those folders (nothing was learnt; the same command works once
+    the environment is fixed); a later epoch keeps the checkpoint of the last good one
+    (resumable), as a divergence does."""
+    where = ""
+    if folder is not None and state.epoch == 0 and made is not None:
+        for name in RUN_FILES:
+            (folder.path / name).unlink(missing_ok=True)
+        for path in made:
+            with contextlib.suppress(OSError):  # not empty: something else is in it
+                path.rmdir()
+        where = "; nothing was written"
+    elif folder is not None:
+        folder.save_checkpoint(state)
+        where = f"; the last good checkpoint (epoch {state.epoch}) is in {folder.path}"
+    return GymEnvError(f"training epoch {state.epoch + 1} of {config.epochs}: {exc}{where}")
 
 
 def _advance(

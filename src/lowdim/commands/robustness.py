@@ -127,6 +127,7 @@ def robustness(
 ) -> None:
     """Calibrate a disturbance on baseline policies (about 20% failures), compare candidates."""
     from lowdim.commands.learn import _env_name, _profile
+    from lowdim.envs.gym_env import GymEnvError
     from lowdim.evaluate import check_evaluation_options
     from lowdim.robustness import (
         DISTURBANCE_NAMES,
@@ -213,6 +214,8 @@ def robustness(
                 results[dist] = _study(
                     dist, name, base, cand, level, target, tolerance, max_probes, options, progress
                 )
+    except GymEnvError as exc:  # a gym: environment that broke its contract: bad input
+        fail(exc)
     except ValueError as exc:  # found only once simulating (a disturbance that blows it up)
         fail(exc, code=1)
 

@@ -26,8 +26,23 @@ Semantics, as :class:`~lowdim.envs.BatchEnv` has them where they apply:
 - A simulation that terminates leaves :attr:`GymEnv.active` (reward 0, state frozen) unless the
   caller keeps stepping it. Truncation (Gymnasium's ``TimeLimit``) is ignored: the caller's
   ``steps`` (and ``return_steps``) decide how long a rollout lasts, as they do for the tasks.
-- A simulation whose observation or reward is NaN or infinite, or (a ``MujocoEnv``) whose MuJoCo
-  instability counters rose, is :attr:`GymEnv.unstable`, as on the fast path.
+- Every reset and step is checked (the environment is not lowdim's, so it is not trusted): an
+  observation must be real numbers (bool, integer or float; not complex, not a dict or tuple:
+  ``gymnasium.wrappers.FlattenObservation`` makes those a Box) of exactly the declared shape
+  ``(obs_dim,)``, and finite; a reward one finite real number (a Python or NumPy scalar, or an
+  array holding exactly one real number, which is unambiguous; a longer array is refused);
+  ``terminated`` a bool; ``reset`` must return ``(observation, info)`` and ``step`` five
+  values. An environment that breaks any of these, or raises inside ``reset`` or ``step``,
+  stops the work with a :class:`GymEnvError` (a ``ValueError``: one line on the command line,
+  exit 2) naming the environment, the episode (and its reset seed) and the step, so a broken
+  environment never yields a number that looks like a result. :func:`gym_spec` already resets
+  and steps one copy of an environment from outside Gymnasium once, so most such faults are
+  refused before any file is written.
+  Gymnasium's passive checker is off (``disable_env_checker=True``): these checks replace it,
+  and its warnings would be extra lines on stderr.
+- A ``MujocoEnv`` whose MuJoCo instability counters rose (MuJoCo reset it) is
+  :attr:`GymEnv.unstable`, as on the fast path: a physics blow-up under a disturbance or a bad
+  policy, counted as a failed rollout, not an error of the environment.
 - ``x_position`` is ``data.qpos[0]`` of a ``MujocoEnv`` and NaN otherwise (the authors' final-x
   failure rule then never fires). Initial states (``set_state``) are for lowdim's tasks.
 - Pushes (``push_body``: ``lowdim evaluate --push-body NAME``): on a ``MujocoEnv`` only, on the
@@ -41,6 +56,7 @@ Semantics, as :class:`~lowdim.envs.BatchEnv` has them where they apply:
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any
@@ -56,6 +72,18 @@ SEED_HIGH = 2**63
 SIM_BYTES = 1 << 18
 """Memory assumed per simulation of a ``gym:`` id (a Python env object and its buffers; a
 MuJoCo one holds an ``MjData``): :func:`lowdim.envs.memory.simulation_bytes`."""
+
+
+class GymEnvError(ValueError):
+    """A ``gym:<id>`` environment that broke the contract lowdim reads it by (module
+    docstring): raised inside ``reset``/``step``, or returned something that is not a finite
+    real observation of its declared shape, a finite real reward, a bool ``terminated``. The
+    message names the environment, the episode and the step, in one line. Bad input (exit 2
+    on the command line), never a result: no caller counts it as a failed rollout."""
+
+    def prefixed(self, text: str) -> GymEnvError:
+        """This error after ``text`` (``"calibrating action noise std at 0.2: "``)."""
+        return GymEnvError(text + str(self))
 
 
 @dataclass(frozen=True)
@@ -106,9 +134,27 @@ def _spec(env_id: str) -> GymSpec:
         if mujoco:
             model = env.unwrapped.model
             bodies = tuple(model.body(i).name for i in range(model.nbody))
+        if not type(env.unwrapped).__module__.startswith("gymnasium."):  # not Gymnasium's own
+            _probe(env, f"{GYM_PREFIX}{shown_text(env_id)}", obs_dim, act_dim)
     finally:
-        env.close()
+        _close(env)
     return GymSpec(f"{GYM_PREFIX}{env_id}", env_id, obs_dim, act_dim, mujoco, bodies)
+
+
+def _probe(env: Any, name: str, obs_dim: int, act_dim: int) -> None:
+    """One checked reset (seed 0) and one checked step (the action nearest zero in the Box) of
+    ``env``, a copy made for the spec alone: an environment broken from the start is refused
+    before any command writes a file. Its own copy, so no result depends on it. Gymnasium's own
+    environments (``gym:Hopper-v5``, ``gym:Pendulum-v1``) are not probed: they keep their
+    contract, and making their spec stays free of simulation."""
+    row = np.zeros(obs_dim)
+    obs, _ = _checked_reset(env, 0, name, 0)
+    _put_observation(row, obs, name, "reset", 0, 0)
+    space = env.action_space
+    action = np.clip(np.zeros(act_dim), space.low, space.high).astype(np.float64)
+    obs, reward, _ = _checked_step(env, action, name, 0, 0, 1)
+    _put_observation(row, obs, name, "step 1", 0, 0)
+    _reward(reward, name, 0, 0, 1)
 
 
 def push_body_id(name: str, body: str) -> int:
@@ -180,8 +226,8 @@ def make_gym_env(env_id: str) -> Any:
         raise ValueError(
             f"unknown Gymnasium environment gym:{shown_text(env_id)}: {reason}; {hint}"
         ) from None
-    try:
-        return gymnasium.make(env_id)
+    try:  # the passive checker off: GymEnv checks every reset and step itself, in one line
+        return gymnasium.make(env_id, disable_env_checker=True)
     except Exception as exc:  # the environment's own code, or a missing dependency of it
         raise ValueError(
             f"gym:{env_id}: gymnasium.make failed ({type(exc).__name__}: {exc})"
@@ -198,6 +244,158 @@ def shown_text(text: str, limit: int = SHOWN_CHARACTERS) -> str:
     if len(text) <= limit:
         return text
     return f"{text[: limit - 20]}... ({len(text):,} characters)"
+
+
+# ------------------------------------------------------- what a foreign env may return
+FIX = "fix the environment: lowdim uses nothing a broken one returns"
+
+
+def _where(name: str, step: str, episode: int, seed: int) -> str:
+    """Where it happened: episode 0 is :func:`gym_spec`'s check of a copy, before any work."""
+    if episode == 0:
+        return f"{name}, checked before use (reset seed {seed}), {step}"
+    return f"{name}, episode {episode} (reset seed {seed}), {step}"
+
+
+def _refuse(name: str, step: str, episode: int, seed: int, what: str) -> GymEnvError:
+    return GymEnvError(f"{_where(name, step, episode, seed)}: {what}; {FIX}")
+
+
+def _raised(name: str, step: str, episode: int, seed: int, exc: BaseException) -> GymEnvError:
+    told = shown_text(" ".join(str(exc).split()), 2 * SHOWN_CHARACTERS)
+    return GymEnvError(
+        f"{_where(name, step, episode, seed)}: the environment raised "
+        f"{type(exc).__name__}{': ' + told if told else ''}; {FIX}"
+    )
+
+
+def _checked_reset(env: Any, seed: int, name: str, episode: int) -> tuple[Any, Any]:
+    """``env.reset(seed=seed)`` as ``(obs, info)``; its exceptions (SystemExit too: a plugin's
+    env must not end lowdim silently) and a return of another form as :class:`GymEnvError`."""
+    try:
+        result = env.reset(seed=seed)
+    except (Exception, SystemExit) as exc:
+        raise _raised(name, "reset", episode, seed, exc) from None
+    if not isinstance(result, tuple) or len(result) != 2:
+        what = f"reset returned {_kind(result)}, not (observation, info) as Gymnasium's has it"
+        raise _refuse(name, "reset", episode, seed, what)
+    return result
+
+
+def _checked_step(
+    env: Any, action: np.ndarray, name: str, episode: int, seed: int, t: int
+) -> tuple[Any, Any, bool]:
+    """``env.step(action)`` as ``(obs, reward, terminated)``, ``terminated`` a checked bool;
+    exceptions and a return of another form as :class:`GymEnvError`."""
+    try:
+        result = env.step(action)
+    except (Exception, SystemExit) as exc:
+        raise _raised(name, f"step {t}", episode, seed, exc) from None
+    if not isinstance(result, tuple) or len(result) != 5:
+        what = f"step returned {_kind(result)}, not (obs, reward, terminated, truncated, info)"
+        raise _refuse(name, f"step {t}", episode, seed, what)
+    terminated = _flag(result[2])
+    if terminated is None:
+        what = f"terminated is {_kind(result[2])}, not a bool"
+        raise _refuse(name, f"step {t}", episode, seed, what)
+    return result[0], result[1], terminated
+
+
+def _flag(value: Any) -> bool | None:
+    """``value`` as a bool if it is one (a NumPy bool, 0 or 1, a one-element array of
+    those), else None: a text or a longer array is no answer to "terminated?"."""
+    if isinstance(value, bool | np.bool_):
+        return bool(value)
+    if not isinstance(value, np.ndarray | int | np.integer):
+        return None
+    array = np.asarray(value)
+    if array.size != 1 or array.dtype.kind not in "biu" or array.item() not in (0, 1):
+        return None
+    return bool(array.item())
+
+
+def _kind(value: Any) -> str:
+    """What ``value`` is, in a few words, for an error line (never its whole text)."""
+    if isinstance(value, np.ndarray):
+        return f"an array of {value.dtype}, shape {value.shape}"
+    if isinstance(value, tuple | list):
+        return f"a {type(value).__name__} of {len(value)}"
+    return f"a {type(value).__name__}"
+
+
+def _put_observation(
+    row: np.ndarray, obs: Any, name: str, step: str, episode: int, seed: int
+) -> None:
+    """Write ``obs`` into ``row`` (float64, ``(obs_dim,)``) if it is real numbers of exactly
+    that shape and finite, else :class:`GymEnvError` saying which of these it is not."""
+    if not (isinstance(obs, np.ndarray) and obs.dtype.kind in "biuf" and obs.shape == row.shape):
+        problem = _observation_problem(obs, row.shape)
+        if problem:
+            raise _refuse(name, step, episode, seed, problem)
+    row[...] = obs
+    if not np.isfinite(row).all():
+        bad = int((~np.isfinite(row)).sum())
+        kind = "nan" if np.isnan(row).any() else "inf"
+        what = f"its observation is not finite ({kind} in {bad} of {row.size} entries)"
+        raise _refuse(name, step, episode, seed, what)
+
+
+def _observation_problem(obs: Any, shape: tuple[int, ...]) -> str:
+    """Why ``obs`` is not real numbers of ``shape`` ('' when it is: a list, a float32 array)."""
+    flatten = "a 1-D Box needs one array (gymnasium.wrappers.FlattenObservation makes one)"
+    if isinstance(obs, Mapping):
+        keys = ", ".join(shown_text(str(k), 20) for k in list(obs)[:4])
+        return f"its observation is a dict (keys {keys}); {flatten}"
+    try:
+        array = np.asarray(obs)
+    except Exception:  # ragged tuples and lists, objects NumPy cannot read
+        return f"its observation is {_kind(obs)} that is not one array of numbers; {flatten}"
+    if array.dtype.kind == "c":
+        return (
+            f"its observation is complex ({array.dtype}); lowdim's states are real numbers: "
+            "return the real and imaginary parts as separate entries"
+        )
+    if array.dtype.kind not in "biuf":
+        return f"its observation is {_kind(obs)} of {array.dtype}, not real numbers"
+    if array.shape != shape:
+        return f"its observation has shape {array.shape}; its observation space declares {shape}"
+    return ""
+
+
+def _reward(reward: Any, name: str, episode: int, seed: int, t: int) -> float:
+    """``reward`` as a float if it is one finite real number, else :class:`GymEnvError`."""
+    value = _real_number(reward)
+    if value is None:
+        what = f"its reward is {_kind(reward)}, not one real number"
+        raise _refuse(name, f"step {t}", episode, seed, what)
+    if not np.isfinite(value):
+        raise _refuse(name, f"step {t}", episode, seed, f"its reward is {value}")
+    return value
+
+
+def _real_number(value: Any) -> float | None:
+    """``value`` as a float: a Python or NumPy real scalar, or an array holding exactly one
+    real number; None for anything else (text, complex, a longer array)."""
+    if not isinstance(value, float | int | np.floating | np.integer):
+        try:
+            array = np.asarray(value)
+        except Exception:
+            return None
+        if array.dtype.kind not in "biuf" or array.size != 1:
+            return None
+        value = array.reshape(-1)[0]
+    try:
+        return float(value)
+    except OverflowError:  # a Python int past float64's range
+        return float("inf")
+
+
+def _close(env: Any) -> None:
+    """``env.close()``; what a foreign close raises is dropped: it cannot change a result."""
+    try:
+        env.close()
+    except Exception:
+        pass
 
 
 def _box_dim(space: Any, env_id: str, what: str) -> int:
@@ -247,6 +445,8 @@ class GymEnv:
         self._active = np.ones(nsim, dtype=bool)
         self._n_active = nsim
         self._bad_warnings: tuple[int, ...] = ()
+        self._t = 0  # steps since the last reset (error lines name the step)
+        self._shown_name = f"{GYM_PREFIX}{shown_text(spec.gymnasium_id)}"
         # pushes: the loop's Pusher writes here, _advance copies each row into its MjData
         self._xfrc = None if push_body is None else np.zeros((nsim, len(spec.bodies), 6))
         if spec.mujoco:
@@ -267,13 +467,16 @@ class GymEnv:
         self.seeds = seeds.astype(np.int64)
         if self._xfrc is not None:
             self._xfrc.fill(0.0)  # as MuJoCo's reset clears xfrc_applied
+        self._t = 0
+        name = self._shown_name
         for i, env in enumerate(self.envs):
-            obs, _ = env.reset(seed=int(seeds[i]))
-            self._obs[i] = np.asarray(obs, dtype=np.float64).reshape(self.obs_dim)
+            seed = int(seeds[i])
+            obs, _ = _checked_reset(env, seed, name, i + 1)
+            _put_observation(self._obs[i], obs, name, "reset", i + 1, seed)
         self._reward.fill(0.0)
         self._terminated.fill(False)
-        self._unstable[...] = ~np.isfinite(self._obs).all(axis=1)
-        self._n_unstable = int(self._unstable.sum())
+        self._unstable.fill(False)
+        self._n_unstable = 0
         self.set_active(np.ones(self.nsim, dtype=bool))
         return self._obs.copy()
 
@@ -321,7 +524,7 @@ class GymEnv:
 
     def close(self) -> None:
         for env in self.envs:
-            env.close()
+            _close(env)
 
     # ----------------------------------------------------------------------------- step
     def step(
@@ -343,19 +546,21 @@ class GymEnv:
         """One step of every active simulation into the buffers (``BatchEnv._advance``)."""
         stop_unstable = stop_terminated if stop_unstable is None else stop_unstable
         self._reward.fill(0.0)
+        self._t += 1
+        t, name = self._t, self._shown_name
         for i in np.flatnonzero(self._active).tolist():
-            env = self.envs[i]
+            env, seed = self.envs[i], int(self.seeds[i])
             if self._xfrc is not None:
                 env.unwrapped.data.xfrc_applied[...] = self._xfrc[i]
-            obs, reward, terminated, _truncated, _ = env.step(actions[i].copy())
-            row = self._obs[i]
-            row[...] = np.asarray(obs, dtype=np.float64).reshape(self.obs_dim)
-            reward = float(reward)
-            self._terminated[i] = bool(terminated)
-            if not (np.isfinite(reward) and np.isfinite(row).all()) or self._blew_up(env):
+            obs, reward, terminated = _checked_step(env, actions[i].copy(), name, i + 1, seed, t)
+            self._terminated[i] = terminated
+            if self._blew_up(env):  # MuJoCo reset it: a failed rollout, as on the fast path
                 self._unstable[i] = True
-                reward = 0.0  # as on the fast path: a simulation that blew up earns nothing
-            self._reward[i] = reward
+                self._obs[i] = np.asarray(obs, dtype=np.float64).reshape(self.obs_dim)
+                self._reward[i] = 0.0  # a simulation that blew up earns nothing
+                continue
+            _put_observation(self._obs[i], obs, name, f"step {t}", i + 1, seed)
+            self._reward[i] = _reward(reward, name, i + 1, seed, t)
         self._n_unstable = int(self._unstable.sum())
         leaving = self._terminated if stop_terminated else np.zeros(self.nsim, dtype=bool)
         if stop_unstable:
