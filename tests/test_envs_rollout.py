@@ -11,7 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from lowdim.cli import app
-from lowdim.envs import BatchEnv, Push, canonical_env_name, env_spec, rollout
+from lowdim.envs import BatchEnv, Push, RolloutOptions, canonical_env_name, env_spec, rollout
 from lowdim.envs.disturbances import Pusher
 
 
@@ -179,6 +179,26 @@ def test_return_steps_and_broadcast_policies():
     )
     assert np.array_equal(flat.returns, stack.returns)
     assert flat.states is None
+
+
+@pytest.mark.jitter
+def test_options_passed_whole_or_by_name_give_the_same_rollout():
+    W, b, mean, std = policy("Walker2d", 2, seed=4, scale=0.3)
+    env = BatchEnv("Walker2d", 2, 1)
+    by_name = dict(steps=60, record_states=True, obs_std=0.05, push=Push(50.0, 0.2))
+    named = rollout(env, W, b, mean, std, rng=np.random.default_rng(3), **by_name)
+    options = RolloutOptions(**by_name)
+    whole = rollout(env, W, b, mean, std, options, rng=np.random.default_rng(3))
+    assert same(named, whole)
+    unpushed = RolloutOptions.of(options, push=None)
+    assert not same(whole, rollout(env, W, b, mean, std, unpushed, rng=np.random.default_rng(3)))
+    # a change by name on top of the options: the options object itself is left as it was
+    longer = rollout(env, W, b, mean, std, options, rng=np.random.default_rng(3), steps=80)
+    assert longer.states.shape[1] == 80 and options.steps == 60
+    with pytest.raises(TypeError, match=r"unknown options \['step'\]"):
+        RolloutOptions.of(options, step=5)
+    with pytest.raises(TypeError, match="must be a RolloutOptions"):
+        rollout(env, W, b, mean, std, {"steps": 5}, rng=np.random.default_rng(3))
 
 
 # ---------------------------------------------------------------------------- bad input

@@ -11,8 +11,8 @@ from typer.testing import CliRunner
 
 from lowdim.cli import app
 from lowdim.dims import madogram, mesh_dimension, variogram
-from lowdim.envs import BatchEnv, Push, rollout
-from lowdim.evaluate import evaluate_policy
+from lowdim.envs import BatchEnv, Push, RolloutOptions, rollout
+from lowdim.evaluate import EVALUATION_ROLLOUT, evaluate_policy
 from lowdim.policy import LinearPolicy, RunningStats
 
 EPISODES, STEPS, RETURN_STEPS = 3, 500, 300
@@ -111,6 +111,23 @@ def test_authors_failure_criterion_under_pushes():
     assert pushed.summary()["failure_rate_authors"] == expected.mean()
     assert pushed.failure_rate == 0.0  # HalfCheetah never terminates
     assert not np.array_equal(pushed.final_x, plain.final_x)
+
+
+@pytest.mark.jitter
+def test_evaluation_takes_its_rollout_options_whole():
+    policy = hand_built_policy(6, 17, "HalfCheetah", seed=3)
+    push = Push(magnitude=200.0, rate=0.2)
+    kwargs = dict(episodes=2, seed=5, threads=1)
+    by_name = evaluate_policy(
+        policy, "HalfCheetah", steps=300, return_steps=100, push=push, **kwargs
+    )
+    options = RolloutOptions.of(EVALUATION_ROLLOUT, steps=300, return_steps=100, push=push)
+    whole = evaluate_policy(policy, "HalfCheetah", options, **kwargs)
+    for field in ("returns", "final_x", "lower", "failed_authors"):
+        np.testing.assert_array_equal(getattr(by_name, field), getattr(whole, field))
+    assert whole.steps == 300 and whole.disturbed
+    with pytest.raises(TypeError, match=r"unknown options \['stepz'\]"):
+        evaluate_policy(policy, "HalfCheetah", stepz=300, **kwargs)
 
 
 @pytest.mark.jitter

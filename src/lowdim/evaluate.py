@@ -39,6 +39,7 @@ authors' failure rule is not computed (``failure_rate_authors`` is None).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -48,6 +49,7 @@ import numpy as np
 
 from lowdim._io import SimulationWarnings, simulation_warnings_counted
 from lowdim.envs.physics import DEFAULT_PHYSICS, get_physics
+from lowdim.envs.rollout_common import RolloutOptions
 from lowdim.limits import MAX_EPISODES, MAX_STEPS
 from lowdim.params import ParamError, Rule, check_memory, escape
 from lowdim.policy import DEFAULT_STD_FLOOR, LinearPolicy, Policy
@@ -335,24 +337,24 @@ def trajectory_dimensions(
     return values
 
 
+EVALUATION_ROLLOUT = RolloutOptions(
+    steps=10_000, return_steps=1000, continue_after_termination=True
+)
+"""The rollout options of an evaluation unless told otherwise (Section 3.4: 10,000 steps, the
+return over the first 1,000, terminated simulations keep stepping)."""
+
+
 def evaluate_policy(
     policy: Policy,
     env: str,
+    options: RolloutOptions | None = None,
     *,
     episodes: int = 5,
-    steps: int = 10_000,
-    return_steps: int = 1000,
     seed: int = 0,
-    action_std: float = 0.0,
-    obs_std: float = 0.0,
-    push: Any = None,
-    continue_after_termination: bool = True,
     transient: int = TRANSIENT_STEPS,
     profile: Profile | str | None = None,
     d0: float | None = None,
     threads: int | None = None,
-    init_qpos: np.ndarray | None = None,
-    init_qvel: np.ndarray | None = None,
     keep_states: bool = False,
     set_dimensions: bool = False,
     state_mean: np.ndarray | None = None,
@@ -360,18 +362,26 @@ def evaluate_policy(
     push_body: str | None = None,
     physics: str = DEFAULT_PHYSICS,
     device: str = "cpu",
+    **changes: Any,
 ) -> Evaluation:
-    """Run ``episodes`` rollouts of ``steps`` steps in one batch and measure them (paper
-    Section 3.4, robustness Section 4; see the module docstring).
+    """Run ``episodes`` rollouts in one batch and measure them (paper Section 3.4, robustness
+    Section 4; see the module docstring).
+
+    The rollout is :data:`EVALUATION_ROLLOUT` (10,000 steps, returns over the first 1,000,
+    terminated simulations continue), or ``options``, changed by any
+    :class:`~lowdim.envs.rollout_common.RolloutOptions` field given by name (``steps``,
+    ``return_steps``, ``action_std``, ``obs_std``, ``push``, ``continue_after_termination``,
+    ``init_qpos``/``init_qvel``); the profile sets the switches that reproduce the authors' code
+    (the order of noise and clipping, which states are recorded under observation noise,
+    returns past termination), and the evaluation records the states itself.
 
     ``policy`` is a :class:`~lowdim.policy.LinearPolicy` or a callable ``act(obs) -> actions``
     (``(episodes, obs_dim)`` float64 in, ``(episodes, act_dim)`` out; checked every step, see
     :func:`lowdim.envs.rollout.rollout_callable`). ``profile`` (default paper,
-    :mod:`lowdim.profile`) sets the environment version, the order of noise and clipping, which
-    states are recorded under observation noise, held pushes, the failure rule, the mesh ``d0``
-    (``d0`` overrides it), returns past termination and the variation norm. ``set_dimensions``:
-    also the correlation and maximum-likelihood dimensions of each episode (``lowdim evaluate``
-    and the reproduce evaluation stage; the robustness probes need none of them).
+    :mod:`lowdim.profile`) also sets the environment version, held pushes, the failure rule, the
+    mesh ``d0`` (``d0`` overrides it) and the variation norm. ``set_dimensions``: also the
+    correlation and maximum-likelihood dimensions of each episode (``lowdim evaluate`` and the
+    reproduce evaluation stage; the robustness probes need none of them).
     ``state_mean``/``state_std`` (``(obs_dim,)``, both or neither) normalise the recorded states
     before their dimensions are measured; by default a linear policy's own statistics, and for a
     callable each episode's own mean and std. Raises ``TypeError`` for a policy that is neither,
@@ -381,28 +391,29 @@ def evaluate_policy(
     is pushed on its torso, which is the only body it accepts). ``physics``/``device``: the
     registered back end that simulates (:mod:`lowdim.envs.physics`; default ``mujoco.batch``).
     """
-    from lowdim.envs import Push, env_spec
-    from lowdim.envs.batch_env import available_cores
+    from lowdim.envs import env_spec
     from lowdim.envs.gym_env import is_gym_name
     from lowdim.envs.make import make_env
 
     linear = _check_policy(policy)
     profile = get_profile(profile)
     name = profile.env_id(env)
-    if is_gym_name(name) and (init_qpos is not None or init_qvel is not None):
+    options = _evaluation_rollout(
+        RolloutOptions.of(options or EVALUATION_ROLLOUT, **changes), profile
+    )
+    if is_gym_name(name) and (options.init_qpos is not None or options.init_qvel is not None):
         raise ValueError(f"{name} starts from its own reset; initial states are for lowdim's tasks")
     d0 = profile.mesh_d0 if d0 is None else d0
-    if push is not None and profile.push_hold and not push.hold:
-        push = Push(push.magnitude, push.rate, hold=True)
     n_obs = policy.W.shape[1] if linear else env_spec(name).obs_dim
     given = _state_stats(state_mean, state_std, n_obs)
+    push = options.push
     check_evaluation_options(
         episodes=episodes,
-        steps=steps,
-        return_steps=return_steps,
+        steps=options.steps,
+        return_steps=options.return_steps,
         seed=seed,
-        action_std=action_std,
-        obs_std=obs_std,
+        action_std=options.action_std,
+        obs_std=options.obs_std,
         push_magnitude=None if push is None else push.magnitude,
         push_rate=None if push is None else push.rate,
         threads=threads,
@@ -412,76 +423,32 @@ def evaluate_policy(
         d0=d0,
         push_body=push_body,
     )
+    options = dataclasses.replace(options, return_steps=min(options.return_steps, options.steps))
     # BatchEnv; GymEnv for gym:<id> (pushed on push_body, only when there are pushes)
-    body = push_body if push else None
-    asked = {"action": action_std, "obs": obs_std, "push": push}
+    asked = {"action": options.action_std, "obs": options.obs_std, "push": push}
     get_physics(physics).check_disturbances({kind for kind, on in asked.items() if on})
-    batch = make_env(name, episodes, threads, push_body=body, physics=physics, device=device)
+    batch = make_env(
+        name, episodes, threads, push_body=push_body if push else None, physics=physics,
+        device=device,
+    )  # fmt: skip
     if linear and (batch.act_dim, batch.obs_dim) != policy.W.shape:
         raise ValueError(
             f"the policy's W has shape {policy.W.shape} but {name} needs "
             f"({batch.act_dim}, {batch.obs_dim}) (n_act, n_obs)"
         )
-    common = dict(
-        steps=steps,
-        continue_after_termination=continue_after_termination,
-        return_steps=min(return_steps, steps),
-        init_qpos=init_qpos,
-        init_qvel=init_qvel,
-        returns_past_termination=profile.returns_past_termination and continue_after_termination,
-        action_noise_before_clip=profile.action_noise_before_clip,
-    )
     with simulation_warnings_counted() as warned:
-        result = _rollout(
-            batch,
-            policy,
-            rng=np.random.default_rng(seed),
-            record_states=True,
-            action_std=action_std,
-            obs_std=obs_std,
-            push=push,
-            record_noisy_obs=profile.record_noisy_obs,
-            **common,
-        )
-    disturbed = action_std > 0 or obs_std > 0 or push is not None
+        result = _rollout(batch, policy, options, rng=np.random.default_rng(seed))
+    disturbed = bool(options.action_std > 0 or options.obs_std > 0 or push is not None)
     _check_finite_returns(result.returns, warned, "disturbed " if disturbed else "")
-    if given is not None:  # as LinearPolicy.normalize, with the given statistics
-        normalized = (np.asarray(result.states, dtype=np.float64) - given[0]) / given[1]
-    elif linear:
-        normalized = policy.normalize(result.states)
-    else:
-        normalized = result.states  # standardised below, episode by episode
-    trajectories = [normalized[i, transient : int(_valid(result, i))] for i in range(episodes)]
-    if given is None and not linear:
-        trajectories = [_standardized(states) for states in trajectories]
-    workers = max(1, min(episodes, threads or available_cores()))
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        measured = list(
-            pool.map(
-                lambda s: trajectory_dimensions(
-                    s,
-                    d0=float(d0),
-                    variation_norm=profile.variation_norm,
-                    set_dimensions=set_dimensions,
-                ),
-                trajectories,
-            )
-        )
-    dims = {name: np.array([m[name] for m in measured]) for name in measured[0]}
+    trajectories = _trajectories(result, policy, linear, given, transient, episodes)
+    dims = _measured(trajectories, float(d0), profile, set_dimensions, episodes, threads)
     failed_authors = reference_x = None
     # the authors' rule reads the torso's final x, which only a MuJoCo environment has
-    has_x = not is_gym_name(name) or bool(env_spec(name).mujoco)
-    if disturbed and has_x:
-        with simulation_warnings_counted() as reference_warned:
-            reference = _rollout(batch, policy, rng=np.random.default_rng(seed), **common)
-        _check_finite_returns(reference.returns, reference_warned, "undisturbed ")
-        reference_x = _nanmean(np.asarray(reference.final_x))  # NaN: unstable undisturbed
-        failed_authors = np.asarray(result.final_x) < AUTHORS_FAILURE_FRACTION * reference_x
-        if result.unstable is not None:
-            failed_authors |= result.unstable
+    if disturbed and (not is_gym_name(name) or bool(env_spec(name).mujoco)):
+        reference_x, failed_authors = _authors_failures(batch, policy, options, seed, result)
     return Evaluation(
         env=name,
-        steps=steps,
+        steps=options.steps,
         returns=np.asarray(result.returns, dtype=np.float64),
         lengths=np.asarray(result.lengths),
         terminated=np.asarray(result.terminated, dtype=bool),
@@ -505,6 +472,86 @@ def evaluate_policy(
     )
 
 
+def _evaluation_rollout(options: RolloutOptions, profile: Profile) -> RolloutOptions:
+    """The evaluation's rollout: the states recorded, actions clipped, pushes held as the
+    profile says, and the profile's switches of the authors' code."""
+    from lowdim.envs import Push
+
+    push = options.push
+    if push is not None and profile.push_hold and not push.hold:
+        push = Push(push.magnitude, push.rate, hold=True)
+    return dataclasses.replace(
+        options,
+        push=push,
+        record_states=True,
+        clip_actions=True,
+        record_noisy_obs=profile.record_noisy_obs,
+        action_noise_before_clip=profile.action_noise_before_clip,
+        returns_past_termination=(
+            profile.returns_past_termination and options.continue_after_termination
+        ),
+    )
+
+
+def _trajectories(
+    result: Any, policy: Policy, linear: bool, given: Any, transient: int, episodes: int
+) -> list[np.ndarray]:
+    """Each episode's normalised states past the transient, up to its end."""
+    if given is not None:  # as LinearPolicy.normalize, with the given statistics
+        normalized = (np.asarray(result.states, dtype=np.float64) - given[0]) / given[1]
+    elif linear:
+        normalized = policy.normalize(result.states)
+    else:
+        normalized = result.states  # standardised below, episode by episode
+    trajectories = [normalized[i, transient : int(_valid(result, i))] for i in range(episodes)]
+    if given is None and not linear:
+        trajectories = [_standardized(states) for states in trajectories]
+    return trajectories
+
+
+def _measured(
+    trajectories: list[np.ndarray],
+    d0: float,
+    profile: Profile,
+    set_dimensions: bool,
+    episodes: int,
+    threads: int | None,
+) -> dict[str, np.ndarray]:
+    """Every estimator's value per episode (name -> array), the episodes measured in threads."""
+    from lowdim.envs.batch_env import available_cores
+
+    workers = max(1, min(episodes, threads or available_cores()))
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        measured = list(
+            pool.map(
+                lambda s: trajectory_dimensions(
+                    s, d0=d0, variation_norm=profile.variation_norm, set_dimensions=set_dimensions
+                ),
+                trajectories,
+            )
+        )
+    return {name: np.array([m[name] for m in measured]) for name in measured[0]}
+
+
+def _authors_failures(
+    batch: Any, policy: Policy, options: RolloutOptions, seed: int, result: Any
+) -> tuple[float, np.ndarray]:
+    """The undisturbed reference rollout's mean final x and the authors' failures: a disturbed
+    episode that ends short of :data:`AUTHORS_FAILURE_FRACTION` of it, or blew up."""
+    undisturbed = dataclasses.replace(
+        options, action_std=0.0, obs_std=0.0, push=None, record_states=False,
+        record_noisy_obs=False,
+    )  # fmt: skip
+    with simulation_warnings_counted() as reference_warned:
+        reference = _rollout(batch, policy, undisturbed, rng=np.random.default_rng(seed))
+    _check_finite_returns(reference.returns, reference_warned, "undisturbed ")
+    reference_x = _nanmean(np.asarray(reference.final_x))  # NaN: unstable undisturbed
+    failed = np.asarray(result.final_x) < AUTHORS_FAILURE_FRACTION * reference_x
+    if result.unstable is not None:
+        failed |= result.unstable
+    return reference_x, failed
+
+
 def _check_policy(policy: Any) -> bool:
     """Whether ``policy`` is a :class:`LinearPolicy` (else a callable), or a ``TypeError``."""
     if isinstance(policy, LinearPolicy):
@@ -522,14 +569,14 @@ def _check_policy(policy: Any) -> bool:
     )
 
 
-def _rollout(batch: Any, policy: Policy, **options: Any) -> Any:
+def _rollout(batch: Any, policy: Policy, options: RolloutOptions, *, rng: Any) -> Any:
     """The linear path (:func:`~lowdim.envs.rollout.rollout`) for a :class:`LinearPolicy`,
     :func:`~lowdim.envs.rollout.rollout_callable` for a callable."""
     from lowdim.envs.rollout import rollout, rollout_callable
 
     if isinstance(policy, LinearPolicy):
-        return rollout(batch, policy.W, policy.b, policy.mean, policy.std, **options)
-    return rollout_callable(batch, policy, **options)
+        return rollout(batch, policy.W, policy.b, policy.mean, policy.std, options, rng=rng)
+    return rollout_callable(batch, policy, options, rng=rng)
 
 
 def _state_stats(
@@ -598,5 +645,5 @@ def mean_return(
 
     _check_policy(policy)
     batch = make_env(env, episodes)
-    res = _rollout(batch, policy, steps=steps, rng=np.random.default_rng(seed))
+    res = _rollout(batch, policy, RolloutOptions(steps=steps), rng=np.random.default_rng(seed))
     return float(np.mean(res.returns))

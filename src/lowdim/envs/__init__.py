@@ -34,6 +34,7 @@ from lowdim.envs.disturbances import Push
 from lowdim.envs.gym_env import GymEnv, GymSpec
 from lowdim.envs.make import make_env
 from lowdim.envs.rollout import Rollout, rollout
+from lowdim.envs.rollout_common import RolloutOptions
 from lowdim.envs.specs import (
     ENV_NAMES,
     TASK_NAMES,
@@ -65,6 +66,7 @@ __all__ = [
     "MeshDefaults",
     "Push",
     "Rollout",
+    "RolloutOptions",
     "SectionRule",
     "Task",
     "baseline_post",

@@ -40,16 +40,15 @@ None of the switches changes which random numbers are drawn, nor when.
 
 from __future__ import annotations
 
-import inspect
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from lowdim.envs.batch_env import BatchEnv
-from lowdim.envs.disturbances import Push, Pusher, add_gaussian
+from lowdim.envs.disturbances import Pusher, add_gaussian
 from lowdim.envs.physics import env_physics
-from lowdim.envs.rollout_common import Rollout, action_bounds, start_rollout
+from lowdim.envs.rollout_common import Rollout, RolloutOptions, action_bounds, start_rollout
 
 
 def rollout(
@@ -58,23 +57,17 @@ def rollout(
     b: np.ndarray,
     mean: np.ndarray,
     std: np.ndarray,
+    options: RolloutOptions | None = None,
     *,
-    steps: int = 1000,
     rng: np.random.Generator,
-    record_states: bool = False,
-    action_std: float = 0.0,
-    obs_std: float = 0.0,
-    push: Push | None = None,
-    continue_after_termination: bool = False,
-    return_steps: int | None = None,
-    init_qpos: np.ndarray | None = None,
-    init_qvel: np.ndarray | None = None,
-    clip_actions: bool = True,
-    action_noise_before_clip: bool = False,
-    record_noisy_obs: bool = False,
-    returns_past_termination: bool = False,
+    **changes: Any,
 ) -> Rollout:
     """Run policy ``p`` on simulation ``p`` of ``env`` for ``steps`` control steps.
+
+    The options are a :class:`~lowdim.envs.rollout_common.RolloutOptions` (``options``, passed
+    whole), changed by any of its fields given by name (``steps=...``, ``record_states=...``):
+    ``rollout(env, W, b, mean, std, steps=1000, rng=rng)`` and ``rollout(env, W, b, mean,
+    std, RolloutOptions(steps=1000), rng=rng)`` are the same rollout.
 
     ``W`` ``(P, act, obs)``, ``b`` ``(P, act)``, ``mean``/``std`` ``(P, obs)`` with ``P ==
     env.nsim``, or one unbatched policy for all. The env is reset with Gymnasium's reset noise
@@ -108,16 +101,10 @@ def rollout(
     std = _policy_part(std, (P, n_obs), "std")
     if not (std > 0).all():
         raise ValueError("std must be > 0 everywhere (it divides the observation)")
+    options = RolloutOptions.of(options, **changes)
     whole = env_physics(env).rollout  # a back end that runs the rollout itself (on its device)
     if whole is not None:
-        return whole(
-            env, W, b, mean, std, steps=steps, rng=rng, record_states=record_states,
-            action_std=action_std, obs_std=obs_std, push=push,
-            continue_after_termination=continue_after_termination, return_steps=return_steps,
-            init_qpos=init_qpos, init_qvel=init_qvel, clip_actions=clip_actions,
-            action_noise_before_clip=action_noise_before_clip,
-            record_noisy_obs=record_noisy_obs, returns_past_termination=returns_past_termination,
-        )  # fmt: skip
+        return whole(env, W, b, mean, std, options, rng=rng)
     z = np.zeros((P, n_obs))
 
     def linear(observed: np.ndarray, actions: np.ndarray) -> None:  # W z + b into actions
@@ -126,33 +113,23 @@ def rollout(
         np.einsum("pao,po->pa", W, z, out=actions)
         actions += b
 
-    return _closed_loop(
-        env,
-        linear,
-        steps=steps,
-        rng=rng,
-        record_states=record_states,
-        action_std=action_std,
-        obs_std=obs_std,
-        push=push,
-        continue_after_termination=continue_after_termination,
-        return_steps=return_steps,
-        init_qpos=init_qpos,
-        init_qvel=init_qvel,
-        clip_actions=clip_actions,
-        action_noise_before_clip=action_noise_before_clip,
-        record_noisy_obs=record_noisy_obs,
-        returns_past_termination=returns_past_termination,
-    )
+    return _closed_loop(env, linear, options, rng)
 
 
-def rollout_callable(env: BatchEnv, act: Callable[[np.ndarray], Any], **options: Any) -> Rollout:
+def rollout_callable(
+    env: BatchEnv,
+    act: Callable[[np.ndarray], Any],
+    options: RolloutOptions | None = None,
+    *,
+    rng: np.random.Generator,
+    **changes: Any,
+) -> Rollout:
     """:func:`rollout` with the policy ``act(obs) -> actions`` driving every simulation (any
     policy measured by the paper's protocol, Sections 3.4 and 4).
 
-    ``options`` are :func:`rollout`'s keyword arguments (``steps``, ``rng`` (required),
-    ``action_std``, ``obs_std``, ``push``, ...), with the same meaning, random numbers and
-    results. Each control step ``act`` is called once, with a fresh ``(env.nsim, env.obs_dim)``
+    ``options``, ``rng`` and ``changes`` as for :func:`rollout` (``steps``, ``action_std``,
+    ``obs_std``, ``push``, ...), with the same meaning, random numbers and results. Each
+    control step ``act`` is called once, with a fresh ``(env.nsim, env.obs_dim)``
     float64 copy of the observations of every simulation (terminated ones included, their state
     frozen): the noisy ones under ``obs_std``, never normalised (that is ``act``'s business). It
     must return ``(env.nsim, env.act_dim)`` finite real numbers (any array-like, float32 or a
@@ -166,13 +143,8 @@ def rollout_callable(env: BatchEnv, act: Callable[[np.ndarray], Any], **options:
     """
     if not callable(act):
         raise TypeError(f"act must be a callable act(obs) -> actions, got {type(act).__name__}")
-    unknown = sorted(set(options) - _OPTIONS)
-    if unknown:
-        raise TypeError(
-            f"rollout_callable() got unknown options {unknown}; it takes rollout()'s keyword "
-            f"arguments: {', '.join(sorted(_OPTIONS))}"
-        )
-    return _closed_loop(env, _checked_act(act, env), **options)
+    options = RolloutOptions.of(options, **changes)
+    return _closed_loop(env, _checked_act(act, env), options, rng)
 
 
 def _checked_act(
@@ -234,29 +206,20 @@ def _checked_actions(returned: Any, shape: tuple[int, int], step: int, name: str
 def _closed_loop(
     env: BatchEnv,
     actions_into: Callable[[np.ndarray, np.ndarray], None],
-    *,
-    steps: int = 1000,
+    options: RolloutOptions,
     rng: np.random.Generator,
-    record_states: bool = False,
-    action_std: float = 0.0,
-    obs_std: float = 0.0,
-    push: Push | None = None,
-    continue_after_termination: bool = False,
-    return_steps: int | None = None,
-    init_qpos: np.ndarray | None = None,
-    init_qvel: np.ndarray | None = None,
-    clip_actions: bool = True,
-    action_noise_before_clip: bool = False,
-    record_noisy_obs: bool = False,
-    returns_past_termination: bool = False,
 ) -> Rollout:
     """The loop of :func:`rollout`; ``actions_into(observed, actions)`` writes the policy's
     actions (before clipping and action noise) into ``actions``."""
     P, n_act, n_obs = env.nsim, env.act_dim, env.obs_dim
-    steps, return_steps, action_std, obs_std, rng = start_rollout(
-        env, steps, return_steps, action_std, obs_std, rng, init_qpos, init_qvel,
-        returns_past_termination, continue_after_termination,
-    )  # fmt: skip
+    o, rng = start_rollout(env, options, rng)
+    steps, return_steps, action_std, obs_std = o.steps, o.return_steps, o.action_std, o.obs_std
+    record_states, push, record_noisy_obs = o.record_states, o.push, o.record_noisy_obs
+    continue_after_termination, clip_actions = o.continue_after_termination, o.clip_actions
+    action_noise_before_clip, returns_past_termination = (
+        o.action_noise_before_clip,
+        o.returns_past_termination,
+    )
 
     obs, reward, terminated = env._obs, env._reward, env._terminated  # live env buffers
     seen, obs_noise = np.zeros((P, n_obs)), np.zeros((P, n_obs))
@@ -320,9 +283,6 @@ def _closed_loop(
         steps_taken=taken,
         unstable=seen_unstable if n_unstable else None,
     )
-
-
-_OPTIONS = frozenset(inspect.signature(_closed_loop).parameters) - {"env", "actions_into"}
 
 
 def _policy_part(value: np.ndarray, shape: tuple[int, ...], what: str) -> np.ndarray:

@@ -1,7 +1,7 @@
 """What every rollout loop shares, the host's (:func:`lowdim.envs.rollout`) and the device's
-(:mod:`lowdim.envs.warp_rollout`): the result (:class:`Rollout`), the options both check and
-the env's start (:func:`start_rollout`), and the bounds actions are clipped to
-(:func:`action_bounds`).
+(:mod:`lowdim.envs.warp_rollout`): the result (:class:`Rollout`), the options
+(:class:`RolloutOptions`, declared here once and passed whole), their check and the env's start
+(:func:`start_rollout`), and the bounds actions are clipped to (:func:`action_bounds`).
 
 Below both loops and below the physics back ends (whose ``warp`` entry runs the device loop),
 so the loops import this, not each other; :mod:`lowdim.envs.rollout` re-exports its names.
@@ -9,6 +9,7 @@ so the loops import this, not each other; :mod:`lowdim.envs.rollout` re-exports 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -33,34 +34,72 @@ class Rollout:
     unstable: np.ndarray | None = None  # (P,) bool: blew up (a failure); None: none did
 
 
+@dataclass(frozen=True, eq=False)
+class RolloutOptions:
+    """What a batched rollout does besides its policy and its random numbers: the one
+    declaration of the options of :func:`lowdim.envs.rollout.rollout` (whose docstring says
+    what each means), :func:`~lowdim.envs.rollout.rollout_callable`, the device loop, the
+    lockstep trainer and the evaluation. Built with :meth:`of`; checked by
+    :func:`start_rollout`, where a loop begins."""
+
+    steps: int = 1000
+    record_states: bool = False
+    action_std: float = 0.0
+    obs_std: float = 0.0
+    push: Any = None  # a lowdim.envs.disturbances.Push, or None
+    continue_after_termination: bool = False
+    return_steps: int | None = None  # None: steps
+    init_qpos: np.ndarray | None = None  # with init_qvel: the start state (else reset noise)
+    init_qvel: np.ndarray | None = None
+    clip_actions: bool = True
+    action_noise_before_clip: bool = False
+    record_noisy_obs: bool = False
+    returns_past_termination: bool = False
+
+    @classmethod
+    def of(cls, options: RolloutOptions | None = None, **changes: Any) -> RolloutOptions:
+        """``options`` (default: every option at its default) with ``changes`` made; an
+        unknown name is a ``TypeError`` that lists the known ones."""
+        unknown = sorted(set(changes) - OPTION_NAMES)
+        if unknown:
+            raise TypeError(
+                f"unknown options {unknown}; a rollout's options are: "
+                f"{', '.join(sorted(OPTION_NAMES))}"
+            )
+        if options is None:
+            return cls(**changes)
+        if not isinstance(options, RolloutOptions):
+            raise TypeError(f"options must be a RolloutOptions, got {type(options).__name__}")
+        return dataclasses.replace(options, **changes) if changes else options
+
+
+OPTION_NAMES = frozenset(field.name for field in dataclasses.fields(RolloutOptions))
+
+
 def start_rollout(
-    env: Any,
-    steps: int,
-    return_steps: int | None,
-    action_std: float,
-    obs_std: float,
-    rng: Any,
-    init_qpos: np.ndarray | None,
-    init_qvel: np.ndarray | None,
-    returns_past_termination: bool,
-    continue_after_termination: bool,
-) -> tuple[int, int, float, float, np.random.Generator]:
+    env: Any, options: RolloutOptions, rng: Any
+) -> tuple[RolloutOptions, np.random.Generator]:
     """The options every rollout loop (host, device) checks, then the env's start: reset
-    noise from ``rng``, or ``init_qpos``/``init_qvel``. Returns the checked ``steps``,
-    ``return_steps`` (default ``steps``), noise stds and generator."""
-    steps = positive_int(steps, "steps")
-    return_steps = steps if return_steps is None else positive_int(return_steps, "return_steps")
-    action_std, obs_std = _noise_std(action_std, "action_std"), _noise_std(obs_std, "obs_std")
+    noise from ``rng``, or ``init_qpos``/``init_qvel``. Returns the options checked (``steps``
+    and ``return_steps`` ints, the latter ``steps`` by default; the noise stds floats) and the
+    generator."""
+    o = options
+    steps = positive_int(o.steps, "steps")
+    return_steps = steps if o.return_steps is None else positive_int(o.return_steps, "return_steps")
+    action_std, obs_std = _noise_std(o.action_std, "action_std"), _noise_std(o.obs_std, "obs_std")
     rng = check_rng(rng)
-    if (init_qpos is None) != (init_qvel is None):
+    if (o.init_qpos is None) != (o.init_qvel is None):
         raise ValueError("give both init_qpos and init_qvel, or neither (then: reset noise)")
-    if returns_past_termination and not continue_after_termination:
+    if o.returns_past_termination and not o.continue_after_termination:
         raise ValueError("returns_past_termination needs continue_after_termination")
-    if init_qpos is None:
+    if o.init_qpos is None:
         env.reset(rng)
     else:
-        env.set_state(init_qpos, init_qvel)
-    return steps, return_steps, action_std, obs_std, rng
+        env.set_state(o.init_qpos, o.init_qvel)
+    checked = dataclasses.replace(
+        o, steps=steps, return_steps=return_steps, action_std=action_std, obs_std=obs_std
+    )
+    return checked, rng
 
 
 def action_bounds(env: Any) -> tuple[float | np.ndarray, float | np.ndarray]:

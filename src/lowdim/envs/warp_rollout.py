@@ -337,54 +337,44 @@ def device_rollout(
     b: np.ndarray,
     mean: np.ndarray,
     std: np.ndarray,
+    options: Any,
     *,
-    steps: int,
     rng: np.random.Generator,
-    record_states: bool = False,
-    action_std: float = 0.0,
-    obs_std: float = 0.0,
-    push: Any = None,
-    continue_after_termination: bool = False,
-    return_steps: int | None = None,
-    init_qpos: np.ndarray | None = None,
-    init_qvel: np.ndarray | None = None,
-    clip_actions: bool = True,
-    action_noise_before_clip: bool = False,
-    record_noisy_obs: bool = False,
-    returns_past_termination: bool = False,
     check_every: int = 16,
 ) -> Any:
     """:func:`lowdim.envs.rollout` of a warp env on the device (module docstring), with its
     options, checks and meaning: ``W``, ``b``, ``mean``, ``std`` already one per simulation,
-    float64 (checked by ``rollout``). The reset noise is drawn on the host from ``rng``, then,
-    if any disturbance is on, the one seed of the device's random numbers."""
+    float64 (checked by ``rollout``), ``options`` a
+    :class:`~lowdim.envs.rollout_common.RolloutOptions`. The reset noise is drawn on the host
+    from ``rng``, then, if any disturbance is on, the one seed of the device's random
+    numbers."""
     import warp as wp
 
     from lowdim.envs.checks import positive_int
     from lowdim.envs.rollout_common import start_rollout
 
-    steps, return_steps, action_std, obs_std, rng = start_rollout(
-        env, steps, return_steps, action_std, obs_std, rng, init_qpos, init_qvel,
-        returns_past_termination, continue_after_termination,
+    o, rng = start_rollout(env, options, rng)
+    steps, return_steps, action_std, obs_std, push = (
+        o.steps, o.return_steps, o.action_std, o.obs_std, o.push
     )  # fmt: skip
     check_every = positive_int(check_every, "check_every")
     disturbed = bool(action_std or obs_std or push is not None)
     seed = int(rng.integers(2**31)) if disturbed else 0  # the one draw (module docstring)
     Task, Options, _, _ = _kernels()
     opts = Options()
-    opts.clip_actions, opts.record = int(clip_actions), int(record_states)
-    opts.record_noisy = int(record_noisy_obs and obs_std > 0)  # as the host: none, true ones
-    opts.stop, opts.past = int(not continue_after_termination), int(returns_past_termination)
+    opts.clip_actions, opts.record = int(o.clip_actions), int(o.record_states)
+    opts.record_noisy = int(o.record_noisy_obs and obs_std > 0)  # as the host: none, true ones
+    opts.stop, opts.past = int(not o.continue_after_termination), int(o.returns_past_termination)
     opts.return_steps = min(return_steps, steps)  # more than steps counts to the end
     opts.seed, opts.obs_std, opts.action_std = seed, obs_std, action_std
-    opts.noise_first = int(action_noise_before_clip)
+    opts.noise_first = int(o.action_noise_before_clip)
     opts.push = int(push is not None)
     if push is not None:
         opts.push_rate, opts.push_magnitude = push.rate, push.magnitude
         opts.push_hold = int(push.hold)
     with wp.ScopedDevice(env.batch.device):
         env.batch._upload(None)  # the start state, zero controls and forces, on the device
-        world = _World(env, W, b, mean, std, steps, record_states)
+        world = _World(env, W, b, mean, std, steps, o.record_states)
         _run(env, world, _task(Task, env), opts, steps, check_every)
         return world.finish(env)
 
