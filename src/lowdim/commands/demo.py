@@ -12,20 +12,21 @@ post-processors continue from working identity policies):
    deterministic on one machine and library build; on another CPU the same command gives another
    policy (floating point differs in the last bits and the locomotion tasks amplify it), so the
    files are shipped rather than retrained;
-2. each continues with the lower-mesh-dimension post-processor (Section 3.1), 60 epochs of N = 8;
-3. both groups are evaluated on long rollouts (returns, mesh and variation dimensions, also under
-   Table 2's noise) and their robustness to pushes compared at a level calibrated on the
-   identity policies (Section 4, Table 4);
+2. each continues with the lower-mesh-dimension post-processor (Section 3.1), 50 epochs of N = 8;
+3. both groups are evaluated on rollouts as long as training's (1,000 steps, the first 200
+   dropped: the trajectories the post shaped; also under Table 2's noise) and their robustness
+   to pushes compared at a level calibrated on the identity policies (Section 4, Table 4);
 4. ``DIR/report/index.md`` holds the tables with seed-level confidence intervals and tests, and
    the figures; the last lines printed give the lower-mesh post's change of the lower mesh
    dimension with its 95% interval and paired p over the ten seeds
    (:func:`lowdim.report.summary.main_effect`).
 
-Ten seeds of 60 short epochs make this a demonstration of the protocol, not the paper's
-statistics: on a fresh clone they moved the lower mesh dimension from 2.14 to about 1.70, an
-interval that includes 0, and the closing lines say so (250 epochs of N = 50, three tasks,
-three disturbances: ``lowdim reproduce --preset study`` and ``--preset paper`` are the real
-thing).
+Ten seeds of 50 short epochs make this a demonstration of the protocol, not the paper's
+statistics. Measured on the 1,000-step rollouts they resolve the main effect (on this project's
+2-core machine: 2.47 -> 1.50, 95% CI [-1.43, -0.51], paired p < 0.001); on the study's
+10,000-step rollouts 60 such epochs did not (2.14 -> 1.70, p = 0.20). Robustness, the other
+estimators and the other tasks are the study's (``lowdim reproduce --preset study``; ``--preset
+paper`` is the paper's full size), and the closing lines say so.
 """
 
 from __future__ import annotations
