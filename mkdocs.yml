@@ -19,6 +19,7 @@ nav:
   - Quickstart: quickstart.md
   - Tasks:
       - Measure a trajectory or a policy: measuring.md
+      - Deep policies (SB3, MLP): deep-policies.md
       - Train with a dimension post: training.md
       - Run the paper's experiment: experiment.md
       - On a Ray cluster: ray.md

@@ -44,10 +44,18 @@ def bench_rollout(
     worlds: str = typer.Option(
         "128,1024,4096,16384", "--worlds", help="With --physics: world counts to sweep."
     ),
+    policy: str = typer.Option(
+        "linear",
+        "--policy",
+        help="linear, or mlp: perturbed copies of an MLP (--hidden) against linear policies "
+        "of the same input and output sizes (mlp_over_linear).",
+    ),
+    hidden: str = typer.Option("64,64", "--hidden", help="With --policy mlp: hidden widths."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
     """Env-steps/s of (a) lowdim's rollout, (b) raw mujoco.batch stepping, (c) Gymnasium v5;
-    with --physics (e.g. warp), of (a) on that back end at each world count beside the default.
+    with --physics (e.g. warp), of (a) on that back end at each world count beside the default;
+    with --policy mlp, of batched MLPs beside linear policies.
 
     Policies: W ~ N(0, 0.1^2) (seed 0), b = 0, mean = 0, std = 1; terminated simulations stop.
     """
@@ -74,9 +82,39 @@ def bench_rollout(
         fail(f"--threads must be >= 1, got {threads}")
     if gym_policies < 1:
         fail(f"--gym-policies must be >= 1, got {gym_policies}")
+    if policy not in ("linear", "mlp"):
+        fail(f"--policy must be linear or mlp, got {policy!r}")
+    if policy == "mlp":
+        _bench_mlp(name, policies, steps, hidden, threads, repeats, as_json)
+        return
     with exit_on_signals("benchmark stopped"):
         result = run(name, policies, steps, threads, min(gym_policies, policies), repeats)
     emit(result, as_json, title=f"lowdim bench rollout: {name}")
+
+
+def _bench_mlp(
+    name: str,
+    policies: int,
+    steps: int,
+    hidden: str,
+    threads: int | None,
+    repeats: int,
+    js: bool,
+) -> None:
+    """``bench rollout --policy mlp``: batched MLPs beside linear policies."""
+    from lowdim.deep import MAX_WIDTH, bench_mlp_rollout
+
+    try:
+        widths = tuple(int(part) for part in hidden.split(","))
+    except ValueError:
+        widths = ()
+    if not widths or min(widths) < 1 or max(widths) > MAX_WIDTH or len(widths) > 8:
+        fail(
+            f"--hidden must be 1 to 8 comma-separated widths from 1 to {MAX_WIDTH}, got {hidden!r}"
+        )
+    with exit_on_signals("benchmark stopped"):
+        result = bench_mlp_rollout(name, policies, steps, widths, threads, repeats)
+    emit(result, js, title=f"lowdim bench rollout --policy mlp: {name}")
 
 
 def _bench_sweep(

@@ -299,19 +299,21 @@ def _check_start(config: Any, folder: Any, resume: bool) -> int:
     return 0
 
 
-def _load_for_eval(policy_path: Path, env: str | None):
-    from lowdim.policy import load_policy
+def _load_for_eval(policy_path: Path, env: str | None, obs_rms: Path | None = None):
+    """The policy (linear, or a network: an SB3 .zip, an MLP .npz) and its environment."""
+    from lowdim.policies import load_any_policy
     from lowdim.run import resolve_policy_path
 
+    rms = None if obs_rms is None else str(obs_rms)
     try:
         path = resolve_policy_path(policy_path)
         if env is None:
-            policy = load_policy(path)
+            policy = load_any_policy(path, obs_rms=rms)
             if not policy.env:
                 fail(f"{str(path)!r} does not say which environment it is for; pass --env")
             env = policy.env
         name = _env_name(env)
-        return load_policy(path, env=name), name
+        return load_any_policy(path, env=name, obs_rms=rms), name
     except ValueError as exc:
         fail(exc)
 
@@ -323,8 +325,17 @@ def _load_for_eval(policy_path: Path, env: str | None):
     )
 )
 def evaluate(
-    policy: Path = typer.Argument(..., help="Policy .npz, lin_policy_plus.npz or run folder."),
+    policy: Path = typer.Argument(
+        ...,
+        help="Policy .npz, lin_policy_plus.npz, run folder, Stable-Baselines3 .zip or MLP .npz.",
+    ),
     env: str | None = typer.Option(None, help=env_help("the one saved with the policy", gym=True)),
+    obs_rms: Path | None = typer.Option(
+        None,
+        "--obs-rms",
+        help="VecNormalize statistics of a network policy, exported to an .npz (mean, var, "
+        "clip_obs, epsilon; see the README).",
+    ),
     episodes: int = typer.Option(5, help="Episodes, simulated as one batch."),
     steps: int = typer.Option(10_000, help="Steps per episode (dimensions use all of them)."),
     return_steps: int = typer.Option(1000, help="Returns sum rewards over the first K steps."),
@@ -383,7 +394,9 @@ def evaluate(
         check_evaluation_options(**options)
     except ValueError as exc:
         fail(exc)
-    loaded, name = _load_for_eval(policy, env)
+    loaded, name = _load_for_eval(policy, env, obs_rms)
+    scale = getattr(loaded, "obs_scale", None)  # a network's VecNormalize statistics
+    stats = {} if scale is None else {"state_mean": loaded.obs_mean, "state_std": scale}
     try:
         check_evaluation_options(**options, n_obs=loaded.n_obs, env=chosen.env_id(name))
         from lowdim.envs.physics import get_physics
@@ -416,6 +429,7 @@ def evaluate(
                 push_body=push_body,
                 physics=physics,
                 device=device,
+                **stats,
             )
     except ValueError as exc:
         fail(exc)

@@ -58,13 +58,13 @@ class ListOptionsCommand(TyperCommand):
 
 
 def _load_group(paths: list[Path], env: str, option: str) -> list[Any]:
-    from lowdim.policy import load_policy
+    from lowdim.policies import load_any_policy  # linear, or a network (SB3 .zip, MLP .npz)
     from lowdim.run import resolve_policy_path
 
     policies = []
     for path in paths:
         try:
-            policies.append(load_policy(resolve_policy_path(path), env=env))
+            policies.append(load_any_policy(resolve_policy_path(path), env=env))
         except ValueError as exc:
             fail(f"{option}: {exc}")
     return policies
