@@ -206,7 +206,7 @@ def no_simulation(monkeypatch: pytest.MonkeyPatch) -> None:
 @pytest.fixture(scope="session")
 def shipped_cheetah():
     """The shipped HalfCheetah identity policy of seed 0 (a gait: it runs ~110 m in 400 steps)."""
-    from lowdim.experiment.tasks import shipped_policy
+    from lowdim.experiment.stages import shipped_policy
     from lowdim.policy import load_policy
 
     return load_policy(shipped_policy("HalfCheetah", 0), env="HalfCheetah")
@@ -215,7 +215,7 @@ def shipped_cheetah():
 @pytest.fixture(scope="session")
 def shipped_walker():
     """The shipped Walker2d identity policy of seed 0 (walks without falling)."""
-    from lowdim.experiment.tasks import shipped_policy
+    from lowdim.experiment.stages import shipped_policy
     from lowdim.policy import load_policy
 
     return load_policy(shipped_policy("Walker2d", 0), env="Walker2d")

@@ -27,7 +27,7 @@ def test_shipped_identity_policies_carry_their_training_record(seed, tmp_path):
     curves show identity's epochs before lower-mesh continues."""
     import shutil
 
-    from lowdim.experiment.tasks import shipped_metrics
+    from lowdim.experiment.stages import shipped_metrics
     from lowdim.run import RunFolder
 
     metrics = shipped_metrics(embedded_policy_path(seed))

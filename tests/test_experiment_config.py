@@ -187,7 +187,7 @@ def test_preset_and_config_together_are_refused(tmp_path):
 def test_shipped_identity_policy_is_installed_not_trained(tmp_path):
     import json
 
-    from lowdim.experiment.tasks import shipped_policy
+    from lowdim.experiment.stages import shipped_policy
 
     base = parse_config(TINY).to_dict()
     config = ExperimentConfig.from_dict(
@@ -209,7 +209,7 @@ def test_shipped_identity_policy_is_installed_not_trained(tmp_path):
     assert identity[0].done(at)
     # It carries the training record of the run that made it (the learning curves), but
     # simulated nothing here.
-    from lowdim.experiment.tasks import shipped_metrics
+    from lowdim.experiment.stages import shipped_metrics
     from lowdim.run import RunFolder
 
     assert (folder / "metrics.csv").read_bytes() == shipped_metrics(
@@ -228,8 +228,8 @@ def test_every_shipped_policy_installs_with_its_training_record(tmp_path):
     from importlib.resources import files
 
     from lowdim.experiment import store
+    from lowdim.experiment.stages import SHIPPED_COMMAND, TrainTask, shipped_metrics
     from lowdim.experiment.store import Store
-    from lowdim.experiment.tasks import SHIPPED_COMMAND, TrainTask, shipped_metrics
     from lowdim.policy import load_policy
     from lowdim.run import RunFolder
 

@@ -287,8 +287,8 @@ def test_an_unmeasurable_dimension_leaves_out_its_row_not_the_whole_file(tmp_pat
     import lowdim.policy as policy_module
     from lowdim.evaluate import Evaluation
     from lowdim.experiment.config import parse_config
+    from lowdim.experiment.stages import EvalTask
     from lowdim.experiment.store import Store
-    from lowdim.experiment.tasks import EvalTask
 
     def fake_evaluate(policy, env, *, episodes, **kw):
         values = np.array([1.5, np.nan])[:episodes]

@@ -22,7 +22,7 @@ from lowdim.analysis.mesh import OUTSIDE
 from lowdim.cli import app
 from lowdim.commands.demo import embedded_policy_path
 from lowdim.dims import BoxMesh
-from lowdim.experiment.tasks import shipped_policy
+from lowdim.experiment.stages import shipped_policy
 from lowdim.policy import LinearPolicy, load_policy
 
 CHEETAH = embedded_policy_path()

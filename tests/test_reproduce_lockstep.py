@@ -158,7 +158,7 @@ def test_groups_wait_for_the_runs_they_continue():
 @pytest.mark.jitter
 def test_a_diverged_run_of_a_group_is_named_by_its_label(tmp_path, monkeypatch):
     import lowdim.lockstep
-    from lowdim.experiment.tasks import train_group
+    from lowdim.experiment.stages import train_group
 
     config = parse_config(LOCKSTEP_TINY)
     tasks = [t for t in build_grid(config).train if t.post == "identity"]

@@ -293,8 +293,8 @@ def test_a_refused_policy_keeps_its_samples_per_cell():
 def test_the_stage_meshes_on_a_time_section_when_asked(tiny, tmp_path):
     # the measured file equals mesh_mfpt with section="time" on the run's policy
     from lowdim.experiment.config import parse_config
+    from lowdim.experiment.stages import MeshAnalysisTask
     from lowdim.experiment.store import Store
-    from lowdim.experiment.tasks import MeshAnalysisTask
 
     config_path, out, _ = tiny
     timed = '[mesh_analysis]\nsection = "time"\nsection_steps = 10\n'

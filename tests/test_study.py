@@ -21,7 +21,7 @@ from lowdim.experiment.config import (
     parse_config,
 )
 from lowdim.experiment.grid import build_grid
-from lowdim.experiment.tasks import shipped_policy
+from lowdim.experiment.stages import shipped_policy
 
 STUDY_POSTS = {
     "HalfCheetah": {"identity", "lower-mesh", "mle", "correlation", "lower-mesh-noisy"},

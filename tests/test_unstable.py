@@ -22,7 +22,7 @@ from lowdim.analysis.mesh import StepOutcome
 from lowdim.analysis.montecarlo import monte_carlo
 from lowdim.envs import BatchEnv, Push, rollout
 from lowdim.evaluate import evaluate_policy
-from lowdim.experiment.tasks import shipped_policy
+from lowdim.experiment.stages import shipped_policy
 from lowdim.policy import LinearPolicy, load_policy
 from test_hostile_cli import lowdim_process as lowdim  # python -m lowdim.cli in a child
 

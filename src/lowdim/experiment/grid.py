@@ -2,14 +2,14 @@
 
 :func:`build_grid` expands an :class:`~lowdim.experiment.config.ExperimentConfig` into three
 stages, as the paper ran them (Section 3.4), and an optional fourth beyond the paper (the tasks
-themselves are :mod:`lowdim.experiment.tasks`):
+themselves are :mod:`lowdim.experiment.stages`):
 
 1. **train** (one per env x post x seed, each env running ``config.posts_for(env)``). identity,
    madogram and variogram train from scratch for ``train.scratch_epochs``; the continued posts
    (lower-mesh, upper-mesh, correlation, mle) continue for ``train.mesh_epochs`` from the same
    seed's ``MESH_INIT_POST[env]`` run (identity; Hopper: madogram), so they depend on it. With
    ``train.shipped_identity`` an identity or baseline run whose policy ships with the package is
-   *installed*, not trained (:func:`~lowdim.experiment.tasks.shipped_policy`).
+   *installed*, not trained (:func:`~lowdim.experiment.stages.shipped_policy`).
 2. **evaluate** (one per trained policy and kind): ``none`` is the undisturbed evaluation
    (``evaluation.episodes`` x ``evaluation.steps``, returns over ``return_steps``), ``table2``
    the same policy under Table 2's noise on 1000-step rollouts.
@@ -29,7 +29,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 from lowdim.experiment.config import ExperimentConfig, mesh_analysis_posts
-from lowdim.experiment.tasks import (
+from lowdim.experiment.stages import (
     SHIPPED_EPOCHS,
     EvalTask,
     MeshAnalysisTask,

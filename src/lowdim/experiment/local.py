@@ -16,7 +16,7 @@ env trains every run of that env whose deps are done (a *group*: at first the ru
 then, once they finished, the runs that continue them), ``jobs`` groups at once with ``threads``
 threads each (default: one group per env, the cores shared between them). The child rolls out
 all of the group's perturbed policies as one batch each epoch
-(:func:`lowdim.experiment.tasks.train_group`), on ``device`` for the warp back end, and each
+(:func:`lowdim.experiment.stages.train_group`), on ``device`` for the warp back end, and each
 run's folder is bit for bit the one it trains alone.
 
 Evaluations, robustness and mesh-analysis tasks are small simulations whose per-step work holds
@@ -46,8 +46,8 @@ from lowdim.experiment import store as layout
 from lowdim.experiment.config import ExperimentConfig
 from lowdim.experiment.grid import Grid, build_grid
 from lowdim.experiment.scheduler import TASK_STAGES, Pass, StageFailed, Summary, run_grid
+from lowdim.experiment.stages import GridTask, TrainTask, run_name, train_group
 from lowdim.experiment.store import Store
-from lowdim.experiment.tasks import Task, TrainTask, run_name, train_group
 from lowdim.plugins import child_environment, import_inherited
 
 POLL_S = 0.2
@@ -88,7 +88,7 @@ class _Child:
         self,
         store: Store,
         stage: str,
-        tasks: list[Task],
+        tasks: list[GridTask],
         indices: list[int],
         threads: int,
         log: str,
@@ -156,7 +156,7 @@ class LocalExecutor:
     def manifest(self, this: Pass) -> None:
         return None
 
-    def execute(self, store: Store, grid: Grid, pending: list[Task], this: Pass) -> None:
+    def execute(self, store: Store, grid: Grid, pending: list[GridTask], this: Pass) -> None:
         for stage in ("train", *TASK_STAGES):
             tasks = [t for t in pending if t.stage == stage]
             this.begin(stage)
@@ -166,7 +166,7 @@ class LocalExecutor:
                 self._measure(store, grid, stage, tasks, this)
             this.end(stage)
 
-    def _train(self, store: Store, grid: Grid, pending: list[Task], this: Pass) -> None:
+    def _train(self, store: Store, grid: Grid, pending: list[GridTask], this: Pass) -> None:
         """Every pending run, ``jobs`` children at once, each run once the run it continues has
         finished: a child per run, or with ``train.lockstep`` per group (module docstring)."""
         pending = list(pending)
@@ -209,7 +209,7 @@ class LocalExecutor:
             _stop(running.values())
 
     def _measure(
-        self, store: Store, grid: Grid, stage: str, pending: list[Task], this: Pass
+        self, store: Store, grid: Grid, stage: str, pending: list[GridTask], this: Pass
     ) -> None:
         """Every pending task of a measuring stage, over up to one child per core."""
         if not pending:
@@ -309,7 +309,7 @@ def _child_main(argv: list[str]) -> None:
     """``python -m lowdim.experiment.local PARENT STORE STAGE INDICES THREADS [DEVICE]``: die
     with the parent (Linux: SIGTERM when it exits, so an orphan checkpoints and stops), then run
     the tasks of the store's own grid (training with ``train.lockstep``: all of them as one
-    lockstep group, :func:`~lowdim.experiment.tasks.train_group`)."""
+    lockstep group, :func:`~lowdim.experiment.stages.train_group`)."""
     parent, root, stage, indices, threads, *rest = argv
     device = rest[0] if rest else "cpu"
     if sys.platform.startswith("linux"):

@@ -55,8 +55,8 @@ from lowdim.experiment.ray_cluster import (
     require_ray,
 )
 from lowdim.experiment.scheduler import Pass, StageFailed, Summary, run_grid
+from lowdim.experiment.stages import GridTask
 from lowdim.experiment.store import Store
-from lowdim.experiment.tasks import Task
 from lowdim.plugins import child_environment, import_inherited
 
 MAX_RETRIES = 3
@@ -73,7 +73,7 @@ POLL_S = 0.5
 # ---------------------------------------------------------------------------- on a worker
 
 
-def run_task(store: Store, task: Task, *upstream: Any) -> dict[str, Any]:
+def run_task(store: Store, task: GridTask, *upstream: Any) -> dict[str, Any]:
     """One task of the grid on a Ray worker: ``task.run`` on the CPUs Ray assigned.
     ``upstream``: the results of the pending runs it reads (Ray resolved the refs, so those
     runs are finished). Returns where and how it ran, for the manifest."""
@@ -141,14 +141,14 @@ class RayExecutor:
             "name": name,
         }
 
-    def execute(self, store: Store, grid: Grid, pending: list[Task], this: Pass) -> None:
+    def execute(self, store: Store, grid: Grid, pending: list[GridTask], this: Pass) -> None:
         import ray
 
         self.eval_cpus = min(self.k, store.config.evaluation.episodes)
         remote = ray.remote(run_task)
         store_ref = ray.put(store)
         refs: dict[Any, Any] = {}  # task key -> its ref
-        waiting: dict[Any, Task] = {}  # ref -> task
+        waiting: dict[Any, GridTask] = {}  # ref -> task
         for task in pending:  # stage by stage: every pending dep has its ref already
             cpus = self.eval_cpus if task.stage == "evaluate" else self.k
             upstream = [refs[d] for d in task.deps if d in refs]
@@ -167,7 +167,7 @@ class RayExecutor:
                     ray.wait(list(waiting), num_returns=len(waiting), timeout=60)
 
     @staticmethod
-    def _stream(ray: Any, store: Store, waiting: dict[Any, Task], this: Pass) -> None:
+    def _stream(ray: Any, store: Store, waiting: dict[Any, GridTask], this: Pass) -> None:
         """Handle each task as it finishes (``ray.wait``) until none is left, re-assembling
         ``results.csv`` as rows come in. The first failure raises :class:`StageFailed`."""
         dirty, assembled = False, time.perf_counter()

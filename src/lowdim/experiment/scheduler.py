@@ -28,8 +28,8 @@ from typing import Any, Protocol
 from lowdim.experiment import store as layout
 from lowdim.experiment.config import ExperimentConfig
 from lowdim.experiment.grid import STAGES, Grid, build_grid
+from lowdim.experiment.stages import GridTask
 from lowdim.experiment.store import Store
-from lowdim.experiment.tasks import Task
 
 TASK_STAGES = STAGES[1:]
 """The measuring stages (after training)."""
@@ -45,7 +45,7 @@ class Executor(Protocol):
     jobs: int  # tasks of the widest stage at once
     threads: int  # simulation threads (CPUs) per training task
 
-    def execute(self, store: Store, grid: Grid, pending: list[Task], this: Pass) -> None:
+    def execute(self, store: Store, grid: Grid, pending: list[GridTask], this: Pass) -> None:
         """Run ``pending`` (every task whose deps are finished or in ``pending`` before it),
         each task after its deps; raise :class:`StageFailed` naming a failed task. On any
         exception, stop what runs (training runs checkpoint) before propagating."""
@@ -127,7 +127,7 @@ class Pass:
     """What this pass did so far, and its display: counts, env-steps and wall time per stage,
     the facts tasks returned (the Ray manifest's ``backend.tasks``)."""
 
-    def __init__(self, store: Store, grid: Grid, pending: list[Task], display: GridDisplay):
+    def __init__(self, store: Store, grid: Grid, pending: list[GridTask], display: GridDisplay):
         self.store, self.grid, self.display = store, grid, display
         self.started = time.perf_counter()
         self.counts = dict.fromkeys(STAGES, 0)
@@ -155,11 +155,11 @@ class Pass:
     def end(self, stage: str) -> None:
         self.ended[stage] = time.perf_counter() - self.started
 
-    def running_run(self, task: Task) -> None:
+    def running_run(self, task: GridTask) -> None:
         """A local executor started this training run (it gets a bar of its own)."""
         self.running[task.key] = self.display.add(f"  {task.label}", total=task.epochs)
 
-    def finished(self, task: Task, facts: dict[str, Any] | None = None) -> None:
+    def finished(self, task: GridTask, facts: dict[str, Any] | None = None) -> None:
         """``task`` finished and its output is in the store (checked here)."""
         if not task.done(self.store):
             raise StageFailed(
@@ -176,7 +176,7 @@ class Pass:
         if facts:
             self.tasks.append({"stage": task.stage, "task": task.label, **facts})
 
-    def stopped(self, task: Task) -> None:
+    def stopped(self, task: GridTask) -> None:
         """A running training run stopped without finishing (interrupted, failed)."""
         if task.key in self.running:
             self.display.remove(self.running.pop(task.key))
@@ -327,10 +327,10 @@ def _keyed(exc: ValueError, section: str, keys: dict[str, str] | None = None) ->
     return ValueError(f"{section}: {exc}")
 
 
-def pending_tasks(store: Store, grid: Grid) -> tuple[list[Task], int]:
+def pending_tasks(store: Store, grid: Grid) -> tuple[list[GridTask], int]:
     """The tasks not finished yet, stage by stage, after installing the shipped runs and
     writing every pending run's ``config.json``; and how many shipped runs were installed."""
-    pending: list[Task] = []
+    pending: list[GridTask] = []
     installed = 0
     for task in grid.train:
         if task.done(store):

@@ -157,7 +157,7 @@ class _KnownMetrics(tuple):
 @dataclass(frozen=True)
 class Store:
     """A results store: its folder and the experiment config it holds (the marker's). Every
-    task of the grid reads and writes through one (:mod:`lowdim.experiment.tasks`)."""
+    task of the grid reads and writes through one (:mod:`lowdim.experiment.stages`)."""
 
     root: Path
     config: Any  # lowdim.experiment.config.ExperimentConfig

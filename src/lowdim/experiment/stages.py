@@ -52,7 +52,7 @@ paper profile) stands in for a run only when they all have the paper preset's va
 Key = tuple[Any, ...]
 
 
-class Task(Protocol):
+class GridTask(Protocol):
     """What the scheduler and both executors know of a task (module docstring)."""
 
     stage: ClassVar[str]
