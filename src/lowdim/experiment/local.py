@@ -1,34 +1,22 @@
 """The local back end of ``lowdim reproduce``: the grid's tasks in child processes on this machine.
 
 What runs and what is skipped is :func:`lowdim.experiment.scheduler.run_grid`'s business; this
-module only runs tasks, stage after stage, each as ``task.run(store, threads)`` in a child process
+module runs tasks, stage after stage, each as ``task.run(store, threads)`` in a child process
 (``python -m lowdim.experiment.local PARENT STORE STAGE INDICES THREADS``; the child rebuilds the
 grid from the store's own marker, so parent and child cannot disagree on it).
 
-**Side by side.** One training run rarely fills a machine: its batch holds ``2 * directions``
-simulations, and Hopper's and Walker2d's rollouts end early and leave it half empty. So training
-runs that do not depend on each other run at once, ``jobs`` of them with ``threads`` simulation
-threads each (default: as many runs as the widest stage has, up to the cores, and the cores
-shared between them); a run's result does not depend on how many ran at once.
-
-**Lockstep** (``train.lockstep``). Instead of one child per run, one child per
-env trains every run of that env whose deps are done (a *group*: at first the runs from scratch,
-then, once they finished, the runs that continue them), ``jobs`` groups at once with ``threads``
-threads each (default: one group per env, the cores shared between them). The child rolls out
-all of the group's perturbed policies as one batch each epoch
-(:func:`lowdim.experiment.stages.train_group`), on ``device`` for the warp back end, and each
-run's folder is bit for bit the one it trains alone.
-
-Evaluations, robustness and mesh-analysis tasks are small simulations whose per-step work holds
-Python's GIL: up to one child per core, each taking every k-th pending task of the stage; a
-stage with one child runs its tasks in this process.
-
-**Stopping.** Each child is asked by the kernel to stop (SIGTERM) if reproduce dies, and a
-training run checkpoints on SIGTERM; it holds its run's lock while it trains
-(:func:`lowdim.experiment.store.run_lock`), so a restarted reproduce waits for an orphan instead
-of training the same folder twice. Interrupted or failed, the executor asks every child to stop
-and waits for it, so the store is left a resumable whole. Each child's output goes to
-``DIR/logs/<run or stage worker>.log``.
+- **Side by side**: one run's batch (``2 * directions`` simulations, half empty once Hopper's
+  rollouts end) rarely fills a machine, so independent training runs run at once, ``jobs`` of
+  them with ``threads`` threads each (default: the widest stage, up to the cores).
+- **Lockstep** (``train.lockstep``): one child per env trains every ready run of that env as one
+  batch per epoch (:func:`lowdim.experiment.stages.train_group`, on ``device`` for warp); each
+  run's folder is bit for bit the one it trains alone.
+- **Measuring stages** (evaluation, robustness, mesh analysis: Python-bound simulations): up to
+  one child per core, each taking every k-th task; with one child, in this process.
+- **Stopping**: children get SIGTERM if reproduce dies (a training run checkpoints on it) and
+  hold their run's lock (:func:`lowdim.experiment.store.run_lock`), so a restarted reproduce
+  waits for an orphan; interrupted or failed, the executor stops and waits for every child, so
+  the store stays resumable. Each child logs to ``DIR/logs/<run or stage worker>.log``.
 """
 
 from __future__ import annotations

@@ -1,38 +1,23 @@
 """The Ray back end of ``lowdim reproduce``: the same grid and store, as Ray tasks on a cluster.
 
 ``lowdim reproduce --backend ray [--address ADDR] [--cpus-per-run K]`` is
-:func:`lowdim.experiment.scheduler.run_grid` with a :class:`RayExecutor`: every pending task of
-the grid becomes one Ray task that calls the same ``task.run(store, threads)`` as the local back
-end's children (a training run: :func:`lowdim.run.train`, resumed, under the run's lock).
+:func:`lowdim.experiment.scheduler.run_grid` with a :class:`RayExecutor`: every pending task
+becomes one Ray task calling the same ``task.run(store, threads)`` as the local back end.
 
-**Dependencies are Ray's.** A task takes the ``ObjectRef`` of each pending training run it reads
-as an argument: Ray starts it once those returned, on whichever node has room, and nothing polls
-the file system. Stages are not barriers: an identity run's evaluations start while mesh runs
-still train.
+- **Dependencies are Ray's**: a task takes the ``ObjectRef`` of each pending run it reads, so
+  Ray starts it once those returned; nothing polls the file system and stages overlap.
+- **CPUs**: each task asks for ``num_cpus=K`` (an evaluation at most ``evaluation.episodes``)
+  and simulates on exactly the CPUs Ray assigned it, never every core of the node (Ray does
+  not narrow CPU affinity); BLAS pools are sized by the task's ``runtime_env``
+  (:data:`BLAS_THREAD_VARS`). Results do not depend on K: bit for bit the local back end's.
+- **One writer of the shared files**: workers write their tasks' files, the driver alone
+  ``results.csv`` (every :data:`ASSEMBLE_EVERY_S` s) and ``manifest.json``, so ``--out`` must be
+  on storage every node sees at the same path.
+- **Faults**: a task whose worker or node dies is retried (:data:`MAX_RETRIES`) from its run's
+  checkpoint; one that raised is not (it would raise again): the driver cancels the rest (a
+  cancelled run checkpoints) and reports it. A restarted driver skips what is finished.
 
-**CPUs.** Each task asks for ``num_cpus=K`` (``--cpus-per-run``; an evaluation, whose batch holds
-``evaluation.episodes`` simulations, asks for at most that many) and gives MuJoCo's batch and
-the post-processing exactly the CPUs Ray assigned it
-(``ray.get_runtime_context().get_assigned_resources()``), never every core of the node: Ray does
-not narrow a worker's CPU affinity, so :func:`lowdim.envs.batch_env.available_cores` would count
-the whole node and K-CPU tasks side by side would oversubscribe it. BLAS/OpenMP thread pools are
-sized before NumPy is imported, by the task's ``runtime_env`` (:data:`BLAS_THREAD_VARS` = K).
-Results do not depend on K: training and evaluation are deterministic at any thread count, so the
-Ray back end gives the local back end's policies, metrics and ``results.csv`` bit for bit.
-
-**One writer of the shared files.** Workers write their tasks' files (run folders, rows files);
-the driver alone writes ``results.csv`` (every few seconds, :data:`ASSEMBLE_EVERY_S`, and at the
-end) and ``manifest.json``. So ``--out`` must be on storage every node sees, mounted at the same
-path (NFS, a cluster file system); the driver checks that a finished task's output really is in
-the store.
-
-**Faults.** A task whose worker process or node dies is retried (:data:`MAX_RETRIES` times) and
-resumes from its run's last checkpoint. An exception raised by a task (training diverged, a
-damaged file, a bug) is not retried (``retry_exceptions=False``): it would fail the same way
-again; the driver stops the grid, cancels what is running (a cancelled training run checkpoints
-on the interrupt it gets) and reports the task. A restarted driver skips what is finished.
-
-Ray is an optional extra: ``pip install 'lowdim[ray]'`` (:data:`INSTALL_HINT`), on every node.
+Ray is an optional extra: ``pip install 'lowdim[ray]'``, on every node.
 """
 
 from __future__ import annotations
