@@ -16,7 +16,7 @@ import pytest
 
 import lowdim.robustness as rb
 from lowdim.commands.demo import embedded_policy_path
-from lowdim.disturbance import (
+from lowdim.disturbance_registry import (
     DISTURBANCE_REGISTRY,
     PAPER_DISTURBANCES,
     Disturbance,
@@ -33,7 +33,7 @@ from test_registries import _lowdim, reproduce_through_import
 PLUGIN = "lowdim_toy_disturbance_plugin"
 PLUGIN_SOURCE = '''
 """A user's disturbance: action noise whose std is twice the level."""
-from lowdim.disturbance import Disturbance, register_disturbance
+from lowdim.disturbance_registry import Disturbance, register_disturbance
 
 register_disturbance(
     Disturbance(

@@ -1,11 +1,12 @@
 """Modules a user names so that their registrations exist: ``lowdim --import mypkg ...``.
 
 lowdim's registries (tasks in :mod:`lowdim.envs`, post-processors in :mod:`lowdim.postprocess`,
-disturbances in :mod:`lowdim.disturbance`) are filled by importing the module that registers an
-entry. A user's own task, post-processor or disturbance therefore becomes available to every
-command by naming the module that registers it: ``lowdim --import mypkg train --post my-post
-...``, ``lowdim --import mypkg reproduce ...`` (whose child processes and Ray workers import it
-too, before they rebuild the grid: :data:`IMPORTS_ENV`), ``lowdim --import mypkg report STORE``.
+disturbances in :mod:`lowdim.disturbance_registry`) are filled by importing the module that
+registers an entry. A user's own task, post-processor or disturbance therefore becomes available
+to every command by naming the module that registers it: ``lowdim --import mypkg train --post
+my-post ...``, ``lowdim --import mypkg reproduce ...`` (whose child processes and Ray workers
+import it too, before they rebuild the grid: :data:`IMPORTS_ENV`), ``lowdim --import mypkg
+report STORE``.
 
 Only module names are accepted (``mypkg`` or ``mypkg.sub``), imported from ``sys.path`` as
 ``import mypkg`` would; lowdim never imports a module because a file or a store names it (a

@@ -113,6 +113,8 @@ def load_any_policy(
     from lowdim.policy import load_policy
 
     path = Path(path)
+    if not is_sb3_file(path) and not path.exists():
+        return load_policy(path, env=env)  # its message says what is missing
     if not is_sb3_file(path) and path.is_file():
         try:
             names = read_npz(

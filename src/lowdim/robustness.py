@@ -54,7 +54,7 @@ from typing import Any
 
 import numpy as np
 
-from lowdim.disturbance import (
+from lowdim.disturbance_registry import (
     DISTURBANCE_REGISTRY,
     PAPER_PUSH_RATE,
     REGISTERED_DISTURBANCES,
@@ -70,9 +70,9 @@ from lowdim.policy import LinearPolicy, Policy, load_policy
 from lowdim.profile import Profile, get_profile
 
 DISTURBANCES: Sequence[str] = REGISTERED_DISTURBANCES
-"""Every registered disturbance (a live view of :mod:`lowdim.disturbance`'s registry): the
+"""Every registered disturbance (a live view of :mod:`lowdim.disturbance_registry`'s registry): the
 paper's three of Table 4, action noise std, observation noise std and push magnitude, and any a
-module registers (:func:`lowdim.disturbance.register_disturbance`)."""
+module registers (:func:`lowdim.disturbance_registry.register_disturbance`)."""
 
 # The rules of the calibration's parameters (lowdim.params): lowdim robustness, calibrate and
 # failures, and the [robustness] table of a reproduce config check with these (the push rate's
@@ -82,7 +82,7 @@ DISTURBANCE = Rule(
     str,
     choices=disturbance_names,
     meaning="a registered disturbance: action (noise std), obs (noise std) or push "
-    "(magnitude, N), or one a module registers (lowdim.disturbance.register_disturbance)",
+    "(magnitude, N), or one a module registers (lowdim.disturbance_registry.register_disturbance)",
 )
 TARGET = Rule(
     "target",
@@ -171,7 +171,7 @@ def disturbance_kwargs(
     profile: Profile | str | None = None,
 ) -> dict[str, Any]:
     """The :func:`lowdim.evaluate.evaluate_policy` keyword arguments of ``disturbance`` at
-    ``level``: its registry entry's ``apply`` (:mod:`lowdim.disturbance`), e.g.
+    ``level``: its registry entry's ``apply`` (:mod:`lowdim.disturbance_registry`), e.g.
     ``{"action_std": level}``, ``{"obs_std": level}`` or ``{"push": Push(level, push_rate)}``
     (held until the next push when the profile says so, as the authors' code did).
     """

@@ -72,8 +72,8 @@ def _load_group(paths: list[Path], env: str, option: str) -> list[Any]:
 
 def disturbance_help() -> str:
     """``--disturbance``'s help: the disturbance registry's names and what their level is
-    (:mod:`lowdim.disturbance`, at import time)."""
-    from lowdim.disturbance import DISTURBANCE_REGISTRY
+    (:mod:`lowdim.disturbance_registry`, at import time)."""
+    from lowdim.disturbance_registry import DISTURBANCE_REGISTRY
 
     known = ", ".join(f"{name} ({entry.meaning})" for name, entry in DISTURBANCE_REGISTRY.items())
     return f"{known}, or a disturbance a module registers (lowdim --import MODULE) [all]."
@@ -250,7 +250,7 @@ def _study(
     options: dict[str, Any],
     progress: bool,
 ) -> dict[str, Any]:
-    from lowdim.disturbance import DISTURBANCE_REGISTRY
+    from lowdim.disturbance_registry import DISTURBANCE_REGISTRY
     from lowdim.envs.batch_env import instability_note
     from lowdim.robustness import (
         DISTURBANCE_NAMES,

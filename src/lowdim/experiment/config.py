@@ -129,7 +129,7 @@ from pathlib import Path
 from typing import Any
 
 from lowdim.ars import ARSConfig
-from lowdim.disturbance import PAPER_DISTURBANCES
+from lowdim.disturbance_registry import PAPER_DISTURBANCES
 from lowdim.envs.disturbances import PUSH_MAGNITUDE, PUSH_RATE
 from lowdim.envs.physics import DEFAULT_PHYSICS, get_physics, physics_names
 from lowdim.envs.specs import ENV_NAMES
@@ -148,7 +148,7 @@ ALL_POSTS: tuple[str, ...] = postprocessor_names()
 the ones whose registry entry says so (``continues_baseline``: the mesh posts, as in the paper's
 Table 1 footnote, and correlation and mle beyond the paper)."""
 ROBUSTNESS_DISTURBANCES = DISTURBANCES
-"""Every registered disturbance (a live view of :mod:`lowdim.disturbance`'s registry); a
+"""Every registered disturbance (a live view of :mod:`lowdim.disturbance_registry`'s registry); a
 config's ``robustness.disturbances`` may name any, and names the paper's three by default."""
 CONFIG_MAX_BYTES = 1 << 20
 """A config file larger than this is not a config (ours are well under 5 kB)."""

@@ -64,7 +64,7 @@ tarball keeps links).
 
 ``disturbance`` is ``none``, ``action`` (action noise std = level), ``obs`` (observation noise
 std = level), ``push`` (push magnitude = level, at the config's push rate), any disturbance a
-module registers (:func:`lowdim.disturbance.register_disturbance`) or ``table2`` (the
+module registers (:func:`lowdim.disturbance_registry.register_disturbance`) or ``table2`` (the
 paper's Table 2 noise: action std 0.01 and observation std 0.001 on 1000-step rollouts; level =
 the action std). ``metric`` is ``return``, ``lower``, ``upper``, ``madogram``, ``variogram``,
 ``correlation``, ``mle`` (the correlation and maximum-likelihood dimensions, beyond the paper;
@@ -80,12 +80,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from lowdim.disturbance import RESULT_DISTURBANCES
+from lowdim.disturbance_registry import RESULT_DISTURBANCES
 
 RESULT_COLUMNS = ("env", "post", "seed", "episode", "disturbance", "level", "metric", "value")
 DISTURBANCES = RESULT_DISTURBANCES
 """The ``disturbance`` column's values: ``none``, every registered disturbance
-(:mod:`lowdim.disturbance`), ``table2`` (a live view)."""
+(:mod:`lowdim.disturbance_registry`), ``table2`` (a live view)."""
 METRICS = (
     "return",
     "lower",

@@ -149,7 +149,7 @@ TABLE3: PaperTable = {
 }
 
 # Table 4 (tab:robust), its levels and failure rates, lives in the disturbance registry
-# (lowdim.disturbance: each entry's paper_levels and paper_failure_rates).
+# (lowdim.disturbance_registry: each entry's paper_levels and paper_failure_rates).
 
 BASELINE_POST: Mapping[str, str] = MESH_INIT_POST
 """The post-processor each task's mesh post-processors continue from (paper Table 1): the task

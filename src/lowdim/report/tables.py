@@ -37,7 +37,7 @@ import pandas as pd
 
 from lowdim._text import markdown_safe
 from lowdim.analysis.metastability import MIN_INFORMATIVE_CELLS
-from lowdim.disturbance import (
+from lowdim.disturbance_registry import (
     DISTURBANCE_REGISTRY,
     PAPER_PUSH_RATE,
     REGISTERED_DISTURBANCES,
@@ -45,7 +45,7 @@ from lowdim.disturbance import (
     paper_failure_rates,
     paper_level,
 )
-from lowdim.disturbance import paper_level as registered_paper_level
+from lowdim.disturbance_registry import paper_level as registered_paper_level
 from lowdim.postprocess import posts_in_table
 from lowdim.report import paper_numbers as paper
 from lowdim.report.reader import POSTS, MeshAnalysisRow, Store, read_mesh_analyses
@@ -83,7 +83,7 @@ class _MetricLabels(Mapping[str, str]):
 
 METRIC_LABELS: Mapping[str, str] = _MetricLabels()
 DISTURBANCE_LABELS = ByDisturbance("label")
-"""Table 4's label of each registered disturbance's level (:mod:`lowdim.disturbance`)."""
+"""Table 4's label of each registered disturbance's level (:mod:`lowdim.disturbance_registry`)."""
 ROBUSTNESS_DISTURBANCES = REGISTERED_DISTURBANCES
 """Table 4's disturbances, in its order: every registered one (a live view)."""
 
@@ -538,9 +538,9 @@ def _levels(store: Store, env: str, disturbance: str) -> list[tuple[str, float]]
 
 
 def _paper_failure_rate(env: str, disturbance: str, post: str, baseline: str) -> float | None:
-    """The paper's Table 4 failure rate of ``post`` (the registry's, :mod:`lowdim.disturbance`):
-    its identity column for the ``baseline`` (Hopper's is madogram), its lower-mesh one for
-    lower-mesh, else None."""
+    """The paper's Table 4 failure rate of ``post`` (the registry's,
+    :mod:`lowdim.disturbance_registry`): its identity column for the ``baseline`` (Hopper's is
+    madogram), its lower-mesh one for lower-mesh, else None."""
     rates = paper_failure_rates(paper.task_of(env), disturbance)
     if rates is None:
         return None

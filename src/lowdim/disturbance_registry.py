@@ -12,7 +12,7 @@ The rest of lowdim reads the registry instead of lists of its own: the calibrati
 check, the report's Table 4 and ``lowdim robustness --disturbance``. A module that calls
 :func:`register_disturbance` and is loaded with ``lowdim --import MODULE`` adds one everywhere::
 
-    from lowdim.disturbance import Disturbance, register_disturbance
+    from lowdim.disturbance_registry import Disturbance, register_disturbance
 
     register_disturbance(
         Disturbance(
