@@ -399,6 +399,15 @@ def test_an_unstable_simulation_is_one_note_not_a_warning_per_step(tmp_path):
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()  # MuJoCo's own handler appends there
 
 
+# --- bench rollout: a count that cannot be allocated is refused, not a std::bad_alloc -----
+
+
+@pytest.mark.parametrize("policy", ["linear", "mlp"])
+def test_bench_rollout_refuses_more_simulations_than_memory_holds(tmp_path, policy):
+    r = lowdim("bench", "rollout", "--policies", 10**8, "--policy", policy, cwd=tmp_path)
+    assert_refused(r, "--policies", "GiB")
+
+
 # --- bench learn: refused before the training, not after it ---------------------------------
 
 

@@ -84,12 +84,30 @@ def bench_rollout(
         fail(f"--gym-policies must be >= 1, got {gym_policies}")
     if policy not in ("linear", "mlp"):
         fail(f"--policy must be linear or mlp, got {policy!r}")
+    _check_rollout_memory(name, policies, threads)
     if policy == "mlp":
         _bench_mlp(name, policies, steps, hidden, threads, repeats, as_json)
         return
     with exit_on_signals("benchmark stopped"):
         result = run(name, policies, steps, threads, min(gym_policies, policies), repeats)
     emit(result, as_json, title=f"lowdim bench rollout: {name}")
+
+
+def _check_rollout_memory(name: str, policies: int, threads: int | None) -> None:
+    """Refuse, before anything is allocated, a --policies count whose simulations and linear
+    policies (W, b, mean, std per simulation) do not fit in memory."""
+    from lowdim.envs import env_spec
+    from lowdim.envs.memory import simulation_bytes
+    from lowdim.params import ParamError, check_memory
+
+    spec = env_spec(name)
+    per_policy = 8.0 * (spec.act_dim * spec.obs_dim + spec.act_dim + 2 * spec.obs_dim)
+    nbytes = simulation_bytes(name, policies, threads) + per_policy * policies
+    try:
+        check_memory(nbytes, f"{policies} simulations of {name}", "use fewer {policies}",
+                     ("policies",))  # fmt: skip
+    except ParamError as exc:
+        fail(exc.named({"policies": "--policies"}))
 
 
 def _bench_mlp(
