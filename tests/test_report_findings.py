@@ -73,3 +73,42 @@ def test_findings_command_writes_the_page_and_refuses_bad_outputs(tmp_path):
         assert refused.exit_code == 2 and not bad.exists()
     not_a_store = runner.invoke(app, ["findings", str(tmp_path), "--out", str(tmp_path / "x.md")])
     assert not_a_store.exit_code == 2 and not (tmp_path / "x.md").exists()
+
+
+def test_the_page_says_which_estimators_see_the_arm_lowered(tmp_path):
+    """Per arm, the lower mesh, correlation and MLE dimensions against the baseline: here the
+    lower-mesh arm lowers the lower mesh dimension on every seed and raises the correlation
+    dimension, and the MLE does not move; the answer counts each."""
+    wobble = [0.03, -0.02, 0.01, 0.0, -0.03, 0.02, -0.01, 0.04, -0.04, 0.0]
+
+    def arm(post, lower, correlation, k):
+        sign = 1.0 if post == "identity" else -1.0  # the arms' seeds wobble apart
+        return [
+            _policy(
+                post,
+                s,
+                {
+                    "return": 1000.0 + s,
+                    "lower": lower + 0.1 * s + sign * wobble[s],
+                    "correlation": correlation + 0.1 * s - sign * wobble[s],
+                    "mle": 2.0 + 0.1 * s + sign * wobble[s],
+                },
+                _fails(k + s % 3),
+            )
+            for s in range(10)
+        ]
+
+    store = make_store(
+        tmp_path / "store", arm("identity", 2.0, 2.0, 4) + arm("lower-mesh", 1.0, 3.0, 4)
+    )
+    page = findings_markdown([store])
+    head = next(line for line in page.splitlines() if line.startswith("| arm (vs identity)"))
+    assert "lower mesh dim." in head and "correlation dim." in head and "MLE" in head
+    row = next(line for line in page.splitlines() if line.startswith("| lower-mesh |"))
+    lower_cell, corr_cell, mle_cell = row.split(" | ")[1:4]
+    assert lower_cell.startswith("-1.00") and "**resolved**" in lower_cell
+    assert corr_cell.startswith("+1.00") and "**resolved**" in corr_cell
+    assert "**resolved**" not in mle_cell
+    assert "lower mesh dimension on 1 of 1 tasks (raised on 0)" in page
+    assert "correlation dimension on 0 of 1 tasks (raised on 1)" in page
+    assert "MLE dimension on 0 of 1 tasks (raised on 0)" in page

@@ -31,7 +31,7 @@ from scipy import stats as sp_stats
 
 from lowdim.report import policies as per_policy
 from lowdim.report.reader import Store, load_store
-from lowdim.report.tables import METRIC_LABELS, table1, table4
+from lowdim.report.tables import METRIC_LABELS, arm_dimensions, table4
 
 COMMAND = (
     "lowdim findings docs/results/HalfCheetah docs/results/Hopper docs/results/Walker2d "
@@ -43,6 +43,8 @@ POWER = 0.8
 MAX_SEEDS = 1000
 """Seeds needed beyond this are reported as "more than 1000": no practical study."""
 DISTURBANCES = ("action", "obs", "push")
+DIMENSION_METRICS = {"lower": "lower mesh dim.", "correlation": "correlation dim.", "mle": "MLE"}
+"""The dimensions each arm is compared on: the paper's, and the two that read a gait right."""
 PAPER_CLAIM = (
     "The paper (Section 4, Table 4) reports that policies trained with the lower mesh "
     "dimension post-processor fail less often than the identity (Hopper: madogram) policies "
@@ -58,7 +60,7 @@ class TaskFindings:
     env: str
     store: Store
     arms: pd.DataFrame  # one row per (post, disturbance) at the calibrated level
-    dimension: pd.DataFrame  # one row per post: the lower mesh dimension vs the baseline
+    dimension: pd.DataFrame  # one row per (post, metric): lower mesh, correlation, MLE vs baseline
     policies: per_policy.Policies | None
     table: pd.DataFrame | None  # per_policy rows of this task
 
@@ -128,7 +130,8 @@ def task_findings(root: str | Path) -> list[TaskFindings]:
     """The evidence of every task of one store."""
     store = load_store(root)
     arms = _comparisons(table4(store).frame, "failed")
-    dims = _comparisons(table1(store).frame, "lower")
+    frame = arm_dimensions(store).frame
+    dims = pd.concat([_comparisons(frame, m) for m in DIMENSION_METRICS], ignore_index=True)
     analysis = per_policy.analyse(store)
     found = []
     for env in store.envs:
@@ -188,12 +191,16 @@ def _arms_table(task: TaskFindings) -> list[str]:
     if arms.empty:
         return ["No arm comparison: the store has no robustness rows."]
     posts = list(dict.fromkeys(arms["post"]))
-    head = "| arm (vs " + str(arms.iloc[0]["baseline"]) + ") | lower mesh dim. |"
+    head = "| arm (vs " + str(arms.iloc[0]["baseline"]) + ") |"
+    head += "".join(f" {label} |" for label in DIMENSION_METRICS.values())
     head += "".join(f" {d} failure rate |" for d in DISTURBANCES)
-    lines = [head, "|" + "---|" * (2 + len(DISTURBANCES))]
+    lines = [head, "|" + "---|" * (1 + len(DIMENSION_METRICS) + len(DISTURBANCES))]
+    dims = task.dimension
     for post in posts:
-        dim = task.dimension[task.dimension["post"] == post]
-        cells = [_arm_cell(dim.iloc[0]) if not dim.empty else "n/a"]
+        cells = []
+        for metric in DIMENSION_METRICS:
+            dim = dims[(dims["post"] == post) & (dims["metric"] == metric)] if len(dims) else dims
+            cells.append(_arm_cell(dim.iloc[0]) if not dim.empty else "n/a")
         for dist in DISTURBANCES:
             row = arms[(arms["post"] == post) & (arms["disturbance"] == dist)]
             cells.append(_arm_cell(row.iloc[0]) if not row.empty else "n/a")
@@ -202,9 +209,10 @@ def _arms_table(task: TaskFindings) -> list[str]:
     lines += [
         "",
         "Each cell: the arm's mean over seeds minus the baseline's, its 95% t interval and the "
-        "Holm-adjusted p over the task's table; failure rates at the calibrated levels ("
-        + ", ".join(f"{d} {levels[d]:.3g}" for d in DISTURBANCES if d in levels)
-        + ").",
+        "Holm-adjusted p (one family per task and column: the arms' comparisons on one "
+        "dimension, or on the failure rates of the table); "
+        "dimensions of the undisturbed evaluation rollouts, failure rates at the calibrated "
+        "levels (" + ", ".join(f"{d} {levels[d]:.3g}" for d in DISTURBANCES if d in levels) + ").",
     ]
     return lines
 
@@ -278,11 +286,44 @@ def _answer(tasks: list[TaskFindings]) -> str:
         )
         verdicts.append(f"{task.env}: {said or 'no relation resolved'}")
     return (
+        _dimension_answer(tasks) + " "
         f"Of the {len(lower)} comparisons (task x disturbance) of the lower-mesh arm's failure "
         f"rate with its baseline's, {fewer} resolved "
         f"fewer failures and {more} more after Holm's adjustment; across policies, the lower "
         f"mesh dimension ({'; '.join(verdicts)})."
     )
+
+
+def _has_gait_estimators(task: TaskFindings) -> bool:
+    """Whether the task's evaluation rows come from the gait-aware set estimators (they write
+    ``revisit_scale`` beside the correlation and MLE dimensions)."""
+    rows = task.store.results
+    return bool(((rows["env"] == task.env) & (rows["metric"] == "revisit_scale")).any())
+
+
+def _dimension_answer(tasks: list[TaskFindings]) -> str:
+    """Whether the lower-mesh arm lowered each estimator's dimension: on how many tasks the
+    difference from the baseline resolved (Holm), and which way."""
+    parts = []
+    prose = {"lower": "lower mesh dimension", "correlation": "correlation dimension"}
+    for metric in DIMENSION_METRICS:
+        label = prose.get(metric, f"{metric.upper()} dimension")
+        rows = [
+            r
+            for t in tasks
+            if len(t.dimension)
+            for _, r in t.dimension[
+                (t.dimension["post"] == "lower-mesh") & (t.dimension["metric"] == metric)
+            ].iterrows()
+        ]
+        if not rows:
+            continue
+        lowered = sum(_resolved(r) and r["diff_vs_baseline"] < 0 for r in rows)
+        raised = sum(_resolved(r) and r["diff_vs_baseline"] > 0 for r in rows)
+        parts.append(f"the {label} on {lowered} of {len(rows)} tasks (raised on {raised})")
+    if not parts:
+        return ""
+    return "The lower-mesh arm lowered " + "; ".join(parts) + ", after Holm's adjustment."
 
 
 def _next_study(tasks: list[TaskFindings]) -> list[str]:
@@ -359,7 +400,15 @@ def findings_markdown(roots: Sequence[str | Path]) -> str:
         *_protocol(tasks),
     ]
     for task in tasks:
-        lines += ["", f"## {task.env}", "", "### By arm", "", *_arms_table(task)]
+        lines += ["", f"## {task.env}", ""]
+        if not _has_gait_estimators(task):
+            lines += [
+                "This store predates the gait-aware estimators (its evaluation rows have no "
+                "`revisit_scale`): its correlation and MLE dimensions read a converged gait near "
+                "0 (docs/estimators.md, *Gaits*); re-run it to compare them.",
+                "",
+            ]
+        lines += ["### By arm", "", *_arms_table(task)]
         lines += ["", "### By policy", "", *_policy_table(task)]
     lines += [
         "",

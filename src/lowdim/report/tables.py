@@ -210,15 +210,18 @@ def _row(
 
 
 def _with_holm(
-    frame: pd.DataFrame, pairs: Sequence[tuple[str, str]] = (("p_value", "p_holm"),)
+    frame: pd.DataFrame,
+    pairs: Sequence[tuple[str, str]] = (("p_value", "p_holm"),),
+    family: Sequence[str] = HOLM_FAMILY,
 ) -> pd.DataFrame:
     """``frame`` with each ``(p column, adjusted column)`` pair's Holm-adjusted p-values, one
-    family per :data:`HOLM_FAMILY` group (every comparison of the table on one task; several
-    p columns of one row, as Table 5's cells and MFPT tests, join the same family)."""
+    family per ``family`` group (default :data:`HOLM_FAMILY`: every comparison of the table on
+    one task; several p columns of one row, as Table 5's cells and MFPT tests, join the same
+    family)."""
     frame = frame.copy()
     for column in {adjusted for _, adjusted in pairs}:
         frame[column] = pd.Series([None] * len(frame), index=frame.index, dtype=object)
-    for _, group in frame.groupby(list(HOLM_FAMILY), sort=False):
+    for _, group in frame.groupby(list(family), sort=False):
         slots = [(index, p_col, adj) for p_col, adj in pairs for index in group.index]
         raw = [
             None if _missing(frame.at[i, p_col]) else float(frame.at[i, p_col])
@@ -503,6 +506,29 @@ def table6(store: Store) -> Table | None:
         lambda env, present: (baseline_post(env, present), list(posts_in_table("set"))),
         SET_CAPTION,
     )
+
+
+def arm_dimensions(store: Store) -> Table:
+    """Every arm against its task's baseline on the lower mesh, correlation and MLE dimensions
+    (noiseless): whether each estimator sees an arm's policies as lower-dimensional (what
+    ``lowdim findings`` reads). One Holm family per task and estimator: the arms' comparisons
+    on one dimension."""
+    from lowdim.dims.registry import estimators
+
+    set_metrics = [name for name, e in estimators().items() if e.group == "set"]
+    present = set(store.results["metric"])
+    metrics = ("lower", *(m for m in set_metrics if m in present))
+    table = _dims_table(
+        store,
+        "arm_dimensions",
+        "Every arm's dimensions against the baseline (noiseless)",
+        "none",
+        metrics,
+        {},
+        lambda env, posts: (baseline_post(env, posts), posts),
+    )
+    table.frame = _with_holm(table.frame, family=(*HOLM_FAMILY, "metric"))
+    return table
 
 
 def _levels(store: Store, env: str, disturbance: str) -> list[tuple[str, float]]:
