@@ -225,6 +225,10 @@ class MLPPolicy:
         self, path: str | os.PathLike[str], *, root: str | os.PathLike[str] | None = None
     ) -> Path:
         """Write the MLP ``.npz`` (module docstring) atomically."""
+        return atomic_save_npz(path, root=root, **self.members())
+
+    def members(self) -> dict[str, np.ndarray]:
+        """The arrays of its MLP ``.npz``, by member name (what :meth:`save` writes)."""
         members: dict[str, np.ndarray] = {}
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             members[f"W{i}"], members[f"b{i}"] = w, b
@@ -243,7 +247,7 @@ class MLPPolicy:
         )
         if self.obs_mean is not None:
             members["obs_mean"], members["obs_var"] = self.obs_mean, self.obs_var
-        return atomic_save_npz(path, root=root, **members)
+        return members
 
 
 class MLPBatch:
@@ -353,7 +357,6 @@ def rollout_mlp(env: Any, batch: MLPBatch | MLPPolicy, **options: Any) -> Any:
     (one product per layer across all worlds, into preallocated buffers); the callable loop
     adds its per-step checks (a copy and a finiteness test of small arrays)."""
     from lowdim.envs.rollout import rollout_callable
-    from lowdim.envs.rollout_common import action_bounds
 
     if isinstance(batch, MLPPolicy):
         batch = MLPBatch.of(batch, env.nsim)
@@ -364,6 +367,15 @@ def rollout_mlp(env: Any, batch: MLPBatch | MLPPolicy, **options: Any) -> Any:
             f"{env.nsim} simulations of {env.spec.name} (obs_dim {env.obs_dim}, act_dim "
             f"{env.act_dim})"
         )
+    check_action_bounds(p, env)
+    return rollout_callable(env, batch.forward, **options)
+
+
+def check_action_bounds(policy: MLPPolicy, env: Any) -> None:
+    """``ValueError`` unless an SB3 model's action bounds (read from text) are ``env``'s."""
+    from lowdim.envs.rollout_common import action_bounds
+
+    p = policy
     if p.source.startswith("sb3:"):  # its bounds came from text: they must be the env's
         low, high = (np.broadcast_to(v, (p.n_act,)) for v in action_bounds(env))
         f32 = np.float32
@@ -372,7 +384,6 @@ def rollout_mlp(env: Any, batch: MLPBatch | MLPPolicy, **options: Any) -> Any:
                 f"the model's action bounds [{p.low.tolist()}, {p.high.tolist()}] are not "
                 f"{env.spec.name}'s [{low.tolist()}, {high.tolist()}]; is it a model for it?"
             )
-    return rollout_callable(env, batch.forward, **options)
 
 
 # --------------------------------------------------------------------------------------------

@@ -19,6 +19,8 @@ Sections 3.4 and 4). Once per control step ``act`` gets a fresh copy of every si
 returns ``(nsim, act_dim)`` real finite actions, checked every step; they then take the place of
 ``W z + b`` above (clipped, action noise, as for a linear policy). The linear path is untouched
 by it: the same operations on the same buffers, the same random numbers.
+:func:`rollout_network` runs it with a batched network lowdim computes itself (random search
+over a network's parameters), without the callable's per-step copy and checks.
 
 Three switches reproduce what the paper's authors' released code did where it differs from the
 expression above; each defaults to lowdim's behaviour:
@@ -145,6 +147,33 @@ def rollout_callable(
         raise TypeError(f"act must be a callable act(obs) -> actions, got {type(act).__name__}")
     options = RolloutOptions.of(options, **changes)
     return _closed_loop(env, _checked_act(act, env), options, rng)
+
+
+def rollout_network(
+    env: BatchEnv,
+    actions_into: Callable[[np.ndarray, np.ndarray], None],
+    options: RolloutOptions | None = None,
+    *,
+    rng: np.random.Generator,
+    **changes: Any,
+) -> Rollout:
+    """:func:`rollout` with ``actions_into(observed, actions)`` writing every simulation's
+    actions (before clipping and noise) into the loop's ``(env.nsim, env.act_dim)`` buffer: a
+    batched network of lowdim's own (:meth:`lowdim.deep.MLPBatch.forward_into`, random
+    search's perturbed copies). Unlike :func:`rollout_callable` nothing is copied or checked per
+    step: ``actions_into`` must leave ``observed`` (the env's live buffer) unchanged and write
+    finite actions of the right shape. ``options``, ``rng`` and ``changes`` as for
+    :func:`rollout`, with the same random numbers. The host loop only: a back end that runs
+    whole rollouts on its device (``warp``) runs linear policies, not this."""
+    if not callable(actions_into):
+        raise TypeError(f"actions_into must be callable, got {type(actions_into).__name__}")
+    if env_physics(env).rollout is not None:
+        raise ValueError(
+            "a batched network runs on the host loop (the mujoco.batch back end); this "
+            "environment's back end runs whole rollouts on its device"
+        )
+    options = RolloutOptions.of(options, **changes)
+    return _closed_loop(env, actions_into, options, rng)
 
 
 def _checked_act(
