@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -231,3 +232,34 @@ def test_an_existing_refinement_is_neither_overwritten_nor_resumed_differently(t
     assert "at least" in _refused("refine", "--resume", "--epochs", 0, *out, "--no-progress")
     (tmp_path / "run" / "config.json").write_text("{not json")
     assert "damaged" in _refused("refine", "--resume", *out, "--no-progress")
+
+
+@pytest.mark.jitter
+@pytest.mark.parametrize("name", ["ppo_hopper", "sac_hopper", "td3_hopper"])
+def test_the_refined_sb3_zip_loads_in_sb3_and_acts_as_the_npz(tmp_path, name):
+    """Where torch and SB3 are installed (their own venv: see tools/make_sb3_fixtures.py)."""
+    sb3 = pytest.importorskip("stable_baselines3")
+    out = tmp_path / name
+    r = run_cli("refine", SB3 / f"{name}.zip", "--env", "Hopper", "--epochs", 1, "--out", out,
+                *QUICK, "--json")  # fmt: skip
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout.strip().splitlines()[-1])["sb3_zip"] == str(out / "policy.zip")
+    refined, original = load_mlp_npz(out / "policy.npz"), load_mlp_npz_of(SB3 / f"{name}.zip")
+    assert parameter_bytes(refined) != parameter_bytes(original)
+    algorithm = getattr(sb3, name.split("_")[0].upper())
+    model = algorithm.load(out / "policy.zip", device="cpu")
+    obs = np.load(SB3 / f"{name}.npz")["obs"]
+    actions, _ = model.predict(obs.astype(np.float32), deterministic=True)
+    # SB3 holds the refined parameters in float32: the same network, rounded, acts as SB3 does
+    f32 = [tuple(a.astype(np.float32) for a in arrays) for arrays in (refined.weights,
+           refined.biases)]  # fmt: skip
+    rounded = replace(refined, weights=f32[0], biases=f32[1])
+    error = float(np.abs(rounded.act(obs) - actions).max())
+    assert error <= 1e-6, error
+    assert float(np.abs(refined.act(obs) - actions).max()) < 1e-4  # float32 rounding only
+
+
+def load_mlp_npz_of(path: Path) -> MLPPolicy:
+    from lowdim.sb3 import load_sb3
+
+    return load_sb3(path)

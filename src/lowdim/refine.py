@@ -28,7 +28,9 @@ A refine folder is a run folder of its own (:class:`RefineFolder`: ``config.json
 as :func:`lowdim.run.train` resumes: an epoch depends only on the network it starts from and on
 ``epoch_rng(seed, epoch)``, so a run stopped by SIGINT/SIGTERM and resumed gives the network an
 uninterrupted one gives, bit for bit. ``policy.npz`` is lowdim's MLP ``.npz``
-(:meth:`lowdim.deep.MLPPolicy.save`), which ``lowdim evaluate`` and ``robustness`` read.
+(:meth:`lowdim.deep.MLPPolicy.save`), which ``lowdim evaluate`` and ``robustness`` read;
+``lowdim refine`` also writes ``policy.zip`` for SB3 (:mod:`lowdim.sb3_write`) when it started
+from an SB3 model and torch is installed.
 """
 
 from __future__ import annotations
@@ -90,7 +92,7 @@ METRIC_FIELDS = [
 """``policy_*``: the unperturbed network of the epoch's start (world 2N); the rest as in
 :data:`lowdim.run.METRIC_FIELDS`, over the 2N perturbed copies."""
 
-RUN_FILES = ("config.json", "metrics.csv", "policy.npz", "checkpoint.npz")
+RUN_FILES = ("config.json", "metrics.csv", "policy.npz", "checkpoint.npz", "policy.zip")
 COUNTERS = ("epoch", "timesteps", "wall_s")
 """What a checkpoint holds beside the network's MLP ``.npz`` members."""
 CONFIG_MAX_BYTES = 1 << 20

@@ -196,12 +196,14 @@ def refine(
     except TrainingInterrupted as exc:
         typer.echo(f"lowdim: {terminal_safe(exc)}", err=True)
         raise typer.Exit(code=128 + exc.signum) from None
+    sb3_zip = _write_sb3(config, state.policy, folder)
     first = state.metrics[0] if state.metrics else {}
     last = state.metrics[-1] if state.metrics else {}
     emit(
         {
             "out": str(out),
             "policy": str(folder.policy_path),
+            "sb3_zip": sb3_zip,
             "env": config.env,
             "post": config.post,
             "params": config.params,
@@ -217,3 +219,22 @@ def refine(
         as_json,
         title="lowdim refine",
     )
+
+
+def _write_sb3(config: Any, policy: Any, folder: Any) -> str | None:
+    """``policy.zip`` beside ``policy.npz`` when the refinement started from an SB3 model and
+    torch is installed (:mod:`lowdim.sb3_write`); None otherwise (a note says why)."""
+    from lowdim.commands._common import print_note
+    from lowdim.policies import is_sb3_file
+    from lowdim.sb3_write import torch_available, write_sb3
+
+    if not is_sb3_file(Path(config.policy)):
+        return None
+    if not torch_available():
+        print_note("torch is not installed: the refined network is saved as policy.npz only")
+        return None
+    try:
+        return str(write_sb3(policy, config.policy, folder.path / "policy.zip", root=folder.path))
+    except (ValueError, OSError) as exc:  # the source moved or changed since the start
+        print_note(f"no policy.zip written: {exc}")
+        return None
