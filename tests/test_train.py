@@ -234,10 +234,13 @@ def test_progress_bar_starts_no_thread():
     # A refresh thread would make forking the dimension workers unsafe (lowdim.postprocess).
     import threading
 
-    from lowdim.commands.learn import _EpochProgress
+    from lowdim.commands._common import EpochProgress
+    from lowdim.commands.refine import REFINE_KEYS
 
     before = set(threading.enumerate())
-    with _EpochProgress(3, 0, True):
+    with EpochProgress(3, 0, True):
+        assert set(threading.enumerate()) == before
+    with EpochProgress(3, 0, True, task="refine", keys=REFINE_KEYS):
         assert set(threading.enumerate()) == before
 
 

@@ -35,10 +35,7 @@ from an SB3 model and torch is installed.
 
 from __future__ import annotations
 
-import csv
-import json
 import math
-import signal
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -66,7 +63,15 @@ from lowdim.ars import (
 )
 from lowdim.deep import MAX_LAYERS, MAX_PARAMETERS, MLPBatch, MLPPolicy, mlp_from_members
 from lowdim.postprocess import PostProcessor, make_postprocessor, start_workers
-from lowdim.run import CHECKPOINT_EVERY, TrainingInterrupted, _number, _SignalGuard
+from lowdim.run import (
+    CHECKPOINT_EVERY,
+    _SignalGuard,
+    diverged,
+    epoch_done,
+    read_config_json,
+    read_metrics_csv,
+    stop_if_signalled,
+)
 
 PARAM_SETS = ("all", "last-layer")
 """Which parameters random search moves: every layer's, or the last layer's ``W`` and ``b``."""
@@ -95,7 +100,6 @@ METRIC_FIELDS = [
 RUN_FILES = ("config.json", "metrics.csv", "policy.npz", "checkpoint.npz", "policy.zip")
 COUNTERS = ("epoch", "timesteps", "wall_s")
 """What a checkpoint holds beside the network's MLP ``.npz`` members."""
-CONFIG_MAX_BYTES = 1 << 20
 ARS_FIELDS = tuple(f.name for f in fields(ARSConfig) if f.name != "bias")
 """The ARS hyper-parameters of a refinement (a network's biases are parameters like any)."""
 
@@ -328,13 +332,7 @@ class RefineFolder:
     def read_config(self) -> RefineConfig:
         """The refinement's config; ``ValueError`` when config.json is not one."""
         self._own(self.config_path)
-        try:
-            size = self.config_path.stat().st_size
-            if size > CONFIG_MAX_BYTES:
-                raise ValueError(f"it has {size} bytes; a refine config has well under 1 kB")
-            return RefineConfig.from_dict(json.loads(self.config_path.read_text()))
-        except (OSError, UnicodeDecodeError, RecursionError, TypeError) as exc:
-            raise ValueError(str(exc)) from None
+        return read_config_json(self.config_path, RefineConfig.from_dict, "a refine config")
 
     def write_metrics(self, rows: list[dict[str, Any]]) -> None:
         atomic_write_csv(self.metrics_path, METRIC_FIELDS, rows, root=self.path)
@@ -342,25 +340,7 @@ class RefineFolder:
     def read_metrics(self) -> list[dict[str, Any]]:
         if not self._own(self.metrics_path).is_file():
             return []
-        damaged = f"{self.metrics_path} is damaged"
-        try:
-            with self.metrics_path.open(newline="") as f:
-                reader = csv.DictReader(f)
-                rows = list(reader)
-                header = reader.fieldnames or []
-        except (OSError, UnicodeDecodeError, csv.Error) as exc:
-            raise ValueError(f"{damaged} ({exc})") from None
-        if rows and list(header) != METRIC_FIELDS:
-            raise ValueError(f"{damaged}: its columns are {header}, expected {METRIC_FIELDS}")
-        parsed = []
-        for i, row in enumerate(rows, start=1):
-            if None in row or None in row.values():
-                raise ValueError(f"{damaged}: row {i} does not have {len(METRIC_FIELDS)} values")
-            values = {k: _number(v) for k, v in row.items()}
-            if values["epoch"] != i:
-                raise ValueError(f"{damaged}: row {i} is epoch {values['epoch']!r}")
-            parsed.append(values)
-        return parsed
+        return read_metrics_csv(self.metrics_path, METRIC_FIELDS)
 
     def save_checkpoint(self, state: RefineState) -> None:
         # metrics first: rows past the checkpoint are dropped on loading, none can be missing
@@ -514,32 +494,12 @@ def refine(
                 break
             except TrainingDiverged as exc:
                 guard.abortable = False
-                where = ""
-                if folder is not None:
-                    folder.save_checkpoint(state)
-                    where = f"; the last good checkpoint (epoch {state.epoch}) is in {folder.path}"
-                raise TrainingDiverged(
-                    f"refinement diverged in epoch {state.epoch + 1}: {exc}{where}; "
-                    "try a smaller step size or exploration noise"
-                ) from exc
+                raise diverged(exc, "refinement", state, folder) from exc
             finally:
                 guard.abortable = False
             state = _advance(state, policy, row, time.perf_counter() - started)
-            if folder is not None:
-                if state.epoch % config.checkpoint_every == 0 or state.epoch == config.epochs:
-                    folder.save_checkpoint(state)
-                else:
-                    folder.write_metrics(state.metrics)
-            if on_epoch is not None:
-                on_epoch(state, row)
-        if guard.signum is not None:
-            if folder is not None:
-                folder.save_checkpoint(state)
-            name = signal.Signals(guard.signum).name
-            message = f"{name} received: stopped after epoch {state.epoch} of {config.epochs}"
-            if folder is not None:
-                message += f"; checkpoint saved, continue with --resume --out {folder.path}"
-            raise TrainingInterrupted(message, guard.signum)
+            epoch_done(state, row, folder, config, on_epoch)
+        stop_if_signalled(guard.signum, state, folder, config.epochs)
     return state
 
 

@@ -229,13 +229,7 @@ class RunFolder:
         """The run's config; ``ValueError`` when config.json is unreadable, too large to be
         one, or holds anything but a valid config."""
         self._own(self.config_path)
-        try:
-            size = self.config_path.stat().st_size
-            if size > CONFIG_MAX_BYTES:
-                raise ValueError(f"it has {size} bytes; a run's config has well under 1 kB")
-            return TrainConfig.from_dict(json.loads(self.config_path.read_text()))
-        except (OSError, UnicodeDecodeError, RecursionError) as exc:
-            raise ValueError(str(exc)) from None
+        return read_config_json(self.config_path, TrainConfig.from_dict, "a run's config")
 
     def write_metrics(self, rows: list[dict[str, Any]]) -> None:
         atomic_write_csv(self.metrics_path, METRIC_FIELDS, rows, root=self.path)
@@ -244,26 +238,10 @@ class RunFolder:
         """The metric rows; ``ValueError`` when the file is not this module's table."""
         if not self._own(self.metrics_path).is_file():
             return []
-        damaged = f"{self.metrics_path} is damaged"
-        try:
-            with self.metrics_path.open(newline="") as f:
-                reader = csv.DictReader(f)
-                rows = list(reader)
-                header = reader.fieldnames or []
-        except (OSError, UnicodeDecodeError, csv.Error) as exc:
-            raise ValueError(f"{damaged} ({exc})") from None
-        if rows and list(header) not in (METRIC_FIELDS, LEGACY_METRIC_FIELDS):
-            raise ValueError(f"{damaged}: its columns are {header}, expected {METRIC_FIELDS}")
-        parsed = []
-        for i, row in enumerate(rows, start=1):
-            if None in row or None in row.values():  # too many or too few values
-                raise ValueError(f"{damaged}: row {i} does not have {len(METRIC_FIELDS)} values")
-            values = {k: _number(v) for k, v in row.items()}
+        rows = read_metrics_csv(self.metrics_path, METRIC_FIELDS, LEGACY_METRIC_FIELDS)
+        for values in rows:
             values.setdefault("post_return_top_mean", "")
-            if values["epoch"] != i:
-                raise ValueError(f"{damaged}: row {i} is epoch {values['epoch']!r}")
-            parsed.append(values)
-        return parsed
+        return rows
 
     def save_checkpoint(self, state: TrainState) -> None:
         # Metrics first: a crash before the checkpoint is replaced leaves rows past the old
@@ -392,6 +370,43 @@ def _same_env(a: str, b: str) -> bool:
         return env_spec(a).task == env_spec(b).task
     except ValueError:
         return a == b
+
+
+def read_config_json(path: Path, from_dict: Callable[[Any], Any], what: str) -> Any:
+    """``from_dict`` of the JSON in ``path`` (a run's or a refinement's config.json);
+    ``ValueError`` when it is unreadable, larger than :data:`CONFIG_MAX_BYTES` or not one."""
+    try:
+        size = path.stat().st_size
+        if size > CONFIG_MAX_BYTES:
+            raise ValueError(f"it has {size} bytes; {what} has well under 1 kB")
+        return from_dict(json.loads(path.read_text()))
+    except (OSError, UnicodeDecodeError, RecursionError, TypeError) as exc:
+        raise ValueError(str(exc)) from None
+
+
+def read_metrics_csv(path: Path, fields: list[str], *older: list[str]) -> list[dict[str, Any]]:
+    """The rows of a metrics.csv whose columns are ``fields`` (or one of the ``older``
+    layouts), numbers parsed and epochs 1, 2, ... in order; ``ValueError`` saying how the file
+    is damaged."""
+    damaged = f"{path} is damaged"
+    try:
+        with path.open(newline="") as f:
+            reader = csv.DictReader(f)
+            rows = list(reader)
+            header = reader.fieldnames or []
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise ValueError(f"{damaged} ({exc})") from None
+    if rows and list(header) not in (fields, *older):
+        raise ValueError(f"{damaged}: its columns are {header}, expected {fields}")
+    parsed = []
+    for i, row in enumerate(rows, start=1):
+        if None in row or None in row.values():  # too many or too few values
+            raise ValueError(f"{damaged}: row {i} does not have {len(fields)} values")
+        values = {k: _number(v) for k, v in row.items()}
+        if values["epoch"] != i:
+            raise ValueError(f"{damaged}: row {i} is epoch {values['epoch']!r}")
+        parsed.append(values)
+    return parsed
 
 
 def _number(text: str) -> int | float | str:
@@ -602,34 +617,53 @@ def train(
                 raise _env_failed(exc, config, state, folder, made) from None
             except TrainingDiverged as exc:
                 guard.abortable = False
-                where = ""
-                if folder is not None:
-                    folder.save_checkpoint(state)
-                    where = f"; the last good checkpoint (epoch {state.epoch}) is in {folder.path}"
-                raise TrainingDiverged(
-                    f"training diverged in epoch {state.epoch + 1}: {exc}{where}; "
-                    "try a smaller step size or exploration noise"
-                ) from exc
+                raise diverged(exc, "training", state, folder) from exc
             finally:
                 guard.abortable = False
             seconds = time.perf_counter() - started
             state = _advance(state, new_policy, row, seconds)
-            if folder is not None:
-                if state.epoch % config.checkpoint_every == 0 or state.epoch == config.epochs:
-                    folder.save_checkpoint(state)
-                else:
-                    folder.write_metrics(state.metrics)
-            if on_epoch is not None:
-                on_epoch(state, row)
-        if guard.signum is not None:
-            if folder is not None:
-                folder.save_checkpoint(state)
-            name = signal.Signals(guard.signum).name
-            message = f"{name} received: stopped after epoch {state.epoch} of {config.epochs}"
-            if folder is not None:
-                message += f"; checkpoint saved, continue with --resume --out {folder.path}"
-            raise TrainingInterrupted(message, guard.signum)
+            epoch_done(state, row, folder, config, on_epoch)
+        stop_if_signalled(guard.signum, state, folder, config.epochs)
     return state
+
+
+def diverged(exc: TrainingDiverged, what: str, state: Any, folder: Any) -> TrainingDiverged:
+    """The error of a ``what`` ("training", "refinement") that diverged in the epoch after
+    ``state``'s, once the last good epoch is checkpointed in ``folder`` (None: no files)."""
+    where = ""
+    if folder is not None:
+        folder.save_checkpoint(state)
+        where = f"; the last good checkpoint (epoch {state.epoch}) is in {folder.path}"
+    return TrainingDiverged(
+        f"{what} diverged in epoch {state.epoch + 1}: {exc}{where}; "
+        "try a smaller step size or exploration noise"
+    )
+
+
+def epoch_done(state: Any, row: dict[str, Any], folder: Any, config: Any, on_epoch: Any) -> None:
+    """After an epoch: the checkpoint every ``config.checkpoint_every`` epochs and at the end,
+    else the metrics alone; then the caller's ``on_epoch``."""
+    if folder is not None:
+        if state.epoch % config.checkpoint_every == 0 or state.epoch == config.epochs:
+            folder.save_checkpoint(state)
+        else:
+            folder.write_metrics(state.metrics)
+    if on_epoch is not None:
+        on_epoch(state, row)
+
+
+def stop_if_signalled(signum: int | None, state: Any, folder: Any, epochs: int) -> None:
+    """Raise :class:`TrainingInterrupted` after a checkpoint when SIGINT or SIGTERM stopped the
+    epochs (``signum``), saying how to continue."""
+    if signum is None:
+        return
+    if folder is not None:
+        folder.save_checkpoint(state)
+    name = signal.Signals(signum).name
+    message = f"{name} received: stopped after epoch {state.epoch} of {epochs}"
+    if folder is not None:
+        message += f"; checkpoint saved, continue with --resume --out {folder.path}"
+    raise TrainingInterrupted(message, signum)
 
 
 def _missing_folders(path: Path) -> list[Path]:

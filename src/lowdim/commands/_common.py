@@ -91,6 +91,61 @@ bench_app = typer.Typer(
 app.add_typer(bench_app, name="bench")
 
 
+class EpochProgress:
+    """Rich progress bar on stderr: epoch, return, post-processed return, dimension, steps/s.
+    ``keys``: the metrics row's names of the three (``train``'s by default; ``refine`` logs
+    its unperturbed network's)."""
+
+    def __init__(
+        self,
+        total: int,
+        done: int,
+        enabled: bool,
+        *,
+        task: str = "train",
+        keys: tuple[str, str, str] = ("return_mean", "post_return_mean", "dim_mean"),
+    ) -> None:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+        self.keys = keys
+        self.progress = Progress(
+            TextColumn("epoch"),
+            MofNCompleteColumn(),
+            BarColumn(),
+            TextColumn("return {task.fields[ret]}"),
+            TextColumn("post {task.fields[post]}"),
+            TextColumn("dim {task.fields[dim]}"),
+            TextColumn("{task.fields[sps]} steps/s"),
+            console=stderr,
+            disable=not enabled,
+            # No refresh thread: the dimension workers are forked once training starts, and a
+            # thread writing to stderr at that moment could leave a worker locked for ever.
+            auto_refresh=False,
+        )
+        self.task = self.progress.add_task(
+            task, total=total, completed=done, ret="-", post="-", dim="-", sps="-"
+        )
+
+    def __enter__(self) -> EpochProgress:
+        self.progress.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.progress.stop()
+
+    def __call__(self, state: Any, row: dict[str, Any]) -> None:
+        ret, post, dim = self.keys
+        self.progress.update(
+            self.task,
+            completed=state.epoch,
+            ret=f"{row[ret]:.1f}",
+            post=f"{row[post]:.1f}",
+            dim=f"{row[dim]:.2f}",
+            sps=f"{row['steps_per_s']:.0f}",
+            refresh=True,
+        )
+
+
 def _print_version(value: bool) -> None:
     if value:
         from importlib.metadata import PackageNotFoundError, version

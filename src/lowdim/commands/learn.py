@@ -19,6 +19,7 @@ from lowdim._text import terminal_safe
 from lowdim.commands._common import (
     DEVICE_HELP,
     PHYSICS_HELP,
+    EpochProgress,
     app,
     bench_app,
     check_backend,
@@ -65,49 +66,6 @@ def _check_post(post: str) -> str:
         return make_postprocessor(post).name
     except ValueError as exc:
         fail(exc)
-
-
-class _EpochProgress:
-    """Rich progress bar on stderr: epoch, return, post-processed return, dimension, steps/s."""
-
-    def __init__(self, total: int, done: int, enabled: bool) -> None:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
-
-        self.progress = Progress(
-            TextColumn("epoch"),
-            MofNCompleteColumn(),
-            BarColumn(),
-            TextColumn("return {task.fields[ret]}"),
-            TextColumn("post {task.fields[post]}"),
-            TextColumn("dim {task.fields[dim]}"),
-            TextColumn("{task.fields[sps]} steps/s"),
-            console=stderr,
-            disable=not enabled,
-            # No refresh thread: the dimension workers are forked once training starts, and a
-            # thread writing to stderr at that moment could leave a worker locked for ever.
-            auto_refresh=False,
-        )
-        self.task = self.progress.add_task(
-            "train", total=total, completed=done, ret="-", post="-", dim="-", sps="-"
-        )
-
-    def __enter__(self) -> _EpochProgress:
-        self.progress.start()
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.progress.stop()
-
-    def __call__(self, state: Any, row: dict[str, Any]) -> None:
-        self.progress.update(
-            self.task,
-            completed=state.epoch,
-            ret=f"{row['return_mean']:.1f}",
-            post=f"{row['post_return_mean']:.1f}",
-            dim=f"{row['dim_mean']:.2f}",
-            sps=f"{row['steps_per_s']:.0f}",
-            refresh=True,
-        )
 
 
 @app.command(
@@ -245,7 +203,7 @@ def train(
             "epochs; give at least that many (a finished run cannot be shortened)"
         )
     try:
-        with exit_on_signals("stopped"), _EpochProgress(config.epochs, done, progress) as bar:
+        with exit_on_signals("stopped"), EpochProgress(config.epochs, done, progress) as bar:
             state = run_training(
                 config, out, resume=resume, threads=threads, on_epoch=bar, device=device
             )

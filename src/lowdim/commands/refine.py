@@ -10,49 +10,19 @@ from typing import Any
 import typer
 
 from lowdim._text import terminal_safe
-from lowdim.commands._common import app, emit, env_help, example, exit_on_signals, fail, stderr
+from lowdim.commands._common import (
+    EpochProgress,
+    app,
+    emit,
+    env_help,
+    example,
+    exit_on_signals,
+    fail,
+)
 from lowdim.postprocess import postprocessor_names
 
-
-class _RefineProgress:
-    """Rich progress bar on stderr: epoch, the network's return, post return, dimension."""
-
-    def __init__(self, total: int, done: int, enabled: bool) -> None:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
-
-        self.progress = Progress(
-            TextColumn("epoch"),
-            MofNCompleteColumn(),
-            BarColumn(),
-            TextColumn("return {task.fields[ret]}"),
-            TextColumn("post {task.fields[post]}"),
-            TextColumn("dim {task.fields[dim]}"),
-            TextColumn("{task.fields[sps]} steps/s"),
-            console=stderr,
-            disable=not enabled,
-            auto_refresh=False,  # no thread while the dimension workers are forked
-        )
-        self.task = self.progress.add_task(
-            "refine", total=total, completed=done, ret="-", post="-", dim="-", sps="-"
-        )
-
-    def __enter__(self) -> _RefineProgress:
-        self.progress.start()
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.progress.stop()
-
-    def __call__(self, state: Any, row: dict[str, Any]) -> None:
-        self.progress.update(
-            self.task,
-            completed=state.epoch,
-            ret=f"{row['policy_return']:.1f}",
-            post=f"{row['policy_post_return']:.1f}",
-            dim=f"{row['policy_dim']:.2f}",
-            sps=f"{row['steps_per_s']:.0f}",
-            refresh=True,
-        )
+REFINE_KEYS = ("policy_return", "policy_post_return", "policy_dim")
+"""The metrics the progress bar shows: the unperturbed network's, logged every epoch."""
 
 
 @app.command(
@@ -185,7 +155,10 @@ def refine(
             f"{done} epochs; give at least that many"
         )
     try:
-        with exit_on_signals("stopped"), _RefineProgress(config.epochs, done, progress) as bar:
+        with (
+            exit_on_signals("stopped"),
+            EpochProgress(config.epochs, done, progress, task="refine", keys=REFINE_KEYS) as bar,
+        ):
             state = run_refine(config, out, resume=resume, threads=threads, on_epoch=bar)
     except ValueError as exc:
         fail(exc)
