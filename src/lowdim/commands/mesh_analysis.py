@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -156,7 +157,6 @@ def mesh_analysis(
     """Mesh-based metastability: MFPT of the reachable mesh vs Monte Carlo (Byl & Tedrake 2009)."""
     from lowdim.analysis import MeshOptions
     from lowdim.analysis.metastability import (
-        MIN_INFORMATIVE_CELLS,
         check_analysis_options,
         mesh_defaults,
     )
@@ -245,32 +245,45 @@ def mesh_analysis(
         except OSError as exc:
             fail(exc)
         summary["plot"] = str(plot)
+    for note in _notes(result, summary, max_cells, min_failures, max_transitions):
+        stderr.print(note, soft_wrap=True, markup=False, highlight=False)
+    if not as_json:
+        summary.pop("curve", None)
+    emit(summary, as_json, title=f"lowdim mesh-analysis {policy}")
+
+
+def _notes(
+    result: Any, summary: dict[str, Any], max_cells: int, min_failures: int, max_transitions: int
+) -> list[str]:
+    """The notes that qualify a mesh analysis's numbers (an incomplete, uninformative or
+    unresolved mesh, simulations that blew up, a mesh MFPT outside the Monte Carlo interval),
+    one line each."""
+    from lowdim.analysis.metastability import MIN_INFORMATIVE_CELLS
+
+    notes: list[str] = []
     if not result.mesh.complete:
-        stderr.print(
+        notes.append(
             f"lowdim: note: the mesh reached --max-cells {max_cells}; "
             f"{result.mesh.outside} transitions left it and count as failures, so mfpt_mesh is "
             "a lower bound (raise --max-cells or --box-size)",
-            soft_wrap=True,
         )
     if not summary["informative"]:
-        stderr.print(
+        notes.append(
             f"lowdim: note: the mesh has {result.mesh.cells} cell(s), fewer than "
             f"{MIN_INFORMATIVE_CELLS}: its MFPT is a survival time that agrees with Monte Carlo "
             "by construction and says nothing about the states' structure (pass a smaller "
             "--box-size)",
-            soft_wrap=True,
         )
     if not result.mesh.resolved:
-        stderr.print(
+        notes.append(
             f"lowdim: note: the mesh's rows cover {result.mesh.coverage:.3g} failures, fewer "
             f"than --min-failures {min_failures}, after --max-transitions {max_transitions}: "
             "mfpt_mesh is unresolved, a guess and mostly too long (raise --max-transitions: a "
             "policy of MFPT T needs about min_failures x T transitions)",
-            soft_wrap=True,
         )
     note = result.instability_note()
     if note is not None:  # one line, instead of MuJoCo's line per blown-up simulation
-        stderr.print(note, soft_wrap=True, markup=False, highlight=False)
+        notes.append(note)
     if (
         result.agreement() is False
         and result.mesh.complete
@@ -280,14 +293,10 @@ def mesh_analysis(
         low, high = result.monte_carlo.interval  # type: ignore[union-attr]
         mesh_mfpt = result.mesh.summary.mfpt_linear
         side = "above" if mesh_mfpt > high else "below"
-        stderr.print(
+        notes.append(
             f"lowdim: note: the mesh MFPT {mesh_mfpt:.4g} is {side} the Monte "
             f"Carlo interval [{low:.4g}, {high:.4g}]: the mesh's rows rest on too few states "
             "(more --samples-per-cell or --refine-rounds bring it closer; a 95% interval also "
             "misses 1 time in 20, and the mesh has its own sampling error)",
-            soft_wrap=True,
-            markup=False,
         )
-    if not as_json:
-        summary.pop("curve", None)
-    emit(summary, as_json, title=f"lowdim mesh-analysis {policy}")
+    return notes
