@@ -8,7 +8,7 @@ import json
 import pytest
 from typer.testing import CliRunner
 
-from lowdim.ars_peer import INSTALL_HINT, lowdim_ars
+from lowdim.ars_peer import INSTALL_HINT, lowdim_ars, lowdim_mlp_ars
 from lowdim.cli import app
 
 runner = CliRunner()
@@ -26,6 +26,16 @@ def test_the_lowdim_side_counts_its_env_steps_and_scores_its_policy():
     assert isinstance(out["return"], float)
 
 
+@pytest.mark.jitter
+def test_the_lowdim_mlp_side_refines_a_fresh_network_and_counts_the_unperturbed_rollouts():
+    out = lowdim_mlp_ars(
+        "HalfCheetah", directions=2, top=1, step_size=0.02, noise=0.03, epochs=2, seed=0,
+        hidden=(8,), threads=1, eval_episodes=2,
+    )  # fmt: skip
+    assert out["env_steps"] == 2 * (2 * 2 + 1) * 1000  # refine rolls out the network itself too
+    assert out["env_steps_per_s"] > 0 and isinstance(out["return"], float)
+
+
 @pytest.mark.skipif(HAVE_SB3_CONTRIB, reason="sb3-contrib is installed: nothing to refuse")
 def test_without_sb3_contrib_the_command_says_how_to_install_it_before_any_work():
     r = runner.invoke(app, ["bench", "ars", "--epochs", "1"])
@@ -40,6 +50,8 @@ def test_without_sb3_contrib_the_command_says_how_to_install_it_before_any_work(
         (["--epochs", "0"], "epochs"),
         (["--top", "9", "--directions", "4"], "top"),
         (["--env", "gym:Pendulum-v1"], "v5"),
+        (["--policy", "deep"], "--policy"),
+        (["--policy", "mlp", "--hidden", "0"], "--hidden"),
     ],
 )
 def test_bad_settings_are_refused_in_one_line(args, fragment):

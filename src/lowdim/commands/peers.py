@@ -22,6 +22,10 @@ def bench_ars(
     seed: int = typer.Option(0, help="Seed of both trainings and of the scoring episodes."),
     threads: int | None = typer.Option(None, help="lowdim's simulation threads [all cores]."),
     eval_episodes: int = typer.Option(5, help="Episodes each trained policy is scored on."),
+    policy: str = typer.Option(
+        "linear", help="linear, or mlp: both search over an MLP (--hidden), lowdim by refine."
+    ),
+    hidden: str = typer.Option("64,64", help="With --policy mlp: hidden widths."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
     """Env-steps/s and return of lowdim's ARS and sb3-contrib's ARS, same N, b, step size,
@@ -41,6 +45,9 @@ def bench_ars(
         ars = ARSConfig(step_size=step_size, noise=noise, directions=directions, top=top)
         ars.validate()
         check_epoch_fits_in_memory(name, ars, threads)
+        if policy not in ("linear", "mlp"):
+            raise ValueError(f"--policy must be linear or mlp, got {policy!r}")
+        widths = _widths(hidden)
     except ValueError as exc:
         fail(exc)
     import gymnasium
@@ -52,10 +59,24 @@ def bench_ars(
             result = compare_ars(
                 name, directions=directions, top=top, step_size=step_size, noise=noise,
                 epochs=epochs, seed=seed, threads=threads, eval_episodes=eval_episodes,
+                policy=policy, hidden=widths,
             )  # fmt: skip
     except ImportError as exc:
         fail(str(exc))
     emit(_flat(result), as_json, title=f"lowdim bench ars: {name}")
+
+
+def _widths(text: str) -> tuple[int, ...]:
+    """``--hidden`` as 1 to 8 widths from 1 to 4,096."""
+    try:
+        widths = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        widths = ()
+    if not 1 <= len(widths) <= 8 or not all(1 <= w <= 4096 for w in widths):
+        raise ValueError(
+            f"--hidden must be 1 to 8 comma-separated widths from 1 to 4096, got {text!r}"
+        )
+    return widths
 
 
 def _flat(result: dict) -> dict:
