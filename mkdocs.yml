@@ -32,6 +32,7 @@ nav:
       - HalfCheetah report (generated): results/HalfCheetah/index.md
       - Hopper report (generated): results/Hopper/index.md
       - Walker2d report (generated): results/Walker2d/index.md
+      - An SB3 agent refined, HalfCheetah (generated): results/refine/HalfCheetah/README.md
       - Run history: results/history.md
   - Background:
       - Estimators and their validation: estimators.md
