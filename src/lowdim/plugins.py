@@ -80,3 +80,25 @@ def child_environment() -> dict[str, str]:
 def import_inherited() -> list[str]:
     """In a child process: import the modules the parent passed in :data:`IMPORTS_ENV`."""
     return import_modules(os.environ.get(IMPORTS_ENV, "").split(","))
+
+
+REPLACED_BUILTINS: list[str] = []
+"""The built-in entries a plugin replaced in this process, as ``"<kind> <name>"`` (``"task
+HalfCheetah"``), in the order replaced: a run's config.json and a store's manifest.json carry
+them, so a result never passes as the built-in's."""
+
+
+def replaced_builtin(kind: str, name: str) -> None:
+    """Record, and say once on stderr, that a plugin replaced lowdim's built-in ``kind``
+    ``name`` (it asked: ``register_task(..., replace=True)``, ``register(..., replace=True)``)."""
+    import sys
+
+    entry = f"{kind} {name}"
+    if entry in REPLACED_BUILTINS:
+        return
+    REPLACED_BUILTINS.append(entry)
+    print(
+        f"lowdim: note: a plugin replaces the built-in {kind} {name!r}; results under that name "
+        "are the plugin's, and the run's config.json and the store's manifest say so",
+        file=sys.stderr,
+    )

@@ -417,12 +417,16 @@ REPORT_TABLES: dict[str, str] = {
 """The report tables a post-processor can ask to be compared in (``report_tables``)."""
 
 
-def register(factory: Callable[..., PostProcessor], name: str | None = None) -> None:
+def register(
+    factory: Callable[..., PostProcessor], name: str | None = None, *, replace: bool = False
+) -> None:
     """Make ``factory`` available by name everywhere: :func:`make_postprocessor`, ``lowdim
     train --post``, a reproduce config's ``posts`` and the report (one function and this call
     are all a new post-processor needs; see the README's example). A factory that is not a
     :class:`PostProcessor` subclass is trained from scratch and appears in no comparison table
-    but Table 4."""
+    but Table 4. A built-in name is refused unless ``replace=True``, which says so on stderr
+    and in every run's config.json and store's manifest
+    (:func:`lowdim.plugins.replaced_builtin`)."""
     key = name or getattr(factory, "name", "")
     if not key or not isinstance(key, str) or key != key.strip().lower().replace("_", "-"):
         raise ValueError(
@@ -435,10 +439,15 @@ def register(factory: Callable[..., PostProcessor], name: str | None = None) -> 
             f"choose from {', '.join(REPORT_TABLES)}"
         )
     if key in BUILTIN_POSTS and POSTPROCESSORS.get(key) is not factory:
-        raise ValueError(
-            f"{key!r} is one of lowdim's built-in post-processors and cannot be registered "
-            "again; register yours under another name"
-        )
+        if not replace:
+            raise ValueError(
+                f"{key!r} is one of lowdim's built-in post-processors and cannot be registered "
+                "again; register yours under another name (or pass replace=True, which every "
+                "result records)"
+            )
+        from lowdim.plugins import replaced_builtin
+
+        replaced_builtin("post-processor", key)
     POSTPROCESSORS[key] = factory
 
 

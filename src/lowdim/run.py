@@ -223,7 +223,12 @@ class RunFolder:
         return check_inside(self.path, path)
 
     def write_config(self, config: TrainConfig) -> None:
-        atomic_write_json(self.config_path, config.to_dict(), root=self.path)
+        from lowdim.plugins import REPLACED_BUILTINS
+
+        payload = config.to_dict()
+        if REPLACED_BUILTINS:  # a plugin's task or post under a built-in's name (not read back)
+            payload["replaced_builtins"] = list(REPLACED_BUILTINS)
+        atomic_write_json(self.config_path, payload, root=self.path)
 
     def read_config(self) -> TrainConfig:
         """The run's config; ``ValueError`` when config.json is unreadable, too large to be

@@ -151,11 +151,14 @@ def register_task(
     baseline_post: str = "identity",
     section: SectionRule | None = None,
     mesh_defaults: MeshDefaults | None = None,
+    replace: bool = False,
 ) -> Task:
     """Register ``spec`` (Gymnasium v5 semantics: ``version`` 5, ``name == task``) and,
     optionally, its ``v4`` spec (``name`` ``"<task>-v4"``); the other arguments are the task's
-    facts (module docstring). Registering a name again replaces its entry. Raises
-    ``ValueError`` for an entry that cannot work."""
+    facts (module docstring). Registering a plugin's name again replaces its entry; a built-in
+    task only with ``replace=True``, which says so on stderr and in every run's config.json and
+    store's manifest (:func:`lowdim.plugins.replaced_builtin`). Raises ``ValueError`` for an
+    entry that cannot work."""
     name = spec.task
     if not isinstance(name, str) or not _TASK_NAME.fullmatch(name) or spec.name != name:
         raise ValueError(
@@ -168,11 +171,15 @@ def register_task(
         raise ValueError(f"{name}: v4 must be {name}-v4's spec (task {name!r}, version 4)")
     if not isinstance(baseline_post, str) or not baseline_post:
         raise ValueError(f"{name}: baseline_post must name a post-processor")
-    if name in BUILTIN_TASKS:  # a plugin would take over the task every result names
+    if name in BUILTIN_TASKS and not replace:  # a plugin would take over every result's task
         raise ValueError(
             f"{name} is one of lowdim's built-in tasks and cannot be registered again; "
-            "register yours under another name"
+            "register yours under another name (or pass replace=True, which every result records)"
         )
+    if name in BUILTIN_TASKS:
+        from lowdim.plugins import replaced_builtin
+
+        replaced_builtin("task", name)
     task = Task(spec, v4, baseline_post, section, mesh_defaults)
     TASKS[name] = task
     return task

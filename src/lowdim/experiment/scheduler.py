@@ -422,6 +422,8 @@ def build_manifest(
     """The manifest after this pass: its wall times and env-steps added to the earlier
     passes' (training env-steps are what the run folders record, so a resumed grid reports
     what it simulated once, not the epochs a kill made it redo)."""
+    from lowdim.plugins import REPLACED_BUILTINS
+
     out, config = store.root, store.config
     previous = layout.read_manifest(out) or {}
     old_wall = previous.get("wall_s") if isinstance(previous.get("wall_s"), dict) else {}
@@ -458,6 +460,9 @@ def build_manifest(
         },
         "shipped_runs": [str(t.folder(Store(Path("."), config))) for t in grid.train if t.shipped],
         "passes": int(previous.get("passes", 0) or 0) + 1,
+        # built-in tasks or posts a plugin replaced (register_task(..., replace=True)): present
+        # only then, so that such a store never reads as the built-ins'
+        **({"replaced_builtins": list(REPLACED_BUILTINS)} if REPLACED_BUILTINS else {}),
     }
 
 
